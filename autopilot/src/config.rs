@@ -1,0 +1,122 @@
+//! The autopilot's typed configuration: every gain and limit, with defaults that fly the
+//! simulated GT-MAB well. Loaded from the `[autopilot]` section of the configuration file.
+
+use serde::{Deserialize, Serialize};
+
+use crate::mixer::MixerConfig;
+use crate::pid::PidConfig;
+
+/// All gains and limits of the autopilot.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AutopilotConfig {
+    /// Distance to the target (m) -> forward force (N).
+    pub distance: PidConfig,
+    /// Height error (m) -> upward force (N).
+    pub height: PidConfig,
+    /// Heading error (rad) -> yaw torque (N*m).
+    pub heading: PidConfig,
+    /// Gondola geometry and motor curves.
+    pub mixer: MixerConfig,
+    /// Guidance settings.
+    pub guidance: GuidanceConfig,
+}
+
+impl Default for AutopilotConfig {
+    fn default() -> Self {
+        Self {
+            distance: PidConfig {
+                kp: 0.08,
+                ki: 0.0,
+                kd: 0.10,
+                integral_limit: 0.01,
+                output_limit: 0.08,
+                angular: false,
+            },
+            height: PidConfig {
+                kp: 0.25,
+                ki: 0.03,
+                kd: 0.25,
+                integral_limit: 0.03,
+                output_limit: 0.09,
+                angular: false,
+            },
+            heading: PidConfig {
+                kp: 0.006,
+                ki: 0.0,
+                kd: 0.010,
+                integral_limit: 0.001,
+                output_limit: 0.004,
+                angular: true,
+            },
+            mixer: MixerConfig::default(),
+            guidance: GuidanceConfig::default(),
+        }
+    }
+}
+
+/// Guidance: how targets become setpoints.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GuidanceConfig {
+    /// Default waypoint acceptance radius, m (the paper: 0.25 m).
+    pub acceptance_radius_m: f64,
+    /// Within this distance of a station-keeping point the blimp keeps its heading and
+    /// corrects along its axis (forward or reverse) instead of turning to face the point, m.
+    pub station_radius_m: f64,
+    /// Cruise speed cap, m/s.
+    pub cruise_speed_mps: f64,
+    /// Gain of the speed governor: forward force is capped at
+    /// `speed_gain * (cruise_speed - forward_speed)`, N per m/s.
+    pub speed_gain_n_per_mps: f64,
+    /// Heading error at which forward force starts to fade out, rad.
+    pub fade_start_rad: f64,
+    /// Heading error at and beyond which forward force is zero, rad.
+    pub fade_end_rad: f64,
+    /// Height of NAV_TAKEOFF without a height, and of the built-in mission, m.
+    pub takeoff_height_m: f64,
+    /// Height tolerance for takeoff arrival, m.
+    pub height_tolerance_m: f64,
+    /// Heading tolerance for CONDITION_YAW, rad.
+    pub yaw_tolerance_rad: f64,
+    /// Descent rate while landing, m/s.
+    pub descent_rate_mps: f64,
+    /// Below this height the blimp counts as landed, m.
+    pub landed_height_m: f64,
+}
+
+impl Default for GuidanceConfig {
+    fn default() -> Self {
+        Self {
+            acceptance_radius_m: 0.25,
+            station_radius_m: 0.3,
+            cruise_speed_mps: 0.25,
+            speed_gain_n_per_mps: 0.4,
+            fade_start_rad: 15f64.to_radians(),
+            fade_end_rad: 60f64.to_radians(),
+            takeoff_height_m: 1.8,
+            height_tolerance_m: 0.1,
+            yaw_tolerance_rad: 5f64.to_radians(),
+            descent_rate_mps: 0.2,
+            landed_height_m: 0.08,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn toml_round_trip_and_unknown_fields_rejected() {
+        let cfg = AutopilotConfig::default();
+        let text = toml::to_string(&cfg).expect("serialise");
+        let back: AutopilotConfig = toml::from_str(&text).expect("parse");
+        assert_eq!(back, cfg);
+        let partial: AutopilotConfig =
+            toml::from_str("[guidance]\ncruise_speed_mps = 0.4\n").expect("partial");
+        assert_eq!(partial.guidance.cruise_speed_mps, 0.4);
+        assert_eq!(partial.height, cfg.height);
+        assert!(toml::from_str::<AutopilotConfig>("[guidance]\ncruise_sped = 0.4\n").is_err());
+    }
+}

@@ -1,0 +1,404 @@
+//! Pose estimator: a constant-velocity Kalman filter per axis (x, y, z, yaw) that fuses
+//! localization fixes (x, y, heading) and laser heights, with innovation gating so that one
+//! absurd fix (a glitched camera frame) does not yank the estimate. Heading innovations are
+//! wrapped to (-pi, pi]. Velocities come from the filter.
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::angle::wrap_pi;
+use crate::controller::PoseEstimate;
+
+/// Filter tuning.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorConfig {
+    /// White-noise acceleration of the horizontal motion model, m/s^2 (1 sigma).
+    pub accel_std_mps2: f64,
+    /// White-noise acceleration of the vertical motion model, m/s^2.
+    pub vertical_accel_std_mps2: f64,
+    /// White-noise angular acceleration of the heading model, rad/s^2.
+    pub yaw_accel_std_radps2: f64,
+    /// Standard deviation of a horizontal position fix, m.
+    pub position_std_m: f64,
+    /// Standard deviation of a heading fix, rad.
+    pub yaw_std_rad: f64,
+    /// Standard deviation of a height measurement, m.
+    pub height_std_m: f64,
+    /// Innovations beyond this many standard deviations are rejected.
+    pub gate_sigma: f64,
+    /// After this many consecutive rejections on one axis the filter re-initialises on the
+    /// measurement (the estimate, not the measurement, was wrong).
+    pub max_consecutive_rejections: u32,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        Self {
+            accel_std_mps2: 0.3,
+            vertical_accel_std_mps2: 0.3,
+            yaw_accel_std_radps2: 1.0,
+            position_std_m: 0.05,
+            yaw_std_rad: 0.03,
+            height_std_m: 0.01,
+            gate_sigma: 4.0,
+            max_consecutive_rejections: 15,
+        }
+    }
+}
+
+/// One measurement set at time `time` (any field may be missing).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Fix {
+    /// Horizontal position, local NED (x north, y east), m.
+    pub xy_m: Option<[f64; 2]>,
+    /// Heading, rad.
+    pub yaw_rad: Option<f64>,
+    /// Height above the floor, m.
+    pub height_m: Option<f64>,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Axis {
+    x: [f64; 2],
+    p: [[f64; 2]; 2],
+    initialised: bool,
+    rejections: u32,
+    angular: bool,
+}
+
+impl Axis {
+    fn new(angular: bool) -> Self {
+        Self {
+            x: [0.0; 2],
+            p: [[1.0, 0.0], [0.0, 1.0]],
+            initialised: false,
+            rejections: 0,
+            angular,
+        }
+    }
+
+    fn predict(&mut self, dt: f64, accel_std: f64) {
+        if !self.initialised || dt <= 0.0 {
+            return;
+        }
+        self.x[0] += self.x[1] * dt;
+        if self.angular {
+            self.x[0] = wrap_pi(self.x[0]);
+        }
+        let q = accel_std * accel_std;
+        let [[p00, p01], [p10, p11]] = self.p;
+        // F P F^T + Q with F = [[1, dt], [0, 1]] and Q for white-noise acceleration.
+        let n00 = p00 + dt * (p10 + p01) + dt * dt * p11 + q * dt.powi(4) / 4.0;
+        let n01 = p01 + dt * p11 + q * dt.powi(3) / 2.0;
+        let n11 = p11 + q * dt * dt;
+        self.p = [[n00, n01], [n01, n11]];
+    }
+
+    /// Returns false if the measurement was gated out.
+    fn update(&mut self, z: f64, std: f64, gate_sigma: f64, max_rejections: u32) -> bool {
+        if !z.is_finite() {
+            return false;
+        }
+        if !self.initialised {
+            self.x = [z, 0.0];
+            self.p = [[std * std, 0.0], [0.0, 0.25]];
+            self.initialised = true;
+            return true;
+        }
+        let r = std * std;
+        let mut innov = z - self.x[0];
+        if self.angular {
+            innov = wrap_pi(innov);
+        }
+        let s = self.p[0][0] + r;
+        if innov * innov > gate_sigma * gate_sigma * s {
+            self.rejections += 1;
+            if self.rejections >= max_rejections {
+                self.rejections = 0;
+                self.x = [z, 0.0];
+                self.p = [[r, 0.0], [0.0, 0.25]];
+                return true;
+            }
+            return false;
+        }
+        self.rejections = 0;
+        let k0 = self.p[0][0] / s;
+        let k1 = self.p[1][0] / s;
+        self.x[0] += k0 * innov;
+        self.x[1] += k1 * innov;
+        if self.angular {
+            self.x[0] = wrap_pi(self.x[0]);
+        }
+        let [[p00, p01], [p10, p11]] = self.p;
+        self.p = [
+            [(1.0 - k0) * p00, (1.0 - k0) * p01],
+            [p10 - k1 * p00, p11 - k1 * p01],
+        ];
+        true
+    }
+}
+
+/// Counters for telemetry.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct EstimatorStats {
+    /// Measurements accepted.
+    pub accepted: u64,
+    /// Measurements rejected by the gate.
+    pub rejected: u64,
+}
+
+/// The pose filter. Feed [`Estimator::update`] with each fix; read [`Estimator::estimate`]
+/// at any time (it predicts forward to the time asked).
+#[derive(Clone, Debug)]
+pub struct Estimator {
+    config: EstimatorConfig,
+    axes: [Axis; 4],
+    time: Option<Duration>,
+    stats: EstimatorStats,
+}
+
+impl Estimator {
+    /// An empty filter: the first fix of each axis initialises it.
+    pub fn new(config: EstimatorConfig) -> Self {
+        Self {
+            config,
+            axes: [
+                Axis::new(false),
+                Axis::new(false),
+                Axis::new(false),
+                Axis::new(true),
+            ],
+            time: None,
+            stats: EstimatorStats::default(),
+        }
+    }
+
+    /// Every axis has had at least one measurement.
+    pub fn initialised(&self) -> bool {
+        self.axes.iter().all(|a| a.initialised)
+    }
+
+    /// Accepted/rejected counters.
+    pub fn stats(&self) -> EstimatorStats {
+        self.stats
+    }
+
+    fn predict_to(&mut self, now: Duration) {
+        let dt = self
+            .time
+            .map_or(0.0, |t| now.saturating_sub(t).as_secs_f64());
+        let c = self.config;
+        let stds = [
+            c.accel_std_mps2,
+            c.accel_std_mps2,
+            c.vertical_accel_std_mps2,
+            c.yaw_accel_std_radps2,
+        ];
+        for (axis, std) in self.axes.iter_mut().zip(stds) {
+            axis.predict(dt, std);
+        }
+        if self.time.is_none_or(|t| now > t) {
+            self.time = Some(now);
+        }
+    }
+
+    /// Fuses one measurement set taken at `now`. Returns which parts were accepted, in the
+    /// order (xy, yaw, height); a missing part counts as not accepted.
+    pub fn update(&mut self, now: Duration, fix: Fix) -> [bool; 3] {
+        self.predict_to(now);
+        let c = self.config;
+        let mut accepted = [false; 3];
+        if let Some([x, y]) = fix.xy_m {
+            // Gate x and y together: a glitch moves both.
+            let (ax, ay) = (self.axes[0], self.axes[1]);
+            let ok_x = self.axes[0].update(
+                x,
+                c.position_std_m,
+                c.gate_sigma,
+                c.max_consecutive_rejections,
+            );
+            let ok_y = self.axes[1].update(
+                y,
+                c.position_std_m,
+                c.gate_sigma,
+                c.max_consecutive_rejections,
+            );
+            if ok_x != ok_y {
+                // One passed, one failed: treat the fix as rejected as a whole.
+                let (rx, ry) = (self.axes[0].rejections, self.axes[1].rejections);
+                self.axes[0] = ax;
+                self.axes[1] = ay;
+                self.axes[0].rejections = rx.max(ry).max(ax.rejections + 1);
+                self.axes[1].rejections = self.axes[0].rejections;
+            }
+            accepted[0] = ok_x && ok_y;
+        }
+        if let Some(yaw) = fix.yaw_rad {
+            accepted[1] = self.axes[3].update(
+                yaw,
+                c.yaw_std_rad,
+                c.gate_sigma,
+                c.max_consecutive_rejections,
+            );
+        }
+        if let Some(h) = fix.height_m {
+            accepted[2] = self.axes[2].update(
+                -h,
+                c.height_std_m,
+                c.gate_sigma,
+                c.max_consecutive_rejections,
+            );
+        }
+        for (part, ok) in [
+            fix.xy_m.is_some(),
+            fix.yaw_rad.is_some(),
+            fix.height_m.is_some(),
+        ]
+        .into_iter()
+        .zip(accepted)
+        {
+            if part {
+                if ok {
+                    self.stats.accepted += 1;
+                } else {
+                    self.stats.rejected += 1;
+                }
+            }
+        }
+        accepted
+    }
+
+    /// The estimate predicted to `now` (no state change).
+    pub fn estimate(&self, now: Duration) -> PoseEstimate {
+        let dt = self
+            .time
+            .map_or(0.0, |t| now.saturating_sub(t).as_secs_f64());
+        let a = &self.axes;
+        PoseEstimate {
+            position_ned_m: [
+                a[0].x[0] + a[0].x[1] * dt,
+                a[1].x[0] + a[1].x[1] * dt,
+                a[2].x[0] + a[2].x[1] * dt,
+            ],
+            velocity_ned_mps: [a[0].x[1], a[1].x[1], a[2].x[1]],
+            yaw_rad: wrap_pi(a[3].x[0] + a[3].x[1] * dt),
+            yaw_rate_radps: a[3].x[1],
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::f64::consts::PI;
+
+    fn t(ms: u64) -> Duration {
+        Duration::from_millis(ms)
+    }
+
+    #[test]
+    fn converges_on_constant_velocity_and_estimates_it() {
+        let mut est = Estimator::new(EstimatorConfig::default());
+        for i in 0..300u64 {
+            let time = i as f64 / 30.0;
+            let x = 0.2 * time;
+            est.update(
+                t(i * 1000 / 30),
+                Fix {
+                    xy_m: Some([x, -0.1 * time]),
+                    yaw_rad: Some(0.5),
+                    height_m: Some(1.8),
+                },
+            );
+        }
+        let e = est.estimate(t(299 * 1000 / 30));
+        assert!((e.velocity_ned_mps[0] - 0.2).abs() < 0.02, "{e:?}");
+        assert!((e.velocity_ned_mps[1] + 0.1).abs() < 0.02, "{e:?}");
+        assert!((e.height_m() - 1.8).abs() < 0.01);
+    }
+
+    #[test]
+    fn gating_rejects_an_injected_outlier() {
+        let mut est = Estimator::new(EstimatorConfig::default());
+        for i in 0..60u64 {
+            est.update(
+                t(i * 33),
+                Fix {
+                    xy_m: Some([1.0, 1.0]),
+                    yaw_rad: Some(0.0),
+                    height_m: Some(1.5),
+                },
+            );
+        }
+        let accepted = est.update(
+            t(60 * 33),
+            Fix {
+                xy_m: Some([3.0, -2.0]),
+                yaw_rad: Some(2.0),
+                height_m: Some(1.5),
+            },
+        );
+        assert_eq!(accepted, [false, false, true]);
+        let e = est.estimate(t(60 * 33));
+        assert!(
+            (e.position_ned_m[0] - 1.0).abs() < 0.01 && (e.yaw_rad).abs() < 0.01,
+            "{e:?}"
+        );
+        assert_eq!(est.stats().rejected, 2);
+    }
+
+    #[test]
+    fn heading_wraps_around_pi() {
+        let mut est = Estimator::new(EstimatorConfig::default());
+        // Heading turning through +pi at 0.5 rad/s.
+        for i in 0..200u64 {
+            let yaw = wrap_pi(2.5 + 0.5 * i as f64 / 30.0);
+            let acc = est.update(
+                t(i * 1000 / 30),
+                Fix {
+                    yaw_rad: Some(yaw),
+                    ..Fix::default()
+                },
+            );
+            assert!(acc[1], "step {i}: yaw {yaw} rejected");
+        }
+        let e = est.estimate(t(199 * 1000 / 30));
+        let truth = wrap_pi(2.5 + 0.5 * 199.0 / 30.0);
+        assert!(
+            wrap_pi(e.yaw_rad - truth).abs() < 0.02,
+            "{} vs {truth}",
+            e.yaw_rad
+        );
+        assert!((e.yaw_rate_radps - 0.5).abs() < 0.05);
+        assert!(e.yaw_rad > -PI && e.yaw_rad <= PI);
+    }
+
+    #[test]
+    fn persistent_disagreement_reinitialises() {
+        let mut est = Estimator::new(EstimatorConfig::default());
+        for i in 0..30u64 {
+            est.update(
+                t(i * 33),
+                Fix {
+                    xy_m: Some([0.0, 0.0]),
+                    ..Fix::default()
+                },
+            );
+        }
+        // The blimp was really moved (e.g. by hand): the new position keeps coming.
+        let mut last = [false; 3];
+        for i in 30..60u64 {
+            last = est.update(
+                t(i * 33),
+                Fix {
+                    xy_m: Some([2.0, 0.0]),
+                    ..Fix::default()
+                },
+            );
+        }
+        assert!(last[0]);
+        assert!((est.estimate(t(59 * 33)).position_ned_m[0] - 2.0).abs() < 0.1);
+    }
+}
