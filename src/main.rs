@@ -1,1 +1,162 @@
-fn main() {}
+//! `blimp`: MAVLink autopilot bridge for miniature indoor blimps, with a software-in-the-loop
+//! simulator. See README.md.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use anyhow::Context;
+use blimp::config::Config;
+use blimp::experiment::{self, ExperimentOptions};
+use blimp::sitl::{SitlOptions, Speed};
+use clap::{Parser, Subcommand};
+use link::endpoint::EndpointSpec;
+
+#[derive(Parser)]
+#[command(name = "blimp", version, about = "MAVLink autopilot bridge for miniature indoor blimps (GT-MAB), with a software-in-the-loop simulator")]
+struct Cli {
+    /// Configuration file (TOML); every section optional.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    /// Log filter (tracing env-filter syntax), e.g. `info`, `link=debug`.
+    #[arg(long, global = true, default_value = "warn")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Fly the paper's experiment in simulation (take off, 2 m square counter-clockwise, land)
+    /// and write the report; or, with --serve, wait for a ground station to fly it.
+    Sim(SimArgs),
+    /// Run the gondola microcontroller emulator on a serial device or UDP, in real time.
+    Gondola(GondolaArgs),
+    /// Benchmarks (see BENCHMARKS.md).
+    Bench(blimp::bench::BenchArgs),
+}
+
+#[derive(clap::Args)]
+struct SimArgs {
+    /// Laps of the square.
+    #[arg(long, default_value_t = 1)]
+    laps: u32,
+    /// Time factor (simulated seconds per second), or `max`. Default: max for the built-in
+    /// experiment, 1 with --serve.
+    #[arg(long)]
+    speed: Option<Speed>,
+    /// Seed of every random generator.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// GCS endpoint (repeatable; replaces the defaults udpout:127.0.0.1:14550 and
+    /// udpout:127.0.0.1:14540): udpout:HOST:PORT, udpin:HOST:PORT, tcpin:HOST:PORT,
+    /// tcpout:HOST:PORT, serial:DEVICE:BAUD.
+    #[arg(long = "mavlink")]
+    mavlink: Vec<EndpointSpec>,
+    /// No GCS endpoints at all.
+    #[arg(long, conflicts_with = "mavlink")]
+    no_mavlink: bool,
+    /// Stay up disarmed and wait for a ground station to upload a mission, arm and start it.
+    #[arg(long)]
+    serve: bool,
+    /// Output folder for the report.
+    #[arg(long, default_value = "blimp-out")]
+    out: PathBuf,
+    /// State directory (mission, fence, rally, parameters). Default: the user's data
+    /// directory with --serve, none for the built-in experiment.
+    #[arg(long)]
+    state_dir: Option<PathBuf>,
+    /// Write every MAVLink frame sent and received to this .tlog.
+    #[arg(long)]
+    tlog: Option<PathBuf>,
+    /// Give up after this much simulated time, s (default: 150 s per lap + 60 s).
+    #[arg(long)]
+    max_time: Option<f64>,
+    /// No progress lines.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+struct GondolaArgs {
+    /// The link: serial:DEVICE:BAUD, udpin:HOST:PORT or udpout:HOST:PORT.
+    #[arg(long)]
+    link: EndpointSpec,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_new(&cli.log).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"))).with_writer(std::io::stderr).init();
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    ctrlc::set_handler(move || s.store(true, Ordering::Relaxed)).context("installing the Ctrl-C handler")?;
+    Ok(stop)
+}
+
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    let config = Config::load(cli.config.as_deref())?;
+    config.sim.validate().context("[sim] configuration")?;
+    match cli.command {
+        Command::Sim(args) => {
+            let stop = stop_flag()?;
+            let mavlink = if args.no_mavlink {
+                Vec::new()
+            } else if args.mavlink.is_empty() {
+                vec!["udpout:127.0.0.1:14550".parse().map_err(anyhow::Error::msg)?, "udpout:127.0.0.1:14540".parse().map_err(anyhow::Error::msg)?]
+            } else {
+                args.mavlink
+            };
+            let state_dir = match (args.state_dir, args.serve) {
+                (Some(d), _) => Some(d),
+                (None, true) => dirs::data_dir().map(|d| d.join("blimp").join("state")),
+                (None, false) => None,
+            };
+            let speed = args.speed.unwrap_or(if args.serve { Speed::Factor(1.0) } else { Speed::Max });
+            let sitl = SitlOptions { config, seed: args.seed, speed, mavlink, tlog: args.tlog, state_dir, start: (0.0, 0.0, 0.0) };
+            if args.serve {
+                if !args.quiet {
+                    println!("serving: simulated blimp disarmed on the floor, waiting for a ground station (Ctrl-C to stop)");
+                }
+                experiment::serve(&sitl, &stop, !args.quiet)?;
+                return Ok(ExitCode::SUCCESS);
+            }
+            let laps = args.laps.max(1);
+            let opts = ExperimentOptions { sitl, laps, out_dir: args.out.clone(), max_sim_time_s: args.max_time.unwrap_or(150.0 * f64::from(laps) + 60.0), progress: !args.quiet };
+            let report = experiment::run(&opts, &stop)?;
+            println!("\n{}", report.markdown());
+            println!("report written to {}", args.out.display());
+            Ok(if report.success {
+                ExitCode::SUCCESS
+            } else {
+                eprintln!("mission failed: {}", report.failure.as_deref().unwrap_or("unknown"));
+                ExitCode::from(2)
+            })
+        }
+        Command::Gondola(args) => {
+            let stop = stop_flag()?;
+            println!("gondola emulator on {} (Ctrl-C to stop)", args.link);
+            blimp::emulator::run(&args.link, config.sim, args.seed, &stop, Duration::from_millis(2))?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench(args) => {
+            blimp::bench::run(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

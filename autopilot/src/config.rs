@@ -66,6 +66,15 @@ pub struct GuidanceConfig {
     pub station_radius_m: f64,
     /// Cruise speed cap, m/s.
     pub cruise_speed_mps: f64,
+    /// Approach speed per metre of distance to the target: the speed cap is
+    /// `min(cruise_speed, approach_gain * distance)`, so the blimp arrives slowly enough to
+    /// turn inside the acceptance radius, 1/s.
+    pub approach_gain_per_s: f64,
+    /// Drift compensation: the heading setpoint turns against the sideways velocity by
+    /// `atan(drift_gain * v_cross / v_aim)`, dimensionless.
+    pub drift_gain: f64,
+    /// Largest drift correction, rad.
+    pub max_drift_correction_rad: f64,
     /// Gain of the speed governor: forward force is capped at
     /// `speed_gain * (cruise_speed - forward_speed)`, N per m/s.
     pub speed_gain_n_per_mps: f64,
@@ -91,6 +100,9 @@ impl Default for GuidanceConfig {
             acceptance_radius_m: 0.25,
             station_radius_m: 0.3,
             cruise_speed_mps: 0.25,
+            approach_gain_per_s: 0.5,
+            drift_gain: 1.0,
+            max_drift_correction_rad: 60f64.to_radians(),
             speed_gain_n_per_mps: 0.4,
             fade_start_rad: 15f64.to_radians(),
             fade_end_rad: 60f64.to_radians(),

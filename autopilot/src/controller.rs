@@ -8,7 +8,7 @@ use crate::angle::{bearing_rad, horizontal_distance_m, wrap_pi};
 use crate::config::AutopilotConfig;
 use crate::mixer::{MixerOutput, Wrench, mix};
 use crate::navigator::{NavEvent, NavPose, NavSettings, Navigator, Step, Target};
-use crate::pid::{Pid, PidOutput, Saturation};
+use crate::pid::{Pid, PidOutput};
 
 /// The pose estimate the autopilot flies on (local NED). Owned here so that `autopilot` never
 /// depends on where the estimate comes from.
@@ -124,6 +124,7 @@ pub struct Autopilot {
     last_mix: MixerOutput,
     governor_limited: bool,
     paused: bool,
+    horizontal_inhibit: bool,
 }
 
 impl Autopilot {
@@ -149,6 +150,7 @@ impl Autopilot {
             last_mix: MixerOutput::default(),
             governor_limited: false,
             paused: false,
+            horizontal_inhibit: false,
         }
     }
 
@@ -232,6 +234,17 @@ impl Autopilot {
             self.capture_station(pose);
         }
         self.paused = paused;
+    }
+
+    /// Stops horizontal thrust (forward force zero, heading held) while keeping height: the
+    /// localization failsafe, when the position is unknown.
+    pub fn set_horizontal_inhibit(&mut self, inhibit: bool) {
+        self.horizontal_inhibit = inhibit;
+    }
+
+    /// Horizontal thrust is inhibited.
+    pub fn horizontal_inhibit(&self) -> bool {
+        self.horizontal_inhibit
     }
 
     /// Paused by DO_PAUSE_CONTINUE.
@@ -486,10 +499,17 @@ impl Autopilot {
         let distance_m = horizontal_distance_m(pose.position_ned_m, position);
         let bearing = bearing_rad(pose.position_ned_m, position);
         let near = !travelling && distance_m <= g.station_radius_m;
+        // Steer the velocity, not just the nose: aim at the target, offset against the
+        // sideways drift (a blimp keeps sliding after a turn). The offset is bounded so the
+        // blimp never turns away from the target.
+        let v = pose.velocity_ned_mps;
+        let cross_mps = -v[0] * bearing.sin() + v[1] * bearing.cos();
+        let v_aim = self.cruise_speed_mps().min(g.approach_gain_per_s * distance_m).max(0.02);
+        let drift_correction = (-g.drift_gain * cross_mps).atan2(v_aim).clamp(-g.max_drift_correction_rad, g.max_drift_correction_rad);
         let yaw_sp = if near || distance_m < 1e-3 {
             station_yaw.unwrap_or(pose.yaw_rad)
         } else {
-            bearing
+            wrap_pi(bearing + drift_correction)
         };
         // Signed distance along the body axis: positive ahead. While travelling this is the
         // distance itself once the blimp faces the target.
@@ -501,24 +521,32 @@ impl Autopilot {
         if self.governor_limited {
             fwd_sat.upper = true;
         }
-        let d = self.distance.update(0.0, -along_m, dt_s, fwd_sat);
+        // Rate of -along: the velocity component towards the target.
+        let (ub_n, ub_e) = (bearing.cos(), bearing.sin());
+        let closing_mps = pose.velocity_ned_mps[0] * ub_n + pose.velocity_ned_mps[1] * ub_e;
+        let d = self.distance.update_with_rate(0.0, -along_m, closing_mps, dt_s, fwd_sat);
         let fade = fade(heading_error.abs(), g.fade_start_rad, g.fade_end_rad);
         let mut forward = if near { d.output } else { d.output * fade };
         // Speed governor: cap the forward force so the blimp cruises at the cruise speed.
         let v_fwd = pose.velocity_ned_mps[0] * pose.yaw_rad.cos()
             + pose.velocity_ned_mps[1] * pose.yaw_rad.sin();
-        let cap = g.speed_gain_n_per_mps * (self.cruise_speed_mps() - v_fwd);
+        let v_max = self.cruise_speed_mps().min(g.approach_gain_per_s * distance_m);
+        let cap = g.speed_gain_n_per_mps * (v_max - v_fwd);
         self.governor_limited = forward > cap;
         if forward > cap {
             forward = cap;
         }
         let floor_cap = -g.speed_gain_n_per_mps * (self.cruise_speed_mps() + v_fwd);
         forward = forward.max(floor_cap);
+        if self.horizontal_inhibit {
+            forward = 0.0;
+        }
 
         let h = self
             .height
             .update(-position[2], pose.height_m(), dt_s, sat.up);
-        let yaw = self.heading.update(yaw_sp, pose.yaw_rad, dt_s, sat.yaw);
+        let yaw_sp = if self.horizontal_inhibit { station_yaw.unwrap_or(pose.yaw_rad) } else { yaw_sp };
+        let yaw = self.heading.update_with_rate(yaw_sp, pose.yaw_rad, pose.yaw_rate_radps, dt_s, sat.yaw);
         out.distance_terms = d;
         out.height_terms = h;
         out.heading_terms = yaw;

@@ -84,11 +84,36 @@ impl Pid {
     }
 
     /// One step. `dt_s` is the time since the previous call in seconds; a non-positive or
-    /// non-finite `dt_s` gives a proportional-only output and changes no state.
+    /// non-finite `dt_s` gives a proportional-only output and changes no state. The derivative
+    /// is the finite difference of the measurement.
     pub fn update(
         &mut self,
         setpoint: f64,
         measurement: f64,
+        dt_s: f64,
+        saturation: Saturation,
+    ) -> PidOutput {
+        self.update_inner(setpoint, measurement, None, dt_s, saturation)
+    }
+
+    /// As [`Pid::update`], with the measurement's rate supplied (from a filter or a gyro) for
+    /// the derivative term instead of differencing a noisy measurement.
+    pub fn update_with_rate(
+        &mut self,
+        setpoint: f64,
+        measurement: f64,
+        measurement_rate: f64,
+        dt_s: f64,
+        saturation: Saturation,
+    ) -> PidOutput {
+        self.update_inner(setpoint, measurement, Some(measurement_rate), dt_s, saturation)
+    }
+
+    fn update_inner(
+        &mut self,
+        setpoint: f64,
+        measurement: f64,
+        measured_rate: Option<f64>,
         dt_s: f64,
         saturation: Saturation,
     ) -> PidOutput {
@@ -108,10 +133,11 @@ impl Pid {
                 output,
             };
         }
-        let rate = match self.last_measurement {
-            Some(last) if c.angular => wrap_pi(measurement - last) / dt_s,
-            Some(last) => (measurement - last) / dt_s,
-            None => 0.0,
+        let rate = match (measured_rate, self.last_measurement) {
+            (Some(r), _) if r.is_finite() => r,
+            (_, Some(last)) if c.angular => wrap_pi(measurement - last) / dt_s,
+            (_, Some(last)) => (measurement - last) / dt_s,
+            _ => 0.0,
         };
         self.last_measurement = Some(measurement);
         let d = -c.kd * rate;
@@ -218,6 +244,17 @@ mod tests {
         let out = pid.update(3.1, -3.1, 0.1, Saturation::default());
         // 3.1 - (-3.1) = 6.2 wraps to about -0.083: turn the other way.
         assert!(out.p < 0.0 && out.p > -0.2, "{out:?}");
+    }
+
+    #[test]
+    fn supplied_rate_replaces_the_finite_difference() {
+        let mut pid = Pid::new(PidConfig { kp: 0.0, ki: 0.0, ..cfg() });
+        pid.update(0.0, 0.0, 0.1, Saturation::default());
+        // The measurement jumped (noise), but the filter says it is still: no kick.
+        let out = pid.update_with_rate(0.0, 0.3, 0.0, 0.1, Saturation::default());
+        assert_eq!(out.d, 0.0);
+        let out = pid.update_with_rate(0.0, 0.3, 2.0, 0.1, Saturation::default());
+        assert!((out.d + 1.0).abs() < 1e-12);
     }
 
     #[test]

@@ -1,0 +1,214 @@
+//! Ground-station links: any number of endpoints, each a [`crate::endpoint::Endpoint`].
+//! Messages for the vehicle go to it; everything else a ground station sends is routed to the
+//! other endpoints (so two GCSes, or a GCS and a script, see each other). Every frame sent and
+//! received can be written to a tlog.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use mavlink::MavHeader;
+use mavlink::dialects::common::MavMessage;
+
+use crate::endpoint::{Endpoint, EndpointSpec, EndpointStats};
+use crate::frame::{RawFrame, encode};
+use crate::tlog::TlogWriter;
+use crate::vehicle::Vehicle;
+
+/// Errors of the GCS links.
+#[derive(Debug, thiserror::Error)]
+pub enum RouterError {
+    /// An endpoint failed.
+    #[error(transparent)]
+    Link(#[from] crate::endpoint::LinkError),
+    /// The tlog failed.
+    #[error(transparent)]
+    Tlog(#[from] crate::tlog::TlogError),
+}
+
+/// Counters.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RouterStats {
+    /// Frames for the vehicle that decoded.
+    pub to_vehicle: u64,
+    /// Frames that did not decode (unknown message or enum value).
+    pub undecodable: u64,
+    /// Frames routed between endpoints.
+    pub routed: u64,
+    /// Frames sent by the vehicle (per endpoint send counted once).
+    pub sent: u64,
+}
+
+/// The set of GCS endpoints.
+pub struct GcsLinks {
+    endpoints: Vec<Endpoint>,
+    tlog: Option<TlogWriter>,
+    system_id: u8,
+    component_id: u8,
+    sequence: u8,
+    stats: RouterStats,
+    gcs_seen: BTreeMap<(usize, u8), Duration>,
+    frames: Vec<RawFrame>,
+}
+
+impl GcsLinks {
+    /// Opens every endpoint. The vehicle's own ids are used in the headers it sends.
+    pub fn open(specs: &[EndpointSpec], system_id: u8, component_id: u8) -> Result<Self, RouterError> {
+        let endpoints = specs.iter().map(Endpoint::open).collect::<Result<Vec<_>, _>>()?;
+        Ok(Self { endpoints, tlog: None, system_id, component_id, sequence: 0, stats: RouterStats::default(), gcs_seen: BTreeMap::new(), frames: Vec::new() })
+    }
+
+    /// Writes every frame sent and received to `tlog` from now on.
+    pub fn set_tlog(&mut self, tlog: TlogWriter) {
+        self.tlog = Some(tlog);
+    }
+
+    /// The endpoints (for their addresses and statistics).
+    pub fn endpoints(&self) -> &[Endpoint] {
+        &self.endpoints
+    }
+
+    /// Per-endpoint statistics.
+    pub fn endpoint_stats(&self) -> Vec<EndpointStats> {
+        self.endpoints.iter().map(|e| e.stats()).collect()
+    }
+
+    /// Router counters.
+    pub fn stats(&self) -> RouterStats {
+        self.stats
+    }
+
+    /// Last GCS heartbeat time per (endpoint index, GCS system id).
+    pub fn gcs_seen(&self) -> &BTreeMap<(usize, u8), Duration> {
+        &self.gcs_seen
+    }
+
+    /// Reads every endpoint, hands messages for us to `vehicle`, routes the rest.
+    pub fn poll(&mut self, now: Duration, vehicle: &mut Vehicle) -> Result<(), RouterError> {
+        for i in 0..self.endpoints.len() {
+            self.frames.clear();
+            let mut frames = std::mem::take(&mut self.frames);
+            let res = self.endpoints[i].poll_recv(&mut frames);
+            for frame in &frames {
+                self.log(&frame.bytes);
+                let for_us = match frame.target() {
+                    Some((sys, _)) => sys == self.system_id || sys == 0,
+                    None => true,
+                };
+                let only_us = matches!(frame.target(), Some((sys, _)) if sys == self.system_id);
+                if !only_us {
+                    self.stats.routed += 1;
+                    for (j, e) in self.endpoints.iter_mut().enumerate() {
+                        if j != i {
+                            let _ = e.send(&frame.bytes);
+                        }
+                    }
+                }
+                if !for_us {
+                    continue;
+                }
+                match frame.decode() {
+                    Ok((header, msg)) => {
+                        self.stats.to_vehicle += 1;
+                        if let MavMessage::HEARTBEAT(hb) = &msg {
+                            if hb.mavtype == mavlink::dialects::common::MavType::MAV_TYPE_GCS {
+                                self.gcs_seen.insert((i, frame.system_id), now);
+                            }
+                        }
+                        vehicle.handle_message(now, &header, &msg);
+                    }
+                    Err(_) => {
+                        self.stats.undecodable += 1;
+                        if let Some(ack) = unsupported_command_ack(frame, self.system_id, self.component_id, self.sequence) {
+                            self.sequence = self.sequence.wrapping_add(1);
+                            self.log(&ack);
+                            for e in &mut self.endpoints {
+                                let _ = e.send(&ack);
+                            }
+                        }
+                    }
+                }
+            }
+            self.frames = frames;
+            res?;
+        }
+        Ok(())
+    }
+
+    /// Sends everything the vehicle has queued to every endpoint.
+    pub fn flush_vehicle(&mut self, vehicle: &mut Vehicle) -> Result<(), RouterError> {
+        while let Some(msg) = vehicle.poll_transmit() {
+            self.send(&msg)?;
+        }
+        Ok(())
+    }
+
+    /// Sends one message from the vehicle to every endpoint.
+    pub fn send(&mut self, msg: &MavMessage) -> Result<(), RouterError> {
+        let header = MavHeader { system_id: u32::from(self.system_id), component_id: self.component_id, sequence: self.sequence };
+        self.sequence = self.sequence.wrapping_add(1);
+        let bytes = encode(header, msg);
+        self.log(&bytes);
+        self.stats.sent += 1;
+        let mut first_err = None;
+        for e in &mut self.endpoints {
+            if let Err(err) = e.send(&bytes) {
+                first_err.get_or_insert(err);
+            }
+        }
+        match first_err {
+            Some(e) => Err(e.into()),
+            None => Ok(()),
+        }
+    }
+
+    /// Flushes the tlog.
+    pub fn flush_tlog(&mut self) -> Result<(), RouterError> {
+        if let Some(t) = &mut self.tlog {
+            t.flush()?;
+        }
+        Ok(())
+    }
+
+    fn log(&mut self, bytes: &[u8]) {
+        if let Some(t) = &mut self.tlog {
+            let us = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64);
+            if let Err(e) = t.write(us, bytes) {
+                tracing::warn!("tlog write failed, logging stopped: {e}");
+                self.tlog = None;
+            }
+        }
+    }
+}
+
+/// A COMMAND_LONG or COMMAND_INT whose command the dialect does not know cannot be decoded,
+/// so its COMMAND_ACK (MAV_RESULT_UNSUPPORTED) is built from the raw payload here.
+pub fn unsupported_command_ack(frame: &RawFrame, system_id: u8, component_id: u8, sequence: u8) -> Option<Vec<u8>> {
+    const COMMAND_INT: u32 = 75;
+    const COMMAND_LONG: u32 = 76;
+    const COMMAND_ACK: u32 = 77;
+    const COMMAND_ACK_CRC_EXTRA: u8 = 143;
+    if frame.message_id != COMMAND_LONG && frame.message_id != COMMAND_INT {
+        return None;
+    }
+    // Zero-extend truncated MAVLink 2 payloads.
+    let mut payload = frame.payload().to_vec();
+    payload.resize(35, 0);
+    let command = u16::from_le_bytes([payload[28], payload[29]]);
+    let target_system = payload[30];
+    if target_system != 0 && target_system != system_id {
+        return None;
+    }
+    // COMMAND_ACK wire order: command u16, result u8, progress u8, result_param2 i32,
+    // target_system u8, target_component u8.
+    let mut ack = vec![0u8; 10];
+    ack[0..2].copy_from_slice(&command.to_le_bytes());
+    ack[2] = 3; // MAV_RESULT_UNSUPPORTED
+    ack[8] = frame.system_id;
+    ack[9] = frame.component_id;
+    let mut bytes = vec![0xFD, ack.len() as u8, 0, 0, sequence, system_id, component_id];
+    bytes.extend_from_slice(&COMMAND_ACK.to_le_bytes()[..3]);
+    bytes.extend_from_slice(&ack);
+    let crc = mavlink::calculate_crc(&bytes[1..], COMMAND_ACK_CRC_EXTRA);
+    bytes.extend_from_slice(&crc.to_le_bytes());
+    Some(bytes)
+}

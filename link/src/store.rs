@@ -1,0 +1,148 @@
+//! The state directory: mission, fence, rally plans and parameters, persisted so they survive
+//! a restart. Every write is atomic (temporary file, fsync, rename, fsync of the directory); a
+//! corrupt file is reported clearly and moved aside (`NAME.corrupt-UNIXTIME`), never silently
+//! replaced or deleted.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use missions::{MissionType, StoredPlan};
+
+/// Errors of the state directory.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// File system trouble.
+    #[error("{action} {path}: {source}")]
+    Io {
+        /// What was being done.
+        action: &'static str,
+        /// Which file.
+        path: PathBuf,
+        /// The error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A file could not be parsed; it was moved aside.
+    #[error("{path} is corrupt ({reason}); moved aside to {moved_to}")]
+    Corrupt {
+        /// Which file.
+        path: PathBuf,
+        /// Parse error.
+        reason: String,
+        /// Where it is now.
+        moved_to: PathBuf,
+    },
+}
+
+/// A state directory.
+#[derive(Clone, Debug)]
+pub struct StateDir {
+    root: PathBuf,
+}
+
+fn plan_file(t: MissionType) -> &'static str {
+    match t {
+        MissionType::Mission => "mission.json",
+        MissionType::Fence => "fence.json",
+        MissionType::Rally => "rally.json",
+    }
+}
+
+const PARAMS_FILE: &str = "params.json";
+
+impl StateDir {
+    /// Opens (and creates) a state directory.
+    pub fn open(root: &Path) -> Result<Self, StoreError> {
+        fs::create_dir_all(root).map_err(|source| StoreError::Io { action: "creating", path: root.to_path_buf(), source })?;
+        Ok(Self { root: root.to_path_buf() })
+    }
+
+    /// The directory.
+    pub fn path(&self) -> &Path {
+        &self.root
+    }
+
+    /// Writes `bytes` to `name` atomically.
+    pub fn write_atomic(&self, name: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        let path = self.root.join(name);
+        let tmp = self.root.join(format!(".{name}.tmp-{}", std::process::id()));
+        let io = |action: &'static str, p: &Path| {
+            let p = p.to_path_buf();
+            move |source| StoreError::Io { action, path: p, source }
+        };
+        let mut f = fs::File::create(&tmp).map_err(io("creating", &tmp))?;
+        f.write_all(bytes).map_err(io("writing", &tmp))?;
+        f.sync_all().map_err(io("syncing", &tmp))?;
+        drop(f);
+        fs::rename(&tmp, &path).map_err(io("renaming into", &path))?;
+        if let Ok(dir) = fs::File::open(&self.root) {
+            let _ = dir.sync_all();
+        }
+        Ok(())
+    }
+
+    fn read_json<T: serde::de::DeserializeOwned>(&self, name: &str) -> Result<Option<T>, StoreError> {
+        let path = self.root.join(name);
+        let text = match fs::read(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(source) => return Err(StoreError::Io { action: "reading", path, source }),
+        };
+        match serde_json::from_slice(&text) {
+            Ok(v) => Ok(Some(v)),
+            Err(e) => {
+                let stamp = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs());
+                let moved_to = self.root.join(format!("{name}.corrupt-{stamp}"));
+                fs::rename(&path, &moved_to).map_err(|source| StoreError::Io { action: "moving aside", path: path.clone(), source })?;
+                Err(StoreError::Corrupt { path, reason: e.to_string(), moved_to })
+            }
+        }
+    }
+
+    /// Saves a plan.
+    pub fn save_plan(&self, t: MissionType, plan: &StoredPlan) -> Result<(), StoreError> {
+        let json = serde_json::to_vec_pretty(plan).unwrap_or_default();
+        self.write_atomic(plan_file(t), &json)
+    }
+
+    /// Loads a plan, `None` if never saved.
+    pub fn load_plan(&self, t: MissionType) -> Result<Option<StoredPlan>, StoreError> {
+        self.read_json(plan_file(t))
+    }
+
+    /// Saves parameters by name.
+    pub fn save_params(&self, params: &BTreeMap<String, f64>) -> Result<(), StoreError> {
+        let json = serde_json::to_vec_pretty(params).unwrap_or_default();
+        self.write_atomic(PARAMS_FILE, &json)
+    }
+
+    /// Loads parameters, `None` if never saved.
+    pub fn load_params(&self) -> Result<Option<BTreeMap<String, f64>>, StoreError> {
+        self.read_json(PARAMS_FILE)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn params_round_trip_and_corrupt_file_is_moved_aside() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = StateDir::open(dir.path()).expect("open");
+        assert!(store.load_params().expect("empty").is_none());
+        let mut p = BTreeMap::new();
+        p.insert("DIST_KP".to_string(), 0.5);
+        store.save_params(&p).expect("save");
+        assert_eq!(store.load_params().expect("load"), Some(p));
+        fs::write(dir.path().join(PARAMS_FILE), b"{ not json").expect("corrupt");
+        let err = store.load_params().expect_err("corrupt");
+        let StoreError::Corrupt { moved_to, .. } = &err else { panic!("{err}") };
+        assert!(moved_to.exists(), "the corrupt file is kept");
+        assert!(err.to_string().contains("params.json"));
+        assert!(store.load_params().expect("gone").is_none());
+    }
+}

@@ -1,0 +1,59 @@
+//! Failsafe settings.
+
+use serde::{Deserialize, Serialize};
+
+/// What to do when a failsafe triggers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FailsafeAction {
+    /// Do nothing (keep flying the current mode).
+    None = 0,
+    /// Keep station (position, height, heading).
+    Hold = 1,
+    /// Hold height, stop horizontal thrust (for lost localization: position is unknown).
+    HoldHeight = 2,
+    /// Land.
+    Land = 3,
+}
+
+impl FailsafeAction {
+    /// From the parameter's integer value (out-of-range values are refused by the table).
+    pub fn from_index(i: i32) -> Self {
+        match i {
+            0 => FailsafeAction::None,
+            2 => FailsafeAction::HoldHeight,
+            3 => FailsafeAction::Land,
+            _ => FailsafeAction::Hold,
+        }
+    }
+}
+
+/// Failsafe configuration.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FailsafeConfig {
+    /// Seconds without a GCS heartbeat before the GCS failsafe triggers (in guided modes only;
+    /// a mission continues in auto).
+    pub gcs_timeout_s: f64,
+    /// GCS failsafe action.
+    pub gcs_action: FailsafeAction,
+    /// Seconds without a valid localization fix before the localization failsafe triggers.
+    pub localization_timeout_s: f64,
+    /// Localization failsafe action.
+    pub localization_action: FailsafeAction,
+    /// Seconds without a new guided setpoint (SET_POSITION_TARGET_LOCAL_NED stream) before
+    /// guided mode falls back to hold.
+    pub setpoint_timeout_s: f64,
+}
+
+impl Default for FailsafeConfig {
+    fn default() -> Self {
+        Self {
+            gcs_timeout_s: 5.0,
+            gcs_action: FailsafeAction::Hold,
+            localization_timeout_s: 1.0,
+            localization_action: FailsafeAction::HoldHeight,
+            setpoint_timeout_s: 3.0,
+        }
+    }
+}

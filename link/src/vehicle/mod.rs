@@ -1,0 +1,847 @@
+//! The vehicle: the autopilot plus the MAVLink services a ground station relies on, as a
+//! sans-IO state machine. Messages from ground stations go in through
+//! [`Vehicle::handle_message`]; [`Vehicle::step`] runs one control step with the current pose
+//! and sensor state and returns the motor commands; everything the vehicle wants to say comes
+//! out of [`Vehicle::poll_transmit`] (to every GCS endpoint) and [`Vehicle::poll_event`] (for
+//! the driver: persistence, progress printing).
+
+mod commands;
+pub mod failsafe;
+pub mod modes;
+pub mod params;
+pub mod steps;
+pub mod telemetry;
+
+use std::collections::{BTreeMap, VecDeque};
+use std::time::Duration;
+
+use autopilot::{Autopilot, ControlOutput, Event as ApEvent, Mode, PoseEstimate, Wrench, mix};
+use mavlink::{MavHeader, Message};
+use mavlink::dialects::common::*;
+use missions::{GeoOrigin, MissionServer, MissionType, TransferConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::gondola::Battery;
+use failsafe::FailsafeAction;
+use modes::VehicleMode;
+use params::Settings;
+use telemetry::{Schedule, ids};
+
+/// Identity and fixed settings of the vehicle.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VehicleConfig {
+    /// MAVLink system id.
+    pub system_id: u8,
+    /// MAVLink component id (1: autopilot, which is what QGroundControl needs).
+    pub component_id: u8,
+    /// Geodetic origin of the room frame.
+    pub origin: GeoOrigin,
+    /// Largest mission accepted, items.
+    pub max_mission_items: u16,
+}
+
+impl Default for VehicleConfig {
+    fn default() -> Self {
+        Self { system_id: 1, component_id: 1, origin: GeoOrigin::default(), max_mission_items: 1000 }
+    }
+}
+
+/// What the vehicle knows of its state at one control step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepInput {
+    /// The pose estimate.
+    pub pose: PoseEstimate,
+    /// The localization is healthy (a valid fix within its timeout).
+    pub pose_valid: bool,
+    /// Roll and pitch, rad (from the IMU or the simulator; 0 if unknown).
+    pub roll_rad: f64,
+    /// Pitch, rad.
+    pub pitch_rad: f64,
+    /// Roll and pitch rates, rad/s.
+    pub roll_rate_radps: f64,
+    /// Pitch rate, rad/s.
+    pub pitch_rate_radps: f64,
+    /// Last laser range, m, if fresh.
+    pub laser_range_m: Option<f64>,
+    /// Laser min/max range, m.
+    pub laser_limits_m: Option<(f64, f64)>,
+    /// Battery state from the gondola.
+    pub battery: Battery,
+    /// The gondola is talking.
+    pub gondola_online: bool,
+}
+
+/// Things the driver may want to act on.
+#[derive(Clone, Debug, PartialEq)]
+pub enum VehicleEvent {
+    /// A mission, fence or rally plan was replaced (persist it).
+    PlanChanged(MissionType),
+    /// A parameter changed (persist the settings).
+    ParamsChanged,
+    /// The mode changed.
+    ModeChanged(VehicleMode),
+    /// Armed (true) or disarmed (false).
+    Armed(bool),
+    /// A mission item was reached.
+    ItemReached(u16),
+    /// The current mission item changed.
+    CurrentItem(u16),
+    /// The mission finished.
+    MissionComplete,
+    /// Landed (and disarmed).
+    Landed,
+    /// A message for people (also sent as STATUSTEXT).
+    Text(MavSeverity, String),
+}
+
+#[derive(Clone, Copy, Debug)]
+struct ManualInput {
+    x: f64,
+    z: f64,
+    r: f64,
+    at: Duration,
+}
+
+/// The vehicle state machine.
+#[derive(Debug)]
+pub struct Vehicle {
+    config: VehicleConfig,
+    settings: Settings,
+    autopilot: Autopilot,
+    manual: bool,
+    manual_input: Option<ManualInput>,
+    missions: MissionServer,
+    schedule: Schedule,
+    outbox: VecDeque<MavMessage>,
+    events: VecDeque<VehicleEvent>,
+    boot: Option<Duration>,
+    now: Duration,
+    last_input: StepInput,
+    last_output: ControlOutput,
+    gcs_heartbeats: BTreeMap<(u8, u8), Duration>,
+    gcs_failsafe_active: bool,
+    localization_lost_since: Option<Duration>,
+    localization_failsafe_active: bool,
+    guided_setpoint_at: Option<Duration>,
+    guided_streaming: bool,
+    command_cache: BTreeMap<(u8, u8, u16), (MavResult, Duration)>,
+    mission_current_sent: Option<(u16, u16)>,
+    home_sent: bool,
+    pending_before_command: usize,
+}
+
+impl Vehicle {
+    /// A disarmed vehicle in hold with no mission.
+    pub fn new(config: VehicleConfig, settings: Settings) -> Self {
+        let pose_interval = Duration::from_secs_f64(1.0 / settings.pose_rate_hz.clamp(1.0, 100.0));
+        let missions = MissionServer::new(
+            config.system_id,
+            config.component_id,
+            TransferConfig { max_items: config.max_mission_items, ..TransferConfig::default() },
+        );
+        Self {
+            autopilot: Autopilot::new(settings.autopilot.clone()),
+            config,
+            settings,
+            manual: false,
+            manual_input: None,
+            missions,
+            schedule: Schedule::new(pose_interval),
+            outbox: VecDeque::new(),
+            events: VecDeque::new(),
+            boot: None,
+            now: Duration::ZERO,
+            last_input: StepInput::default(),
+            last_output: ControlOutput::default(),
+            gcs_heartbeats: BTreeMap::new(),
+            gcs_failsafe_active: false,
+            localization_lost_since: None,
+            localization_failsafe_active: false,
+            guided_setpoint_at: None,
+            guided_streaming: false,
+            command_cache: BTreeMap::new(),
+            mission_current_sent: None,
+            home_sent: false,
+            pending_before_command: 0,
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &VehicleConfig {
+        &self.config
+    }
+
+    /// The parameter-backed settings.
+    pub fn settings(&self) -> &Settings {
+        &self.settings
+    }
+
+    /// The autopilot.
+    pub fn autopilot(&self) -> &Autopilot {
+        &self.autopilot
+    }
+
+    /// The mission protocol server (stored plans).
+    pub fn missions(&self) -> &MissionServer {
+        &self.missions
+    }
+
+    /// The mode as reported.
+    pub fn mode(&self) -> VehicleMode {
+        if self.manual { VehicleMode::Manual } else { VehicleMode::Auto(self.autopilot.mode()) }
+    }
+
+    /// The last control step's output (PID terms, target).
+    pub fn last_output(&self) -> &ControlOutput {
+        &self.last_output
+    }
+
+    /// Milliseconds since the vehicle's first step (MAVLink time_boot_ms).
+    pub fn time_boot_ms(&self) -> u32 {
+        self.now.saturating_sub(self.boot.unwrap_or(self.now)).as_millis() as u32
+    }
+
+    /// Loads a stored plan (at start-up, from the state directory or a mission file).
+    pub fn load_plan(&mut self, mission_type: MissionType, plan: missions::StoredPlan) -> Result<(), (u16, MavMissionResult)> {
+        self.missions.set_plan(mission_type, plan)?;
+        self.apply_plan(mission_type);
+        Ok(())
+    }
+
+    /// Starts the loaded mission as if a GCS had armed and sent MISSION_START (the built-in
+    /// experiment of `blimp sim`).
+    pub fn arm_and_start(&mut self) -> Result<(), String> {
+        let pose = self.last_input.pose;
+        if let Some(reason) = self.arming_refusal() {
+            return Err(reason);
+        }
+        self.autopilot.arm(&pose);
+        self.autopilot.start_mission(None).map_err(|e| e.to_string())?;
+        self.events.push_back(VehicleEvent::Armed(true));
+        self.mode_changed();
+        Ok(())
+    }
+
+    /// Next message for the ground stations.
+    pub fn poll_transmit(&mut self) -> Option<MavMessage> {
+        self.outbox.pop_front()
+    }
+
+    /// Next event for the driver.
+    pub fn poll_event(&mut self) -> Option<VehicleEvent> {
+        self.events.pop_front()
+    }
+
+    /// Takes one message from a ground station (or any MAVLink peer).
+    pub fn handle_message(&mut self, now: Duration, header: &MavHeader, msg: &MavMessage) {
+        self.now = self.now.max(now);
+        let from = (header.system_id as u8, header.component_id);
+        if self.missions.handle_message(now, header, msg) {
+            self.drain_missions();
+            return;
+        }
+        if let Some(t) = msg.target_system_id() {
+            if t != 0 && t != self.config.system_id {
+                return;
+            }
+        }
+        match msg {
+            MavMessage::HEARTBEAT(hb) => {
+                if hb.mavtype == MavType::MAV_TYPE_GCS {
+                    self.gcs_heartbeats.insert(from, now);
+                    if self.gcs_failsafe_active {
+                        self.gcs_failsafe_active = false;
+                        self.text(MavSeverity::MAV_SEVERITY_INFO, "GCS link regained".into());
+                    }
+                }
+            }
+            MavMessage::COMMAND_LONG(c) => {
+                if c.target_component == 0 || c.target_component == self.config.component_id {
+                    let params = [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7];
+                    self.handle_command(now, from, c.command, params, None, c.confirmation);
+                }
+            }
+            MavMessage::COMMAND_INT(c) => {
+                if c.target_component == 0 || c.target_component == self.config.component_id {
+                    let params = [c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z];
+                    let xy = Some((c.frame as u8, c.x, c.y));
+                    self.handle_command(now, from, c.command, params, xy, 0);
+                }
+            }
+            MavMessage::PARAM_REQUEST_LIST(_) => {
+                for i in 0..params::count() {
+                    if let Some(p) = params::by_index(&self.settings, i) {
+                        self.send_param(&p);
+                    }
+                }
+            }
+            MavMessage::PARAM_REQUEST_READ(r) => {
+                let name = r.param_id.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+                let p = if r.param_index >= 0 {
+                    params::by_index(&self.settings, r.param_index as u16)
+                } else {
+                    params::by_name(&self.settings, &name)
+                };
+                match p {
+                    Some(p) => self.send_param(&p),
+                    None => self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("no parameter {name:?} / index {}", r.param_index)),
+                }
+            }
+            MavMessage::PARAM_SET(s) => {
+                let name = s.param_id.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+                let mut settings = self.settings.clone();
+                match params::set(&mut settings, &name, s.param_value, s.param_type) {
+                    Ok(p) => {
+                        self.settings = settings;
+                        self.autopilot.set_config(self.settings.autopilot.clone());
+                        self.send_param(&p);
+                        self.events.push_back(VehicleEvent::ParamsChanged);
+                    }
+                    Err(e) => {
+                        // Answer with the current value so the GCS sees the set did not happen.
+                        if let Some(p) = params::by_name(&self.settings, &name) {
+                            self.send_param(&p);
+                        }
+                        self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("PARAM_SET refused: {e}"));
+                    }
+                }
+            }
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => self.handle_setpoint_local(now, sp),
+            MavMessage::MANUAL_CONTROL(m) => {
+                self.manual_input = Some(ManualInput {
+                    x: f64::from(m.x) / 1000.0,
+                    z: f64::from(m.z) / 1000.0,
+                    r: f64::from(m.r) / 1000.0,
+                    at: now,
+                });
+            }
+            // Superseded by MAV_CMD_DO_SET_MISSION_CURRENT, still sent by older ground stations.
+            #[allow(deprecated)]
+            MavMessage::MISSION_SET_CURRENT(m) => {
+                match self.autopilot.set_current_item(m.seq) {
+                    Ok(()) => self.schedule.trigger(ids::MISSION_CURRENT, now),
+                    Err(e) => self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("set current refused: {e}")),
+                }
+            }
+            _ => {}
+        }
+    }
+
+    /// Protocol timeouts (mission transfer retries). Call at least every 50 ms.
+    pub fn handle_timeout(&mut self, now: Duration) {
+        self.now = self.now.max(now);
+        self.missions.handle_timeout(now);
+        self.drain_missions();
+    }
+
+    /// One control step: failsafes, autopilot (or manual), telemetry. Returns the motor
+    /// commands for the gondola.
+    pub fn step(&mut self, now: Duration, input: &StepInput) -> [f32; 4] {
+        if self.boot.is_none() {
+            self.boot = Some(now);
+        }
+        self.now = self.now.max(now);
+        self.last_input = *input;
+        self.handle_timeout(now);
+        self.failsafes(now, input);
+
+        let controls = if self.manual {
+            self.manual_controls(now)
+        } else {
+            let out = self.autopilot.update(now, &input.pose);
+            for e in out.events.clone() {
+                self.autopilot_event(e);
+            }
+            let c = out.controls;
+            self.last_output = out;
+            c
+        };
+        self.telemetry(now, input);
+        controls
+    }
+
+    fn manual_controls(&mut self, now: Duration) -> [f32; 4] {
+        if !self.autopilot.armed() {
+            return [0.0; 4];
+        }
+        let input = self.manual_input.filter(|m| now.saturating_sub(m.at) < Duration::from_millis(500));
+        let Some(m) = input else { return [0.0; 4] };
+        let mixer = &self.settings.autopilot.mixer;
+        let max_fwd = mixer.left.max_forward_n + mixer.right.max_forward_n;
+        let max_up = mixer.vertical_1.max_forward_n + mixer.vertical_2.max_forward_n;
+        let max_yaw = mixer.left.max_forward_n * mixer.lever_arm_m;
+        // Sticks: x forward [-1, 1], r yaw [-1, 1], z throttle [0, 1] with 0.5 neutral.
+        let demand = Wrench { forward_n: m.x.clamp(-1.0, 1.0) * max_fwd, up_n: (m.z.clamp(0.0, 1.0) - 0.5) * 2.0 * max_up, yaw_nm: m.r.clamp(-1.0, 1.0) * max_yaw };
+        mix(mixer, demand).controls
+    }
+
+    fn autopilot_event(&mut self, e: ApEvent) {
+        match e {
+            ApEvent::CurrentItem(seq) => {
+                self.schedule.trigger(ids::MISSION_CURRENT, self.now);
+                self.events.push_back(VehicleEvent::CurrentItem(seq));
+            }
+            ApEvent::ItemReached(seq) => {
+                self.outbox.push_back(MavMessage::MISSION_ITEM_REACHED(MISSION_ITEM_REACHED_DATA { seq }));
+                self.events.push_back(VehicleEvent::ItemReached(seq));
+                self.text(MavSeverity::MAV_SEVERITY_INFO, format!("Reached waypoint #{seq}"));
+            }
+            ApEvent::MissionComplete => {
+                self.events.push_back(VehicleEvent::MissionComplete);
+                self.text(MavSeverity::MAV_SEVERITY_INFO, "Mission complete".into());
+                self.schedule.trigger(ids::MISSION_CURRENT, self.now);
+            }
+            ApEvent::ModeChanged(_) => self.mode_changed(),
+            ApEvent::Landed => {
+                self.events.push_back(VehicleEvent::Landed);
+                self.events.push_back(VehicleEvent::Armed(false));
+                self.text(MavSeverity::MAV_SEVERITY_INFO, "Landed, disarmed".into());
+                self.mode_changed();
+            }
+        }
+    }
+
+    fn mode_changed(&mut self) {
+        let m = self.mode();
+        self.events.push_back(VehicleEvent::ModeChanged(m));
+        self.schedule.trigger(ids::HEARTBEAT, self.now);
+        self.schedule.trigger(ids::CURRENT_MODE, self.now);
+    }
+
+    fn text(&mut self, severity: MavSeverity, text: String) {
+        // STATUSTEXT carries 50 characters per chunk; longer texts go in chunks with an id.
+        let bytes = text.as_bytes();
+        let chunks: Vec<&[u8]> = if bytes.is_empty() { vec![&[][..]] } else { bytes.chunks(50).collect() };
+        let id = if chunks.len() > 1 { (self.now.as_millis() as u16).max(1) } else { 0 };
+        for (i, chunk) in chunks.iter().enumerate() {
+            let mut buf = [0u8; 50];
+            buf[..chunk.len()].copy_from_slice(chunk);
+            self.outbox.push_back(MavMessage::STATUSTEXT(STATUSTEXT_DATA { severity, text: buf.into(), id, chunk_seq: i as u8 }));
+        }
+        self.events.push_back(VehicleEvent::Text(severity, text));
+    }
+
+    fn send_param(&mut self, p: &params::ParamValue) {
+        self.outbox.push_back(MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+            param_value: p.wire_value,
+            param_count: params::count(),
+            param_index: p.index,
+            param_id: p.name.into(),
+            param_type: p.param_type,
+        }));
+    }
+
+    fn drain_missions(&mut self) {
+        while let Some(out) = self.missions.poll_transmit() {
+            self.outbox.push_back(out.message);
+        }
+        while let Some(ev) = self.missions.poll_event() {
+            match ev {
+                missions::Event::PlanChanged { mission_type, .. } => {
+                    self.apply_plan(mission_type);
+                    self.events.push_back(VehicleEvent::PlanChanged(mission_type));
+                    let n = self.missions.plan(mission_type).items.len();
+                    self.text(MavSeverity::MAV_SEVERITY_INFO, format!("{mission_type:?} plan accepted: {n} items"));
+                }
+                missions::Event::TransferFailed { mission_type, reason, .. } => {
+                    self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("{mission_type:?} transfer failed: {reason:?}"));
+                }
+                #[allow(unreachable_patterns)]
+                _ => {}
+            }
+        }
+    }
+
+    fn apply_plan(&mut self, mission_type: MissionType) {
+        match mission_type {
+            MissionType::Mission => {
+                let plan = self.missions.plan(MissionType::Mission);
+                match missions::decode_mission(&plan.items) {
+                    Ok(items) => {
+                        let start = self.last_input.pose.position_ned_m;
+                        let steps = steps::to_steps(&items, &self.config.origin, start, self.settings.autopilot.guidance.takeoff_height_m);
+                        self.autopilot.set_mission(steps);
+                    }
+                    Err((seq, e)) => {
+                        self.text(MavSeverity::MAV_SEVERITY_ERROR, format!("stored mission invalid at item {seq}: {e:?}"));
+                    }
+                }
+                self.mission_current_sent = None;
+                self.schedule.trigger(ids::MISSION_CURRENT, self.now);
+            }
+            MissionType::Fence | MissionType::Rally => {}
+        }
+    }
+
+    fn arming_refusal(&self) -> Option<String> {
+        let i = &self.last_input;
+        if !i.gondola_online {
+            return Some("gondola silent".into());
+        }
+        if !i.pose_valid {
+            return Some("no valid localization".into());
+        }
+        if i.laser_range_m.is_none() {
+            return Some("no laser height".into());
+        }
+        None
+    }
+
+    fn failsafes(&mut self, now: Duration, input: &StepInput) {
+        let fs = self.settings.failsafe;
+        // GCS link loss: only in guided (a mission continues in auto).
+        let last_gcs = self.gcs_heartbeats.values().max().copied();
+        if let Some(last) = last_gcs {
+            let lost = now.saturating_sub(last).as_secs_f64() > fs.gcs_timeout_s;
+            if lost && !self.gcs_failsafe_active && self.autopilot.armed() && self.mode() == VehicleMode::Auto(Mode::Guided) {
+                self.gcs_failsafe_active = true;
+                self.text(MavSeverity::MAV_SEVERITY_CRITICAL, format!("GCS link lost for {:.1} s: failsafe {:?}", fs.gcs_timeout_s, fs.gcs_action));
+                self.failsafe_action(fs.gcs_action);
+            }
+        }
+        // Guided setpoint stream loss.
+        if self.guided_streaming && self.mode() == VehicleMode::Auto(Mode::Guided) {
+            if let Some(at) = self.guided_setpoint_at {
+                if now.saturating_sub(at).as_secs_f64() > fs.setpoint_timeout_s {
+                    self.guided_streaming = false;
+                    self.text(MavSeverity::MAV_SEVERITY_WARNING, "guided setpoints stopped: hold".into());
+                    self.failsafe_action(FailsafeAction::Hold);
+                }
+            }
+        }
+        // Localization loss.
+        if input.pose_valid {
+            self.localization_lost_since = None;
+            if self.localization_failsafe_active {
+                self.localization_failsafe_active = false;
+                self.autopilot.set_horizontal_inhibit(false);
+                self.text(MavSeverity::MAV_SEVERITY_INFO, "localization regained".into());
+            }
+        } else {
+            let since = *self.localization_lost_since.get_or_insert(now);
+            if !self.localization_failsafe_active && now.saturating_sub(since).as_secs_f64() > fs.localization_timeout_s && self.autopilot.armed() {
+                self.localization_failsafe_active = true;
+                self.text(MavSeverity::MAV_SEVERITY_CRITICAL, format!("no valid localization for {:.1} s: failsafe {:?}", fs.localization_timeout_s, fs.localization_action));
+                self.failsafe_action(fs.localization_action);
+            }
+        }
+    }
+
+    fn failsafe_action(&mut self, action: FailsafeAction) {
+        let pose = self.last_input.pose;
+        match action {
+            FailsafeAction::None => {}
+            FailsafeAction::Hold => {
+                self.manual = false;
+                let _ = self.autopilot.set_mode(Mode::Hold, &pose);
+                self.mode_changed();
+            }
+            FailsafeAction::HoldHeight => {
+                self.manual = false;
+                let _ = self.autopilot.set_mode(Mode::Hold, &pose);
+                self.autopilot.set_horizontal_inhibit(true);
+                self.mode_changed();
+            }
+            FailsafeAction::Land => {
+                self.manual = false;
+                let _ = self.autopilot.set_mode(Mode::Land, &pose);
+                self.mode_changed();
+            }
+        }
+    }
+
+    fn handle_setpoint_local(&mut self, now: Duration, sp: &SET_POSITION_TARGET_LOCAL_NED_DATA) {
+        // Position bits must be set (type_mask bits 0..2 clear); velocity/acceleration-only
+        // setpoints are not supported by the three PIDs.
+        let ignore_pos = sp.type_mask.bits() & 0b111 != 0;
+        if ignore_pos || !(sp.x.is_finite() && sp.y.is_finite() && sp.z.is_finite()) {
+            self.text(MavSeverity::MAV_SEVERITY_WARNING, "SET_POSITION_TARGET_LOCAL_NED needs a position".into());
+            return;
+        }
+        let (x, y, z) = match sp.coordinate_frame {
+            MavFrame::MAV_FRAME_LOCAL_NED => (f64::from(sp.x), f64::from(sp.y), f64::from(sp.z)),
+            MavFrame::MAV_FRAME_LOCAL_ENU => (f64::from(sp.y), f64::from(sp.x), -f64::from(sp.z)),
+            MavFrame::MAV_FRAME_LOCAL_OFFSET_NED => {
+                let p = self.last_input.pose.position_ned_m;
+                (p[0] + f64::from(sp.x), p[1] + f64::from(sp.y), p[2] + f64::from(sp.z))
+            }
+            f => {
+                self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("setpoint frame {f:?} not supported"));
+                return;
+            }
+        };
+        let yaw_ignored = sp.type_mask.bits() & (1 << 10) != 0;
+        let yaw = (!yaw_ignored && sp.yaw.is_finite()).then_some(f64::from(sp.yaw));
+        let was = self.mode();
+        self.manual = false;
+        self.autopilot.set_guided_target([x, y, z], yaw);
+        self.guided_setpoint_at = Some(now);
+        self.guided_streaming = true;
+        if was != self.mode() {
+            self.mode_changed();
+        }
+    }
+
+    fn telemetry(&mut self, now: Duration, input: &StepInput) {
+        let t = self.time_boot_ms();
+        let pose = input.pose;
+        if self.schedule.take_due(ids::HEARTBEAT, now) {
+            self.outbox.push_back(self.heartbeat());
+        }
+        if self.schedule.take_due(ids::LOCAL_POSITION_NED, now) {
+            let [x, y, z] = pose.position_ned_m.map(|v| v as f32);
+            let [vx, vy, vz] = pose.velocity_ned_mps.map(|v| v as f32);
+            self.outbox.push_back(MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA { time_boot_ms: t, x, y, z, vx, vy, vz }));
+        }
+        if self.schedule.take_due(ids::ATTITUDE, now) {
+            self.outbox.push_back(MavMessage::ATTITUDE(ATTITUDE_DATA {
+                time_boot_ms: t,
+                roll: input.roll_rad as f32,
+                pitch: input.pitch_rad as f32,
+                yaw: pose.yaw_rad as f32,
+                rollspeed: input.roll_rate_radps as f32,
+                pitchspeed: input.pitch_rate_radps as f32,
+                yawspeed: pose.yaw_rate_radps as f32,
+            }));
+        }
+        if self.schedule.take_due(ids::GLOBAL_POSITION_INT, now) {
+            let (lat, lon, alt) = self.config.origin.to_global(pose.position_ned_m);
+            let hdg = (pose.yaw_rad.to_degrees().rem_euclid(360.0) * 100.0) as u16;
+            let v = pose.velocity_ned_mps;
+            self.outbox.push_back(MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+                time_boot_ms: t,
+                lat: (lat * 1e7).round() as i32,
+                lon: (lon * 1e7).round() as i32,
+                alt: (alt * 1000.0).round() as i32,
+                relative_alt: (pose.height_m() * 1000.0).round() as i32,
+                vx: (v[0] * 100.0).round() as i16,
+                vy: (v[1] * 100.0).round() as i16,
+                vz: (v[2] * 100.0).round() as i16,
+                hdg,
+            }));
+        }
+        if self.schedule.take_due(ids::HOME_POSITION, now) || !self.home_sent {
+            self.home_sent = true;
+            self.outbox.push_back(self.home_position());
+        }
+        if self.schedule.take_due(ids::GPS_GLOBAL_ORIGIN, now) {
+            self.outbox.push_back(self.gps_global_origin());
+        }
+        if self.schedule.take_due(ids::SYS_STATUS, now) {
+            self.outbox.push_back(self.sys_status(input));
+        }
+        if self.schedule.take_due(ids::BATTERY_STATUS, now) {
+            self.outbox.push_back(battery_status(&input.battery));
+        }
+        if self.schedule.take_due(ids::EXTENDED_SYS_STATE, now) {
+            self.outbox.push_back(self.extended_sys_state());
+        }
+        if self.schedule.take_due(ids::CURRENT_MODE, now) {
+            self.outbox.push_back(self.current_mode());
+        }
+        if self.schedule.take_due(ids::DISTANCE_SENSOR, now) {
+            if let Some(msg) = distance_sensor(t, input) {
+                self.outbox.push_back(msg);
+            }
+        }
+        let current = (self.autopilot.current_item().unwrap_or(self.autopilot.mission_len() as u16), self.autopilot.mission_len() as u16);
+        if self.mission_current_sent != Some(current) {
+            self.schedule.trigger(ids::MISSION_CURRENT, now);
+        }
+        if self.schedule.take_due(ids::MISSION_CURRENT, now) {
+            self.mission_current_sent = Some(current);
+            self.outbox.push_back(self.mission_current());
+        }
+    }
+
+    fn heartbeat(&self) -> MavMessage {
+        let armed = self.autopilot.armed();
+        let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MavModeFlag::MAV_MODE_FLAG_STABILIZE_ENABLED;
+        match self.mode() {
+            VehicleMode::Manual => base |= MavModeFlag::MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
+            VehicleMode::Auto(Mode::Guided) => base |= MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED,
+            VehicleMode::Auto(_) => base |= MavModeFlag::MAV_MODE_FLAG_AUTO_ENABLED | MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED,
+        }
+        if armed {
+            base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+        }
+        let system_status = if self.gcs_failsafe_active || self.localization_failsafe_active {
+            MavState::MAV_STATE_CRITICAL
+        } else if armed {
+            MavState::MAV_STATE_ACTIVE
+        } else {
+            MavState::MAV_STATE_STANDBY
+        };
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: self.mode().custom_mode(),
+            mavtype: MavType::MAV_TYPE_AIRSHIP,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_GENERIC,
+            base_mode: base,
+            system_status,
+            mavlink_version: 3,
+        })
+    }
+
+    fn home_position(&self) -> MavMessage {
+        let home = self.autopilot.home_ned_m();
+        let (lat, lon, alt) = self.config.origin.to_global(home);
+        MavMessage::HOME_POSITION(HOME_POSITION_DATA {
+            latitude: (lat * 1e7).round() as i32,
+            longitude: (lon * 1e7).round() as i32,
+            altitude: (alt * 1000.0).round() as i32,
+            x: home[0] as f32,
+            y: home[1] as f32,
+            z: home[2] as f32,
+            q: [1.0, 0.0, 0.0, 0.0],
+            approach_x: 0.0,
+            approach_y: 0.0,
+            approach_z: 0.0,
+            time_usec: u64::from(self.time_boot_ms()) * 1000,
+        })
+    }
+
+    fn gps_global_origin(&self) -> MavMessage {
+        let o = self.config.origin;
+        MavMessage::GPS_GLOBAL_ORIGIN(GPS_GLOBAL_ORIGIN_DATA {
+            latitude: (o.lat_deg * 1e7).round() as i32,
+            longitude: (o.lon_deg * 1e7).round() as i32,
+            altitude: (o.alt_amsl_m * 1000.0).round() as i32,
+            time_usec: u64::from(self.time_boot_ms()) * 1000,
+        })
+    }
+
+    fn sys_status(&self, input: &StepInput) -> MavMessage {
+        let present = MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_LASER_POSITION
+            | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_VISION_POSITION
+            | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+            | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+            | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+            | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_BATTERY;
+        let mut health = present;
+        if input.laser_range_m.is_none() {
+            health.remove(MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_LASER_POSITION);
+        }
+        if !input.pose_valid {
+            health.remove(MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_VISION_POSITION);
+        }
+        if !input.gondola_online {
+            health.remove(MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS);
+        }
+        let b = input.battery;
+        MavMessage::SYS_STATUS(SYS_STATUS_DATA {
+            onboard_control_sensors_present: present,
+            onboard_control_sensors_enabled: present,
+            onboard_control_sensors_health: health,
+            load: 0,
+            voltage_battery: b.voltage_v.map_or(u16::MAX, |v| (v * 1000.0).round().clamp(0.0, 65534.0) as u16),
+            current_battery: b.current_a.map_or(-1, |a| (a * 100.0).round().clamp(0.0, 32767.0) as i16),
+            drop_rate_comm: 0,
+            errors_comm: 0,
+            errors_count1: 0,
+            errors_count2: 0,
+            errors_count3: 0,
+            errors_count4: 0,
+            battery_remaining: b.remaining_pct.map_or(-1, |p| p.min(100) as i8),
+            onboard_control_sensors_present_extended: MavSysStatusSensorExtended::empty(),
+            onboard_control_sensors_enabled_extended: MavSysStatusSensorExtended::empty(),
+            onboard_control_sensors_health_extended: MavSysStatusSensorExtended::empty(),
+        })
+    }
+
+    fn extended_sys_state(&self) -> MavMessage {
+        let landed_state = if !self.autopilot.armed() {
+            MavLandedState::MAV_LANDED_STATE_ON_GROUND
+        } else if self.mode() == VehicleMode::Auto(Mode::Land) {
+            MavLandedState::MAV_LANDED_STATE_LANDING
+        } else {
+            MavLandedState::MAV_LANDED_STATE_IN_AIR
+        };
+        MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA { vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED, landed_state })
+    }
+
+    fn current_mode(&self) -> MavMessage {
+        let m = self.mode();
+        MavMessage::CURRENT_MODE(CURRENT_MODE_DATA {
+            custom_mode: m.custom_mode(),
+            standard_mode: standard_mode(m.standard_mode()),
+            intended_custom_mode: m.custom_mode(),
+        })
+    }
+
+    fn mission_current(&self) -> MavMessage {
+        let total = self.autopilot.mission_len() as u16;
+        let seq = self.autopilot.current_item().unwrap_or(total);
+        let mission_state = if total == 0 {
+            MissionState::MISSION_STATE_NO_MISSION
+        } else if self.autopilot.current_item().is_none() {
+            MissionState::MISSION_STATE_COMPLETE
+        } else if self.mode() == VehicleMode::Auto(Mode::Auto) && self.autopilot.armed() {
+            if self.autopilot.paused() { MissionState::MISSION_STATE_PAUSED } else { MissionState::MISSION_STATE_ACTIVE }
+        } else {
+            MissionState::MISSION_STATE_NOT_STARTED
+        };
+        MavMessage::MISSION_CURRENT(MISSION_CURRENT_DATA {
+            seq,
+            total,
+            mission_state,
+            mission_mode: u8::from(self.mode() == VehicleMode::Auto(Mode::Auto)),
+            mission_id: self.missions.plan(MissionType::Mission).opaque_id,
+            fence_id: self.missions.plan(MissionType::Fence).opaque_id,
+            rally_points_id: self.missions.plan(MissionType::Rally).opaque_id,
+        })
+    }
+}
+
+fn standard_mode(n: u8) -> MavStandardMode {
+    match n {
+        1 => MavStandardMode::MAV_STANDARD_MODE_POSITION_HOLD,
+        5 => MavStandardMode::MAV_STANDARD_MODE_SAFE_RECOVERY,
+        6 => MavStandardMode::MAV_STANDARD_MODE_MISSION,
+        7 => MavStandardMode::MAV_STANDARD_MODE_LAND,
+        _ => MavStandardMode::MAV_STANDARD_MODE_NON_STANDARD,
+    }
+}
+
+fn battery_status(b: &Battery) -> MavMessage {
+    let mut voltages = [u16::MAX; 10];
+    if let Some(v) = b.voltage_v {
+        voltages[0] = (v * 1000.0).round().clamp(0.0, 65534.0) as u16;
+    }
+    MavMessage::BATTERY_STATUS(BATTERY_STATUS_DATA {
+        current_consumed: -1,
+        energy_consumed: -1,
+        temperature: i16::MAX,
+        voltages,
+        current_battery: b.current_a.map_or(-1, |a| (a * 100.0).round().clamp(0.0, 32767.0) as i16),
+        id: 0,
+        battery_function: MavBatteryFunction::MAV_BATTERY_FUNCTION_ALL,
+        mavtype: MavBatteryType::MAV_BATTERY_TYPE_LIPO,
+        battery_remaining: b.remaining_pct.map_or(-1, |p| p.min(100) as i8),
+        time_remaining: 0,
+        charge_state: MavBatteryChargeState::MAV_BATTERY_CHARGE_STATE_OK,
+        voltages_ext: [0; 4],
+        mode: MavBatteryMode::MAV_BATTERY_MODE_UNKNOWN,
+        fault_bitmask: MavBatteryFault::empty(),
+    })
+}
+
+fn distance_sensor(time_boot_ms: u32, input: &StepInput) -> Option<MavMessage> {
+    let (min_m, max_m) = input.laser_limits_m?;
+    let current = input.laser_range_m.map_or(u16::MAX, |r| (r * 100.0).round().clamp(0.0, 65534.0) as u16);
+    Some(MavMessage::DISTANCE_SENSOR(DISTANCE_SENSOR_DATA {
+        time_boot_ms,
+        min_distance: (min_m * 100.0).round() as u16,
+        max_distance: (max_m * 100.0).round() as u16,
+        current_distance: current,
+        mavtype: MavDistanceSensor::MAV_DISTANCE_SENSOR_LASER,
+        id: 0,
+        orientation: MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270,
+        covariance: 0,
+        horizontal_fov: 0.0,
+        vertical_fov: 0.0,
+        quaternion: [0.0; 4],
+        signal_quality: if input.laser_range_m.is_some() { 100 } else { 0 },
+    }))
+}

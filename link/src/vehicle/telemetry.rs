@@ -1,0 +1,153 @@
+//! Telemetry schedule: which message is due when. Rates are per message id and can be
+//! changed at run time (MAV_CMD_SET_MESSAGE_INTERVAL).
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+/// Message ids the schedule knows about.
+pub mod ids {
+    /// HEARTBEAT.
+    pub const HEARTBEAT: u32 = 0;
+    /// SYS_STATUS.
+    pub const SYS_STATUS: u32 = 1;
+    /// ATTITUDE.
+    pub const ATTITUDE: u32 = 30;
+    /// LOCAL_POSITION_NED.
+    pub const LOCAL_POSITION_NED: u32 = 32;
+    /// GLOBAL_POSITION_INT.
+    pub const GLOBAL_POSITION_INT: u32 = 33;
+    /// MISSION_CURRENT.
+    pub const MISSION_CURRENT: u32 = 42;
+    /// DISTANCE_SENSOR.
+    pub const DISTANCE_SENSOR: u32 = 132;
+    /// BATTERY_STATUS.
+    pub const BATTERY_STATUS: u32 = 147;
+    /// AUTOPILOT_VERSION.
+    pub const AUTOPILOT_VERSION: u32 = 148;
+    /// EXTENDED_SYS_STATE.
+    pub const EXTENDED_SYS_STATE: u32 = 245;
+    /// HOME_POSITION.
+    pub const HOME_POSITION: u32 = 242;
+    /// GPS_GLOBAL_ORIGIN.
+    pub const GPS_GLOBAL_ORIGIN: u32 = 49;
+    /// AVAILABLE_MODES.
+    pub const AVAILABLE_MODES: u32 = 435;
+    /// CURRENT_MODE.
+    pub const CURRENT_MODE: u32 = 436;
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Entry {
+    default: Option<Duration>,
+    interval: Option<Duration>,
+    next: Duration,
+}
+
+/// Per-message intervals and due times.
+#[derive(Clone, Debug)]
+pub struct Schedule {
+    entries: BTreeMap<u32, Entry>,
+}
+
+/// Pose-rate messages are not scheduled here: they go out with every pose update, capped by
+/// their interval.
+impl Schedule {
+    /// The default rates: HEARTBEAT, SYS_STATUS, BATTERY_STATUS, MISSION_CURRENT,
+    /// EXTENDED_SYS_STATE 1 Hz; GLOBAL_POSITION_INT 10 Hz; DISTANCE_SENSOR 10 Hz; HOME_POSITION
+    /// and GPS_GLOBAL_ORIGIN 0.2 Hz; LOCAL_POSITION_NED / ATTITUDE at the pose rate.
+    pub fn new(pose_interval: Duration) -> Self {
+        let mut entries = BTreeMap::new();
+        let mut add = |id: u32, every: Option<Duration>| {
+            entries.insert(id, Entry { default: every, interval: every, next: Duration::ZERO });
+        };
+        let s = Duration::from_secs(1);
+        add(ids::HEARTBEAT, Some(s));
+        add(ids::SYS_STATUS, Some(s));
+        add(ids::BATTERY_STATUS, Some(s));
+        add(ids::MISSION_CURRENT, Some(s));
+        add(ids::EXTENDED_SYS_STATE, Some(s));
+        add(ids::CURRENT_MODE, Some(s));
+        add(ids::GLOBAL_POSITION_INT, Some(Duration::from_millis(100)));
+        add(ids::DISTANCE_SENSOR, Some(Duration::from_millis(100)));
+        add(ids::HOME_POSITION, Some(Duration::from_secs(5)));
+        add(ids::GPS_GLOBAL_ORIGIN, Some(Duration::from_secs(5)));
+        add(ids::LOCAL_POSITION_NED, Some(pose_interval));
+        add(ids::ATTITUDE, Some(pose_interval));
+        Self { entries }
+    }
+
+    /// Is `id` due at `now`? If so, books its next slot.
+    pub fn take_due(&mut self, id: u32, now: Duration) -> bool {
+        let Some(e) = self.entries.get_mut(&id) else { return false };
+        let Some(interval) = e.interval else { return false };
+        if now < e.next {
+            return false;
+        }
+        // Keep the phase; after a long gap don't burst.
+        e.next = if now - e.next > interval { now + interval } else { e.next + interval };
+        // A slightly early pose update (jitter) should not skip a whole period.
+        if interval > Duration::from_millis(5) {
+            e.next = e.next.saturating_sub(Duration::from_millis(2)).max(now);
+        }
+        true
+    }
+
+    /// The earliest due time of any scheduled message.
+    pub fn next_due(&self) -> Option<Duration> {
+        self.entries.values().filter(|e| e.interval.is_some()).map(|e| e.next).min()
+    }
+
+    /// MAV_CMD_SET_MESSAGE_INTERVAL: `interval_us` -1 disables, 0 restores the default,
+    /// otherwise the interval in microseconds. Returns false for a message we cannot stream.
+    pub fn set_interval(&mut self, id: u32, interval_us: i64, now: Duration) -> bool {
+        let Some(e) = self.entries.get_mut(&id) else { return false };
+        e.interval = match interval_us {
+            -1 => None,
+            0 => e.default,
+            us if us > 0 => Some(Duration::from_micros(us as u64)),
+            _ => return false,
+        };
+        e.next = now;
+        true
+    }
+
+    /// The current interval of `id` (MAV_CMD_GET_MESSAGE_INTERVAL), `None` if disabled/unknown.
+    pub fn interval(&self, id: u32) -> Option<Duration> {
+        self.entries.get(&id).and_then(|e| e.interval)
+    }
+
+    /// Forces `id` to be sent at the next opportunity (on change, e.g. MISSION_CURRENT).
+    pub fn trigger(&mut self, id: u32, now: Duration) {
+        if let Some(e) = self.entries.get_mut(&id) {
+            e.next = now;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rates_are_kept_and_changeable() {
+        let mut s = Schedule::new(Duration::from_millis(33));
+        let mut sent = 0;
+        for ms in (0..10_000).step_by(10) {
+            if s.take_due(ids::HEARTBEAT, Duration::from_millis(ms)) {
+                sent += 1;
+            }
+        }
+        assert_eq!(sent, 10);
+        assert!(s.set_interval(ids::HEARTBEAT, 200_000, Duration::from_secs(10)));
+        let mut sent = 0;
+        for ms in (10_000..11_000).step_by(10) {
+            if s.take_due(ids::HEARTBEAT, Duration::from_millis(ms)) {
+                sent += 1;
+            }
+        }
+        assert_eq!(sent, 5);
+        assert!(s.set_interval(ids::HEARTBEAT, -1, Duration::from_secs(11)));
+        assert!(!s.take_due(ids::HEARTBEAT, Duration::from_secs(20)));
+        assert!(!s.set_interval(9999, 1000, Duration::ZERO));
+    }
+}

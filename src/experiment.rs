@@ -1,0 +1,192 @@
+//! The paper's waypoint experiment: take off to 1.8 m, fly the 2 m x 2 m square
+//! counter-clockwise (0.25 m acceptance) for N laps, land; then the report.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use link::vehicle::VehicleEvent;
+use missions::{MissionType, RawItem, StoredPlan};
+
+use crate::report::{FlightReport, PAPER, lap_times, table_ii};
+use crate::sitl::{Pacer, Sitl, SitlOptions};
+
+const NAV_WAYPOINT: u16 = 16;
+const NAV_LAND: u16 = 21;
+const NAV_TAKEOFF: u16 = 22;
+const DO_JUMP: u16 = 177;
+const FRAME_LOCAL_NED: u8 = 1;
+const FRAME_MISSION: u8 = 2;
+
+/// The square's corners in flying order, counter-clockwise seen from above (x north up, y
+/// east right): north-east, north-west, south-west, south-east. Local NED, m.
+pub fn square_corners(height_m: f64) -> [[f64; 3]; 4] {
+    [[1.0, 1.0, -height_m], [1.0, -1.0, -height_m], [-1.0, -1.0, -height_m], [-1.0, 1.0, -height_m]]
+}
+
+/// The built-in mission, as MISSION_ITEM_INT items in the local NED frame: takeoff, the four
+/// corners, a DO_JUMP back to the first corner for every further lap, the first corner again
+/// (closing the last lap), land. Returns the items and the sequence numbers that mark the start
+/// and end of laps (arrivals at the first corner).
+pub fn paper_mission(laps: u32, height_m: f64) -> (Vec<RawItem>, Vec<u16>) {
+    let mut items = Vec::new();
+    let mut push = |frame: u8, command: u16, params: [f32; 4], ned: [f64; 3]| {
+        let seq = items.len() as u16;
+        items.push(RawItem {
+            seq,
+            frame,
+            command,
+            current: seq == 0,
+            autocontinue: true,
+            params,
+            x: (ned[0] * 1e4).round() as i32,
+            y: (ned[1] * 1e4).round() as i32,
+            z: ned[2] as f32,
+            mission_type: MissionType::Mission,
+        });
+        seq
+    };
+    push(FRAME_LOCAL_NED, NAV_TAKEOFF, [0.0; 4], [0.0, 0.0, -height_m]);
+    let corners = square_corners(height_m);
+    let first = push(FRAME_LOCAL_NED, NAV_WAYPOINT, [0.0, 0.25, 0.0, f32::NAN], corners[0]);
+    for c in &corners[1..] {
+        push(FRAME_LOCAL_NED, NAV_WAYPOINT, [0.0, 0.25, 0.0, f32::NAN], *c);
+    }
+    if laps > 1 {
+        push(FRAME_MISSION, DO_JUMP, [f32::from(first), (laps - 1) as f32, 0.0, 0.0], [0.0; 3]);
+    }
+    let close = push(FRAME_LOCAL_NED, NAV_WAYPOINT, [0.0, 0.25, 0.0, f32::NAN], corners[0]);
+    push(FRAME_LOCAL_NED, NAV_LAND, [0.0, 0.0, 0.0, f32::NAN], [corners[0][0], corners[0][1], 0.0]);
+    (items, vec![first, close])
+}
+
+/// What to fly.
+#[derive(Clone, Debug)]
+pub struct ExperimentOptions {
+    /// SITL wiring.
+    pub sitl: SitlOptions,
+    /// Laps of the square.
+    pub laps: u32,
+    /// Where the report goes.
+    pub out_dir: PathBuf,
+    /// Give up after this much simulated time, s.
+    pub max_sim_time_s: f64,
+    /// Print progress lines.
+    pub progress: bool,
+}
+
+/// Flies the built-in experiment and writes the report. Returns it (success or not).
+pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlightReport> {
+    let wall = Instant::now();
+    let mut sitl = Sitl::new(&opts.sitl)?;
+    let height = opts.sitl.config.settings.autopilot.guidance.takeoff_height_m;
+    let (items, lap_seqs) = paper_mission(opts.laps, height);
+    sitl.vehicle_mut().load_plan(MissionType::Mission, StoredPlan::new(items)).map_err(|(seq, e)| anyhow::anyhow!("built-in mission rejected at item {seq}: {e:?}"))?;
+    let say = |t: Duration, text: &str| {
+        if opts.progress {
+            println!("[{:7.2} s] {text}", t.as_secs_f64());
+        }
+    };
+    let pacer = Pacer::new(opts.sitl.speed, sitl.now());
+    let mut started = false;
+    let mut failure: Option<String> = None;
+    let mut landed = false;
+    let mut last_refusal = String::new();
+    let mut lap = 0u32;
+    while !stop.load(Ordering::Relaxed) {
+        sitl.tick()?;
+        let now = sitl.now();
+        if !started {
+            match sitl.vehicle_mut().arm_and_start() {
+                Ok(()) => {
+                    started = true;
+                    say(now, &format!("armed, mission started: take off to {height:.1} m, {} lap(s) of the 2 m square", opts.laps));
+                }
+                Err(why) => {
+                    if why != last_refusal && now > Duration::from_secs(1) {
+                        say(now, &format!("waiting to arm: {why}"));
+                    }
+                    last_refusal = why;
+                    if now > Duration::from_secs(10) {
+                        failure = Some(format!("could not arm within 10 s: {last_refusal}"));
+                        break;
+                    }
+                }
+            }
+        }
+        for ev in std::mem::take(&mut sitl.events) {
+            match ev {
+                VehicleEvent::ItemReached(seq) => {
+                    sitl.log.reached.push((now.as_secs_f64(), seq));
+                    if lap_seqs.contains(&seq) {
+                        if lap > 0 {
+                            let times = lap_times(&sitl.log, &lap_seqs);
+                            say(now, &format!("lap {lap} done in {:.1} s", times.last().copied().unwrap_or(0.0)));
+                        }
+                        lap += 1;
+                    }
+                    let t = sitl.truth();
+                    say(now, &format!("reached item {seq} at ({:+.2}, {:+.2}) m, height {:.2} m", t.position_ned_m[0], t.position_ned_m[1], t.height_m()));
+                }
+                VehicleEvent::Landed => {
+                    say(now, "landed");
+                    landed = true;
+                }
+                VehicleEvent::Text(_, text) if text.contains("failsafe") => say(now, &text),
+                _ => {}
+            }
+        }
+        if landed {
+            break;
+        }
+        if now.as_secs_f64() > opts.max_sim_time_s {
+            failure = Some(format!("mission not finished after {:.0} s of simulated time", opts.max_sim_time_s));
+            break;
+        }
+        pacer.wait(now, stop);
+    }
+    if stop.load(Ordering::Relaxed) && !landed && failure.is_none() {
+        failure = Some("interrupted".into());
+    }
+    sitl.finish();
+    let success = landed && failure.is_none();
+    let report = FlightReport {
+        localization: "truth".into(),
+        seed: opts.sitl.seed,
+        laps: opts.laps,
+        success,
+        failure,
+        flight_time_s: sitl.now().as_secs_f64(),
+        wall_time_s: wall.elapsed().as_secs_f64(),
+        lap_times_s: lap_times(&sitl.log, &lap_seqs),
+        arrivals: sitl.log.reached.iter().map(|(t, s)| (*s, *t)).collect(),
+        table_ii: table_ii(&sitl.log),
+        paper_table_ii: PAPER,
+    };
+    report.write(&opts.out_dir, &sitl.log, &square_corners(height))?;
+    Ok(report)
+}
+
+/// `blimp sim --serve`: the simulated vehicle stays up, disarmed, until a GCS flies it; runs
+/// until `stop`.
+pub fn serve(opts: &SitlOptions, stop: &Arc<AtomicBool>, progress: bool) -> anyhow::Result<()> {
+    let mut sitl = Sitl::new(opts)?;
+    let pacer = Pacer::new(opts.speed, sitl.now());
+    while !stop.load(Ordering::Relaxed) {
+        sitl.tick()?;
+        let now = sitl.now();
+        for ev in std::mem::take(&mut sitl.events) {
+            if progress {
+                match ev {
+                    VehicleEvent::Text(_, t) => println!("[{:7.2} s] {t}", now.as_secs_f64()),
+                    VehicleEvent::ModeChanged(m) => println!("[{:7.2} s] mode {}", now.as_secs_f64(), m.name()),
+                    _ => {}
+                }
+            }
+        }
+        pacer.wait(now, stop);
+    }
+    sitl.finish();
+    Ok(())
+}

@@ -1,0 +1,12 @@
+//! The blimp bridge's composition root: configuration, localization sources, the
+//! software-in-the-loop wiring, the paper's experiment and its report. The `blimp` binary is a
+//! thin CLI over this library.
+
+pub mod bench;
+pub mod config;
+pub mod emulator;
+pub mod experiment;
+pub mod localization;
+pub mod plot;
+pub mod report;
+pub mod sitl;
