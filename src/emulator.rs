@@ -12,9 +12,26 @@ use link::frame::{RawFrame, encode};
 
 /// Runs the emulator on `spec` until `stop` is set. `tick` is the loop period (the physics
 /// itself runs at its fixed step inside).
-pub fn run(spec: &EndpointSpec, config: sim::SimConfig, seed: u64, stop: &Arc<AtomicBool>, tick: Duration) -> anyhow::Result<()> {
+pub fn run(
+    spec: &EndpointSpec,
+    config: sim::SimConfig,
+    seed: u64,
+    stop: &Arc<AtomicBool>,
+    tick: Duration,
+) -> anyhow::Result<()> {
+    let endpoint = Endpoint::open(spec).with_context(|| format!("opening gondola link {spec}"))?;
+    run_on(endpoint, config, seed, stop, tick)
+}
+
+/// As [`run`], on an endpoint that is already open (tests bind port 0 and read the address).
+pub fn run_on(
+    mut endpoint: Endpoint,
+    config: sim::SimConfig,
+    seed: u64,
+    stop: &Arc<AtomicBool>,
+    tick: Duration,
+) -> anyhow::Result<()> {
     config.validate().context("simulator configuration")?;
-    let mut endpoint = Endpoint::open(spec).with_context(|| format!("opening gondola link {spec}"))?;
     let mut gondola = sim::Gondola::new(config, seed, sim::BlimpState::on_floor(0.0, 0.0, 0.0));
     let start = Instant::now();
     let mut frames: Vec<RawFrame> = Vec::new();

@@ -22,7 +22,12 @@ const FRAME_MISSION: u8 = 2;
 /// The square's corners in flying order, counter-clockwise seen from above (x north up, y
 /// east right): north-east, north-west, south-west, south-east. Local NED, m.
 pub fn square_corners(height_m: f64) -> [[f64; 3]; 4] {
-    [[1.0, 1.0, -height_m], [1.0, -1.0, -height_m], [-1.0, -1.0, -height_m], [-1.0, 1.0, -height_m]]
+    [
+        [1.0, 1.0, -height_m],
+        [1.0, -1.0, -height_m],
+        [-1.0, -1.0, -height_m],
+        [-1.0, 1.0, -height_m],
+    ]
 }
 
 /// The built-in mission, as MISSION_ITEM_INT items in the local NED frame: takeoff, the four
@@ -47,17 +52,47 @@ pub fn paper_mission(laps: u32, height_m: f64) -> (Vec<RawItem>, Vec<u16>) {
         });
         seq
     };
-    push(FRAME_LOCAL_NED, NAV_TAKEOFF, [0.0; 4], [0.0, 0.0, -height_m]);
+    push(
+        FRAME_LOCAL_NED,
+        NAV_TAKEOFF,
+        [0.0; 4],
+        [0.0, 0.0, -height_m],
+    );
     let corners = square_corners(height_m);
-    let first = push(FRAME_LOCAL_NED, NAV_WAYPOINT, [0.0, 0.25, 0.0, f32::NAN], corners[0]);
+    let first = push(
+        FRAME_LOCAL_NED,
+        NAV_WAYPOINT,
+        [0.0, 0.25, 0.0, f32::NAN],
+        corners[0],
+    );
     for c in &corners[1..] {
-        push(FRAME_LOCAL_NED, NAV_WAYPOINT, [0.0, 0.25, 0.0, f32::NAN], *c);
+        push(
+            FRAME_LOCAL_NED,
+            NAV_WAYPOINT,
+            [0.0, 0.25, 0.0, f32::NAN],
+            *c,
+        );
     }
     if laps > 1 {
-        push(FRAME_MISSION, DO_JUMP, [f32::from(first), (laps - 1) as f32, 0.0, 0.0], [0.0; 3]);
+        push(
+            FRAME_MISSION,
+            DO_JUMP,
+            [f32::from(first), (laps - 1) as f32, 0.0, 0.0],
+            [0.0; 3],
+        );
     }
-    let close = push(FRAME_LOCAL_NED, NAV_WAYPOINT, [0.0, 0.25, 0.0, f32::NAN], corners[0]);
-    push(FRAME_LOCAL_NED, NAV_LAND, [0.0, 0.0, 0.0, f32::NAN], [corners[0][0], corners[0][1], 0.0]);
+    let close = push(
+        FRAME_LOCAL_NED,
+        NAV_WAYPOINT,
+        [0.0, 0.25, 0.0, f32::NAN],
+        corners[0],
+    );
+    push(
+        FRAME_LOCAL_NED,
+        NAV_LAND,
+        [0.0, 0.0, 0.0, f32::NAN],
+        [corners[0][0], corners[0][1], 0.0],
+    );
     (items, vec![first, close])
 }
 
@@ -80,9 +115,17 @@ pub struct ExperimentOptions {
 pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlightReport> {
     let wall = Instant::now();
     let mut sitl = Sitl::new(&opts.sitl)?;
-    let height = opts.sitl.config.settings.autopilot.guidance.takeoff_height_m;
+    let height = opts
+        .sitl
+        .config
+        .settings
+        .autopilot
+        .guidance
+        .takeoff_height_m;
     let (items, lap_seqs) = paper_mission(opts.laps, height);
-    sitl.vehicle_mut().load_plan(MissionType::Mission, StoredPlan::new(items)).map_err(|(seq, e)| anyhow::anyhow!("built-in mission rejected at item {seq}: {e:?}"))?;
+    sitl.vehicle_mut()
+        .load_plan(MissionType::Mission, StoredPlan::new(items))
+        .map_err(|(seq, e)| anyhow::anyhow!("built-in mission rejected at item {seq}: {e:?}"))?;
     let say = |t: Duration, text: &str| {
         if opts.progress {
             println!("[{:7.2} s] {text}", t.as_secs_f64());
@@ -101,7 +144,13 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
             match sitl.vehicle_mut().arm_and_start() {
                 Ok(()) => {
                     started = true;
-                    say(now, &format!("armed, mission started: take off to {height:.1} m, {} lap(s) of the 2 m square", opts.laps));
+                    say(
+                        now,
+                        &format!(
+                            "armed, mission started: take off to {height:.1} m, {} lap(s) of the 2 m square",
+                            opts.laps
+                        ),
+                    );
                 }
                 Err(why) => {
                     if why != last_refusal && now > Duration::from_secs(1) {
@@ -122,12 +171,26 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
                     if lap_seqs.contains(&seq) {
                         if lap > 0 {
                             let times = lap_times(&sitl.log, &lap_seqs);
-                            say(now, &format!("lap {lap} done in {:.1} s", times.last().copied().unwrap_or(0.0)));
+                            say(
+                                now,
+                                &format!(
+                                    "lap {lap} done in {:.1} s",
+                                    times.last().copied().unwrap_or(0.0)
+                                ),
+                            );
                         }
                         lap += 1;
                     }
                     let t = sitl.truth();
-                    say(now, &format!("reached item {seq} at ({:+.2}, {:+.2}) m, height {:.2} m", t.position_ned_m[0], t.position_ned_m[1], t.height_m()));
+                    say(
+                        now,
+                        &format!(
+                            "reached item {seq} at ({:+.2}, {:+.2}) m, height {:.2} m",
+                            t.position_ned_m[0],
+                            t.position_ned_m[1],
+                            t.height_m()
+                        ),
+                    );
                 }
                 VehicleEvent::Landed => {
                     say(now, "landed");
@@ -141,7 +204,10 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
             break;
         }
         if now.as_secs_f64() > opts.max_sim_time_s {
-            failure = Some(format!("mission not finished after {:.0} s of simulated time", opts.max_sim_time_s));
+            failure = Some(format!(
+                "mission not finished after {:.0} s of simulated time",
+                opts.max_sim_time_s
+            ));
             break;
         }
         pacer.wait(now, stop);
@@ -180,7 +246,9 @@ pub fn serve(opts: &SitlOptions, stop: &Arc<AtomicBool>, progress: bool) -> anyh
             if progress {
                 match ev {
                     VehicleEvent::Text(_, t) => println!("[{:7.2} s] {t}", now.as_secs_f64()),
-                    VehicleEvent::ModeChanged(m) => println!("[{:7.2} s] mode {}", now.as_secs_f64(), m.name()),
+                    VehicleEvent::ModeChanged(m) => {
+                        println!("[{:7.2} s] mode {}", now.as_secs_f64(), m.name())
+                    }
                     _ => {}
                 }
             }

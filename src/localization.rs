@@ -48,7 +48,12 @@ pub struct TruthNoise {
 
 impl Default for TruthNoise {
     fn default() -> Self {
-        Self { position_std_m: 0.04, yaw_std_rad: 1.5f64.to_radians(), outlier_probability: 0.01, outlier_size_m: 1.0 }
+        Self {
+            position_std_m: 0.04,
+            yaw_std_rad: 1.5f64.to_radians(),
+            outlier_probability: 0.01,
+            outlier_size_m: 1.0,
+        }
     }
 }
 
@@ -61,7 +66,10 @@ pub struct TruthLocalizer {
 impl TruthLocalizer {
     /// A truth source with the given noise and seed.
     pub fn new(noise: TruthNoise, seed: u64) -> Self {
-        Self { noise, rng: ChaCha8Rng::seed_from_u64(seed ^ 0x7275_7468) }
+        Self {
+            noise,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x7275_7468),
+        }
     }
 }
 
@@ -72,7 +80,9 @@ impl Localizer for TruthLocalizer {
 
     fn locate(&mut self, truth: &sim::BlimpState) -> Option<LocalizationFix> {
         let n = self.noise;
-        let gauss = |rng: &mut ChaCha8Rng, std: f64| Normal::new(0.0, std.max(0.0)).map_or(0.0, |d| d.sample(rng));
+        let gauss = |rng: &mut ChaCha8Rng, std: f64| {
+            Normal::new(0.0, std.max(0.0)).map_or(0.0, |d| d.sample(rng))
+        };
         let mut fix = LocalizationFix {
             x_m: truth.position_ned_m[0] + gauss(&mut self.rng, n.position_std_m),
             y_m: truth.position_ned_m[1] + gauss(&mut self.rng, n.position_std_m),
@@ -94,8 +104,15 @@ mod tests {
 
     #[test]
     fn truth_noise_has_the_configured_spread_and_is_seeded() {
-        let state = sim::BlimpState { position_ned_m: [1.0, -0.5, -1.8], yaw_rad: 3.1, ..Default::default() };
-        let noise = TruthNoise { outlier_probability: 0.0, ..TruthNoise::default() };
+        let state = sim::BlimpState {
+            position_ned_m: [1.0, -0.5, -1.8],
+            yaw_rad: 3.1,
+            ..Default::default()
+        };
+        let noise = TruthNoise {
+            outlier_probability: 0.0,
+            ..TruthNoise::default()
+        };
         let mut a = TruthLocalizer::new(noise, 7);
         let mut b = TruthLocalizer::new(noise, 7);
         let n = 4000;

@@ -15,7 +15,11 @@ use clap::{Parser, Subcommand};
 use link::endpoint::EndpointSpec;
 
 #[derive(Parser)]
-#[command(name = "blimp", version, about = "MAVLink autopilot bridge for miniature indoor blimps (GT-MAB), with a software-in-the-loop simulator")]
+#[command(
+    name = "blimp",
+    version,
+    about = "MAVLink autopilot bridge for miniature indoor blimps (GT-MAB), with a software-in-the-loop simulator"
+)]
 struct Cli {
     /// Configuration file (TOML); every section optional.
     #[arg(long, global = true)]
@@ -89,10 +93,15 @@ struct GondolaArgs {
     seed: u64,
 }
 
-
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_new(&cli.log).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"))).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_new(&cli.log)
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     match run(cli) {
         Ok(code) => code,
         Err(e) => {
@@ -105,7 +114,8 @@ fn main() -> ExitCode {
 fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
-    ctrlc::set_handler(move || s.store(true, Ordering::Relaxed)).context("installing the Ctrl-C handler")?;
+    ctrlc::set_handler(move || s.store(true, Ordering::Relaxed))
+        .context("installing the Ctrl-C handler")?;
     Ok(stop)
 }
 
@@ -118,7 +128,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let mavlink = if args.no_mavlink {
                 Vec::new()
             } else if args.mavlink.is_empty() {
-                vec!["udpout:127.0.0.1:14550".parse().map_err(anyhow::Error::msg)?, "udpout:127.0.0.1:14540".parse().map_err(anyhow::Error::msg)?]
+                vec![
+                    "udpout:127.0.0.1:14550"
+                        .parse()
+                        .map_err(anyhow::Error::msg)?,
+                    "udpout:127.0.0.1:14540"
+                        .parse()
+                        .map_err(anyhow::Error::msg)?,
+                ]
             } else {
                 args.mavlink
             };
@@ -127,31 +144,60 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 (None, true) => dirs::data_dir().map(|d| d.join("blimp").join("state")),
                 (None, false) => None,
             };
-            let speed = args.speed.unwrap_or(if args.serve { Speed::Factor(1.0) } else { Speed::Max });
-            let sitl = SitlOptions { config, seed: args.seed, speed, mavlink, tlog: args.tlog, state_dir, start: (0.0, 0.0, 0.0) };
+            let speed = args.speed.unwrap_or(if args.serve {
+                Speed::Factor(1.0)
+            } else {
+                Speed::Max
+            });
+            let sitl = SitlOptions {
+                config,
+                seed: args.seed,
+                speed,
+                mavlink,
+                tlog: args.tlog,
+                state_dir,
+                start: (0.0, 0.0, 0.0),
+            };
             if args.serve {
                 if !args.quiet {
-                    println!("serving: simulated blimp disarmed on the floor, waiting for a ground station (Ctrl-C to stop)");
+                    println!(
+                        "serving: simulated blimp disarmed on the floor, waiting for a ground station (Ctrl-C to stop)"
+                    );
                 }
                 experiment::serve(&sitl, &stop, !args.quiet)?;
                 return Ok(ExitCode::SUCCESS);
             }
             let laps = args.laps.max(1);
-            let opts = ExperimentOptions { sitl, laps, out_dir: args.out.clone(), max_sim_time_s: args.max_time.unwrap_or(150.0 * f64::from(laps) + 60.0), progress: !args.quiet };
+            let opts = ExperimentOptions {
+                sitl,
+                laps,
+                out_dir: args.out.clone(),
+                max_sim_time_s: args.max_time.unwrap_or(150.0 * f64::from(laps) + 60.0),
+                progress: !args.quiet,
+            };
             let report = experiment::run(&opts, &stop)?;
             println!("\n{}", report.markdown());
             println!("report written to {}", args.out.display());
             Ok(if report.success {
                 ExitCode::SUCCESS
             } else {
-                eprintln!("mission failed: {}", report.failure.as_deref().unwrap_or("unknown"));
+                eprintln!(
+                    "mission failed: {}",
+                    report.failure.as_deref().unwrap_or("unknown")
+                );
                 ExitCode::from(2)
             })
         }
         Command::Gondola(args) => {
             let stop = stop_flag()?;
             println!("gondola emulator on {} (Ctrl-C to stop)", args.link);
-            blimp::emulator::run(&args.link, config.sim, args.seed, &stop, Duration::from_millis(2))?;
+            blimp::emulator::run(
+                &args.link,
+                config.sim,
+                args.seed,
+                &stop,
+                Duration::from_millis(2),
+            )?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench(args) => {

@@ -41,18 +41,35 @@ pub struct FlightLog {
 impl FlightLog {
     /// The samples as CSV: time, true pose, estimate, fix, motor commands.
     pub fn csv(&self) -> String {
-        let mut s = String::from("t_s,armed,x_m,y_m,z_m,yaw_rad,est_x_m,est_y_m,est_z_m,est_yaw_rad,est_vx_mps,est_vy_mps,est_vz_mps,fix_x_m,fix_y_m,fix_yaw_rad,left,right,vertical_1,vertical_2\n");
+        let mut s = String::from(
+            "t_s,armed,x_m,y_m,z_m,yaw_rad,est_x_m,est_y_m,est_z_m,est_yaw_rad,est_vx_mps,est_vy_mps,est_vz_mps,fix_x_m,fix_y_m,fix_yaw_rad,left,right,vertical_1,vertical_2\n",
+        );
         for p in &self.samples {
             let e = &p.estimate;
             let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.4}"));
             let _ = writeln!(
                 s,
                 "{:.4},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{},{},{:.3},{:.3},{:.3},{:.3}",
-                p.t_s, u8::from(p.armed), p.truth_ned_m[0], p.truth_ned_m[1], p.truth_ned_m[2], p.truth_yaw_rad,
-                e.position_ned_m[0], e.position_ned_m[1], e.position_ned_m[2], e.yaw_rad,
-                e.velocity_ned_mps[0], e.velocity_ned_mps[1], e.velocity_ned_mps[2],
-                opt(p.fix_xy_m.map(|f| f[0])), opt(p.fix_xy_m.map(|f| f[1])), opt(p.fix_yaw_rad),
-                p.controls[0], p.controls[1], p.controls[2], p.controls[3]
+                p.t_s,
+                u8::from(p.armed),
+                p.truth_ned_m[0],
+                p.truth_ned_m[1],
+                p.truth_ned_m[2],
+                p.truth_yaw_rad,
+                e.position_ned_m[0],
+                e.position_ned_m[1],
+                e.position_ned_m[2],
+                e.yaw_rad,
+                e.velocity_ned_mps[0],
+                e.velocity_ned_mps[1],
+                e.velocity_ned_mps[2],
+                opt(p.fix_xy_m.map(|f| f[0])),
+                opt(p.fix_xy_m.map(|f| f[1])),
+                opt(p.fix_yaw_rad),
+                p.controls[0],
+                p.controls[1],
+                p.controls[2],
+                p.controls[3]
             );
         }
         s
@@ -91,7 +108,13 @@ impl Stat {
         let mut sorted = values.to_vec();
         sorted.sort_by(|a, b| a.total_cmp(b));
         let pct = |p: f64| sorted[((p * (n - 1) as f64).round() as usize).min(n - 1)];
-        Self { mean, std: var.sqrt(), median: pct(0.5), p95: pct(0.95), n }
+        Self {
+            mean,
+            std: var.sqrt(),
+            median: pct(0.5),
+            p95: pct(0.95),
+            n,
+        }
     }
 }
 
@@ -157,11 +180,21 @@ pub struct PaperTableII {
 }
 
 /// The paper's values.
-pub const PAPER: PaperTableII = PaperTableII { horizontal_cm: 17.8, height_cm: 3.8, three_d_cm: 19.8, heading_deg: 2.55, lap_s: 55.0 };
+pub const PAPER: PaperTableII = PaperTableII {
+    horizontal_cm: 17.8,
+    height_cm: 3.8,
+    three_d_cm: 19.8,
+    heading_deg: 2.55,
+    lap_s: 55.0,
+};
 
 /// Computes Table II over the samples in flight.
 pub fn table_ii(log: &FlightLog) -> TableII {
-    let flying: Vec<&Sample> = log.samples.iter().filter(|s| s.armed && -s.truth_ned_m[2] > 0.5).collect();
+    let flying: Vec<&Sample> = log
+        .samples
+        .iter()
+        .filter(|s| s.armed && -s.truth_ned_m[2] > 0.5)
+        .collect();
     let col = |f: &dyn Fn(&Sample) -> f64| flying.iter().map(|s| f(s)).collect::<Vec<f64>>();
     let dx = |s: &Sample| s.estimate.position_ned_m[0] - s.truth_ned_m[0];
     let dy = |s: &Sample| s.estimate.position_ned_m[1] - s.truth_ned_m[1];
@@ -171,15 +204,26 @@ pub fn table_ii(log: &FlightLog) -> TableII {
         y_m: Stat::of(&col(&|s| dy(s).abs())),
         horizontal_m: Stat::of(&col(&|s| dx(s).hypot(dy(s)))),
         height_m: Stat::of(&col(&|s| dz(s).abs())),
-        three_d_m: Stat::of(&col(&|s| (dx(s).powi(2) + dy(s).powi(2) + dz(s).powi(2)).sqrt())),
-        heading_deg: Stat::of(&col(&|s| wrap_pi(s.estimate.yaw_rad - s.truth_yaw_rad).abs().to_degrees())),
+        three_d_m: Stat::of(&col(&|s| {
+            (dx(s).powi(2) + dy(s).powi(2) + dz(s).powi(2)).sqrt()
+        })),
+        heading_deg: Stat::of(&col(&|s| {
+            wrap_pi(s.estimate.yaw_rad - s.truth_yaw_rad)
+                .abs()
+                .to_degrees()
+        })),
     }
 }
 
 /// Lap times from the arrival times at the lap's first waypoint (`lap_seqs`: the sequence
 /// numbers that mark the start/end of a lap).
 pub fn lap_times(log: &FlightLog, lap_seqs: &[u16]) -> Vec<f64> {
-    let marks: Vec<f64> = log.reached.iter().filter(|(_, s)| lap_seqs.contains(s)).map(|(t, _)| *t).collect();
+    let marks: Vec<f64> = log
+        .reached
+        .iter()
+        .filter(|(_, s)| lap_seqs.contains(s))
+        .map(|(t, _)| *t)
+        .collect();
     marks.windows(2).map(|w| w[1] - w[0]).collect()
 }
 
@@ -189,22 +233,76 @@ impl FlightReport {
         let t = &self.table_ii;
         let mut s = String::new();
         let _ = writeln!(s, "# blimp sim: flight report\n");
-        let _ = writeln!(s, "- result: **{}**{}", if self.success { "mission complete" } else { "FAILED" }, self.failure.as_ref().map(|f| format!(" ({f})")).unwrap_or_default());
-        let _ = writeln!(s, "- localization: `{}`, seed {}, laps {}", self.localization, self.seed, self.laps);
-        let _ = writeln!(s, "- flight time {:.1} s simulated, {:.1} s wall clock", self.flight_time_s, self.wall_time_s);
-        let laps: Vec<String> = self.lap_times_s.iter().map(|l| format!("{l:.1} s")).collect();
-        let _ = writeln!(s, "- lap times: {} (paper: {:.0} s)\n", if laps.is_empty() { "-".into() } else { laps.join(", ") }, self.paper_table_ii.lap_s);
+        let _ = writeln!(
+            s,
+            "- result: **{}**{}",
+            if self.success {
+                "mission complete"
+            } else {
+                "FAILED"
+            },
+            self.failure
+                .as_ref()
+                .map(|f| format!(" ({f})"))
+                .unwrap_or_default()
+        );
+        let _ = writeln!(
+            s,
+            "- localization: `{}`, seed {}, laps {}",
+            self.localization, self.seed, self.laps
+        );
+        let _ = writeln!(
+            s,
+            "- flight time {:.1} s simulated, {:.1} s wall clock",
+            self.flight_time_s, self.wall_time_s
+        );
+        let laps: Vec<String> = self
+            .lap_times_s
+            .iter()
+            .map(|l| format!("{l:.1} s"))
+            .collect();
+        let _ = writeln!(
+            s,
+            "- lap times: {} (paper: {:.0} s)\n",
+            if laps.is_empty() {
+                "-".into()
+            } else {
+                laps.join(", ")
+            },
+            self.paper_table_ii.lap_s
+        );
         let _ = writeln!(s, "## Localization error in flight (Table II)\n");
         let _ = writeln!(s, "| error | mean | std | median | p95 | paper mean |");
         let _ = writeln!(s, "|---|---|---|---|---|---|");
-        let cm = |st: &Stat| (st.mean * 100.0, st.std * 100.0, st.median * 100.0, st.p95 * 100.0);
+        let cm = |st: &Stat| {
+            (
+                st.mean * 100.0,
+                st.std * 100.0,
+                st.median * 100.0,
+                st.p95 * 100.0,
+            )
+        };
         let p = &self.paper_table_ii;
-        for (name, st, paper) in [("x (cm)", &t.x_m, None), ("y (cm)", &t.y_m, None), ("2D (cm)", &t.horizontal_m, Some(p.horizontal_cm)), ("height (cm)", &t.height_m, Some(p.height_cm)), ("3D (cm)", &t.three_d_m, Some(p.three_d_cm))] {
+        for (name, st, paper) in [
+            ("x (cm)", &t.x_m, None),
+            ("y (cm)", &t.y_m, None),
+            ("2D (cm)", &t.horizontal_m, Some(p.horizontal_cm)),
+            ("height (cm)", &t.height_m, Some(p.height_cm)),
+            ("3D (cm)", &t.three_d_m, Some(p.three_d_cm)),
+        ] {
             let (m, sd, med, p95) = cm(st);
-            let _ = writeln!(s, "| {name} | {m:.2} | {sd:.2} | {med:.2} | {p95:.2} | {} |", paper.map_or("-".into(), |v| format!("{v:.1}")));
+            let _ = writeln!(
+                s,
+                "| {name} | {m:.2} | {sd:.2} | {med:.2} | {p95:.2} | {} |",
+                paper.map_or("-".into(), |v| format!("{v:.1}"))
+            );
         }
         let h = &t.heading_deg;
-        let _ = writeln!(s, "| heading (deg) | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |", h.mean, h.std, h.median, h.p95, p.heading_deg);
+        let _ = writeln!(
+            s,
+            "| heading (deg) | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
+            h.mean, h.std, h.median, h.p95, p.heading_deg
+        );
         let _ = writeln!(s, "\n{} samples in flight.\n", t.three_d_m.n);
         let _ = writeln!(s, "## Waypoint arrivals\n");
         let _ = writeln!(s, "| item | time (s) |\n|---|---|");
@@ -215,7 +313,12 @@ impl FlightReport {
     }
 
     /// Writes `report.md`, `report.json` and `trajectory.png` into `dir`.
-    pub fn write(&self, dir: &Path, log: &FlightLog, waypoints_ned_m: &[[f64; 3]]) -> anyhow::Result<()> {
+    pub fn write(
+        &self,
+        dir: &Path,
+        log: &FlightLog,
+        waypoints_ned_m: &[[f64; 3]],
+    ) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         std::fs::write(dir.join("report.md"), self.markdown()).context("writing report.md")?;
         let json = serde_json::to_string_pretty(self).context("serialising report")?;
@@ -241,7 +344,10 @@ mod tests {
 
     #[test]
     fn laps_from_arrivals() {
-        let log = FlightLog { samples: vec![], reached: vec![(10.0, 1), (20.0, 2), (60.0, 1), (120.0, 6)] };
+        let log = FlightLog {
+            samples: vec![],
+            reached: vec![(10.0, 1), (20.0, 2), (60.0, 1), (120.0, 6)],
+        };
         assert_eq!(lap_times(&log, &[1, 6]), vec![50.0, 60.0]);
     }
 }

@@ -44,7 +44,9 @@ impl std::str::FromStr for Speed {
         }
         match s.parse::<f64>() {
             Ok(f) if f > 0.0 && f.is_finite() => Ok(Speed::Factor(f)),
-            _ => Err(format!("speed must be a positive number or `max`, got {s:?}")),
+            _ => Err(format!(
+                "speed must be a positive number or `max`, got {s:?}"
+            )),
         }
     }
 }
@@ -96,7 +98,10 @@ impl Sitl {
         let cfg = &opts.config;
         let mut settings = cfg.settings.clone();
         let store = match &opts.state_dir {
-            Some(dir) => Some(StateDir::open(dir).with_context(|| format!("opening state directory {}", dir.display()))?),
+            Some(dir) => Some(
+                StateDir::open(dir)
+                    .with_context(|| format!("opening state directory {}", dir.display()))?,
+            ),
             None => None,
         };
         if let Some(store) = &store {
@@ -124,12 +129,24 @@ impl Sitl {
                 }
             }
         }
-        let mut gcs = GcsLinks::open(&opts.mavlink, cfg.vehicle.system_id, cfg.vehicle.component_id).context("opening MAVLink endpoints")?;
+        let mut gcs = GcsLinks::open(
+            &opts.mavlink,
+            cfg.vehicle.system_id,
+            cfg.vehicle.component_id,
+        )
+        .context("opening MAVLink endpoints")?;
         if let Some(path) = &opts.tlog {
-            gcs.set_tlog(TlogWriter::create(path).with_context(|| format!("creating tlog {}", path.display()))?);
+            gcs.set_tlog(
+                TlogWriter::create(path)
+                    .with_context(|| format!("creating tlog {}", path.display()))?,
+            );
         }
         let (x, y, yaw) = opts.start;
-        let gondola = sim::Gondola::new(cfg.sim.clone(), opts.seed, sim::BlimpState::on_floor(x, y, yaw));
+        let gondola = sim::Gondola::new(
+            cfg.sim.clone(),
+            opts.seed,
+            sim::BlimpState::on_floor(x, y, yaw),
+        );
         Ok(Self {
             gondola,
             pipe_to_gondola: FrameDecoder::new(),
@@ -193,13 +210,23 @@ impl Sitl {
         let truth = *self.gondola.truth();
         let fix = self.localizer.locate(&truth);
         let height = self.client.laser_height_m(now);
-        let accepted = self.estimator.update(now, Fix { xy_m: fix.map(|f| [f.x_m, f.y_m]), yaw_rad: fix.map(|f| f.yaw_rad), height_m: height });
+        let accepted = self.estimator.update(
+            now,
+            Fix {
+                xy_m: fix.map(|f| [f.x_m, f.y_m]),
+                yaw_rad: fix.map(|f| f.yaw_rad),
+                height_m: height,
+            },
+        );
         if accepted[0] && accepted[1] {
             self.last_fix_at = Some(now);
         }
         let pose = self.estimator.estimate(now);
         let timeout = self.vehicle.settings().failsafe.localization_timeout_s;
-        let pose_valid = self.estimator.initialised() && self.last_fix_at.is_some_and(|t| now.saturating_sub(t).as_secs_f64() <= timeout);
+        let pose_valid = self.estimator.initialised()
+            && self
+                .last_fix_at
+                .is_some_and(|t| now.saturating_sub(t).as_secs_f64() <= timeout);
         let (roll, pitch) = self.client.tilt_rad().unwrap_or((0.0, 0.0));
         let gyro = self.client.gyro().unwrap_or_default();
         let input = StepInput {
@@ -215,11 +242,17 @@ impl Sitl {
             gondola_online: self.client.online(now),
         };
         // 3. GCS traffic, then one control step.
-        self.gcs.poll(now, &mut self.vehicle).context("reading MAVLink endpoints")?;
+        self.gcs
+            .poll(now, &mut self.vehicle)
+            .context("reading MAVLink endpoints")?;
         let controls = self.vehicle.step(now, &input);
         // 4. Motor command over the gondola link.
         let cmd = self.client.command(now, controls);
-        let header = MavHeader { system_id: u32::from(self.vehicle.config().system_id), component_id: self.vehicle.config().component_id, sequence: self.bridge_seq };
+        let header = MavHeader {
+            system_id: u32::from(self.vehicle.config().system_id),
+            component_id: self.vehicle.config().component_id,
+            sequence: self.bridge_seq,
+        };
         self.bridge_seq = self.bridge_seq.wrapping_add(1);
         self.pipe_to_gondola.push(&encode(header, &cmd));
         while let Some(frame) = self.pipe_to_gondola.next_frame() {
@@ -252,7 +285,9 @@ impl Sitl {
         let Some(store) = &self.store else { return };
         let result = match ev {
             VehicleEvent::PlanChanged(t) => store.save_plan(*t, self.vehicle.missions().plan(*t)),
-            VehicleEvent::ParamsChanged => store.save_params(&params::snapshot(self.vehicle.settings())),
+            VehicleEvent::ParamsChanged => {
+                store.save_params(&params::snapshot(self.vehicle.settings()))
+            }
             _ => Ok(()),
         };
         if let Err(e) = result {
@@ -278,14 +313,19 @@ pub struct Pacer {
 impl Pacer {
     /// Starts pacing now at simulated time `sim_now`.
     pub fn new(speed: Speed, sim_now: Duration) -> Self {
-        Self { speed, start_wall: Instant::now(), start_sim: sim_now }
+        Self {
+            speed,
+            start_wall: Instant::now(),
+            start_sim: sim_now,
+        }
     }
 
     /// Sleeps until the wall clock catches up with `sim_now` (or returns at once at max speed,
     /// or if `stop` is set).
     pub fn wait(&self, sim_now: Duration, stop: &Arc<AtomicBool>) {
         let Speed::Factor(f) = self.speed else { return };
-        let target = self.start_wall + Duration::from_secs_f64(sim_now.saturating_sub(self.start_sim).as_secs_f64() / f);
+        let target = self.start_wall
+            + Duration::from_secs_f64(sim_now.saturating_sub(self.start_sim).as_secs_f64() / f);
         let now = Instant::now();
         if target > now && !stop.load(Ordering::Relaxed) {
             std::thread::sleep(target - now);

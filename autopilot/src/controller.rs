@@ -504,8 +504,13 @@ impl Autopilot {
         // blimp never turns away from the target.
         let v = pose.velocity_ned_mps;
         let cross_mps = -v[0] * bearing.sin() + v[1] * bearing.cos();
-        let v_aim = self.cruise_speed_mps().min(g.approach_gain_per_s * distance_m).max(0.02);
-        let drift_correction = (-g.drift_gain * cross_mps).atan2(v_aim).clamp(-g.max_drift_correction_rad, g.max_drift_correction_rad);
+        let v_aim = self
+            .cruise_speed_mps()
+            .min(g.approach_gain_per_s * distance_m)
+            .max(0.02);
+        let drift_correction = (-g.drift_gain * cross_mps)
+            .atan2(v_aim)
+            .clamp(-g.max_drift_correction_rad, g.max_drift_correction_rad);
         let yaw_sp = if near || distance_m < 1e-3 {
             station_yaw.unwrap_or(pose.yaw_rad)
         } else {
@@ -524,13 +529,17 @@ impl Autopilot {
         // Rate of -along: the velocity component towards the target.
         let (ub_n, ub_e) = (bearing.cos(), bearing.sin());
         let closing_mps = pose.velocity_ned_mps[0] * ub_n + pose.velocity_ned_mps[1] * ub_e;
-        let d = self.distance.update_with_rate(0.0, -along_m, closing_mps, dt_s, fwd_sat);
+        let d = self
+            .distance
+            .update_with_rate(0.0, -along_m, closing_mps, dt_s, fwd_sat);
         let fade = fade(heading_error.abs(), g.fade_start_rad, g.fade_end_rad);
         let mut forward = if near { d.output } else { d.output * fade };
         // Speed governor: cap the forward force so the blimp cruises at the cruise speed.
         let v_fwd = pose.velocity_ned_mps[0] * pose.yaw_rad.cos()
             + pose.velocity_ned_mps[1] * pose.yaw_rad.sin();
-        let v_max = self.cruise_speed_mps().min(g.approach_gain_per_s * distance_m);
+        let v_max = self
+            .cruise_speed_mps()
+            .min(g.approach_gain_per_s * distance_m);
         let cap = g.speed_gain_n_per_mps * (v_max - v_fwd);
         self.governor_limited = forward > cap;
         if forward > cap {
@@ -545,8 +554,14 @@ impl Autopilot {
         let h = self
             .height
             .update(-position[2], pose.height_m(), dt_s, sat.up);
-        let yaw_sp = if self.horizontal_inhibit { station_yaw.unwrap_or(pose.yaw_rad) } else { yaw_sp };
-        let yaw = self.heading.update_with_rate(yaw_sp, pose.yaw_rad, pose.yaw_rate_radps, dt_s, sat.yaw);
+        let yaw_sp = if self.horizontal_inhibit {
+            station_yaw.unwrap_or(pose.yaw_rad)
+        } else {
+            yaw_sp
+        };
+        let yaw =
+            self.heading
+                .update_with_rate(yaw_sp, pose.yaw_rad, pose.yaw_rate_radps, dt_s, sat.yaw);
         out.distance_terms = d;
         out.height_terms = h;
         out.heading_terms = yaw;

@@ -106,7 +106,13 @@ impl Pid {
         dt_s: f64,
         saturation: Saturation,
     ) -> PidOutput {
-        self.update_inner(setpoint, measurement, Some(measurement_rate), dt_s, saturation)
+        self.update_inner(
+            setpoint,
+            measurement,
+            Some(measurement_rate),
+            dt_s,
+            saturation,
+        )
     }
 
     fn update_inner(
@@ -248,7 +254,11 @@ mod tests {
 
     #[test]
     fn supplied_rate_replaces_the_finite_difference() {
-        let mut pid = Pid::new(PidConfig { kp: 0.0, ki: 0.0, ..cfg() });
+        let mut pid = Pid::new(PidConfig {
+            kp: 0.0,
+            ki: 0.0,
+            ..cfg()
+        });
         pid.update(0.0, 0.0, 0.1, Saturation::default());
         // The measurement jumped (noise), but the filter says it is still: no kick.
         let out = pid.update_with_rate(0.0, 0.3, 0.0, 0.1, Saturation::default());

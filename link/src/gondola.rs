@@ -58,7 +58,11 @@ pub struct GondolaLinkConfig {
 
 impl Default for GondolaLinkConfig {
     fn default() -> Self {
-        Self { silence_timeout_s: 1.5, laser_timeout_s: 0.3, component_id: 1 }
+        Self {
+            silence_timeout_s: 1.5,
+            laser_timeout_s: 0.3,
+            component_id: 1,
+        }
     }
 }
 
@@ -108,7 +112,7 @@ impl GondolaClient {
                     self.ignored += 1;
                     return;
                 }
-                                let min_m = f64::from(d.min_distance) / 100.0;
+                let min_m = f64::from(d.min_distance) / 100.0;
                 let max_m = f64::from(d.max_distance) / 100.0;
                 self.laser_limits_m = Some((min_m, max_m));
                 // UINT16_MAX means "unknown"; below the minimum range means the gondola is on
@@ -118,15 +122,26 @@ impl GondolaClient {
                     return;
                 }
                 let range_m = if range_m < min_m { 0.0 } else { range_m };
-                self.laser = Some(LaserReading { range_m, received: now });
+                self.laser = Some(LaserReading {
+                    range_m,
+                    received: now,
+                });
             }
             MavMessage::BATTERY_STATUS(b) => {
-                let cells: Vec<u16> = b.voltages.iter().copied().filter(|v| *v != u16::MAX).collect();
+                let cells: Vec<u16> = b
+                    .voltages
+                    .iter()
+                    .copied()
+                    .filter(|v| *v != u16::MAX)
+                    .collect();
                 if !cells.is_empty() {
-                    self.battery.voltage_v = Some(cells.iter().map(|v| f64::from(*v)).sum::<f64>() / 1000.0);
+                    self.battery.voltage_v =
+                        Some(cells.iter().map(|v| f64::from(*v)).sum::<f64>() / 1000.0);
                 }
-                self.battery.current_a = (b.current_battery >= 0).then(|| f64::from(b.current_battery) / 100.0);
-                self.battery.remaining_pct = (b.battery_remaining >= 0).then_some(b.battery_remaining as u8);
+                self.battery.current_a =
+                    (b.current_battery >= 0).then(|| f64::from(b.current_battery) / 100.0);
+                self.battery.remaining_pct =
+                    (b.battery_remaining >= 0).then_some(b.battery_remaining as u8);
             }
             MavMessage::SYS_STATUS(s) => {
                 if s.voltage_battery != u16::MAX && self.battery.voltage_v.is_none() {
@@ -137,7 +152,11 @@ impl GondolaClient {
                 }
             }
             MavMessage::SCALED_IMU(imu) => {
-                self.specific_force_g = Some([f64::from(imu.xacc) / 1000.0, f64::from(imu.yacc) / 1000.0, f64::from(imu.zacc) / 1000.0]);
+                self.specific_force_g = Some([
+                    f64::from(imu.xacc) / 1000.0,
+                    f64::from(imu.yacc) / 1000.0,
+                    f64::from(imu.zacc) / 1000.0,
+                ]);
                 self.gyro = Some(Gyro {
                     p_radps: f64::from(imu.xgyro) / 1000.0,
                     q_radps: f64::from(imu.ygyro) / 1000.0,
@@ -150,12 +169,14 @@ impl GondolaClient {
 
     /// The gondola has sent something recently.
     pub fn online(&self, now: Duration) -> bool {
-        self.last_message.is_some_and(|t| now.saturating_sub(t).as_secs_f64() <= self.config.silence_timeout_s)
+        self.last_message
+            .is_some_and(|t| now.saturating_sub(t).as_secs_f64() <= self.config.silence_timeout_s)
     }
 
     /// The last laser reading if it is fresh.
     pub fn laser(&self, now: Duration) -> Option<LaserReading> {
-        self.laser.filter(|l| now.saturating_sub(l.received).as_secs_f64() <= self.config.laser_timeout_s)
+        self.laser
+            .filter(|l| now.saturating_sub(l.received).as_secs_f64() <= self.config.laser_timeout_s)
     }
 
     /// The last laser reading, fresh or not.
@@ -210,7 +231,11 @@ impl GondolaClient {
         let (target_system, target_component) = self.gondola.unwrap_or((0, 0));
         let mut c = [0.0f32; 8];
         for (slot, v) in c.iter_mut().zip(controls) {
-            *slot = if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 };
+            *slot = if v.is_finite() {
+                v.clamp(-1.0, 1.0)
+            } else {
+                0.0
+            };
         }
         MavMessage::SET_ACTUATOR_CONTROL_TARGET(SET_ACTUATOR_CONTROL_TARGET_DATA {
             time_usec: now.as_micros() as u64,
@@ -228,7 +253,11 @@ mod tests {
     use mavlink::dialects::common::{DISTANCE_SENSOR_DATA, MavDistanceSensor};
 
     fn hdr() -> MavHeader {
-        MavHeader { system_id: 1, component_id: 158, sequence: 0 }
+        MavHeader {
+            system_id: 1,
+            component_id: 158,
+            sequence: 0,
+        }
     }
 
     fn laser_msg(cm: u16) -> MavMessage {
@@ -252,13 +281,19 @@ mod tests {
     fn laser_readings_expire_and_unknown_is_not_a_reading() {
         let mut g = GondolaClient::new(GondolaLinkConfig::default());
         g.handle_message(Duration::from_secs(1), &hdr(), &laser_msg(180));
-        assert_eq!(g.laser(Duration::from_millis(1100)).map(|l| l.range_m), Some(1.8));
+        assert_eq!(
+            g.laser(Duration::from_millis(1100)).map(|l| l.range_m),
+            Some(1.8)
+        );
         assert_eq!(g.laser(Duration::from_secs(2)), None, "stale");
         g.handle_message(Duration::from_secs(3), &hdr(), &laser_msg(u16::MAX));
         assert_eq!(g.laser(Duration::from_secs(3)), None);
         // Below the minimum range: on the floor.
         g.handle_message(Duration::from_secs(4), &hdr(), &laser_msg(0));
-        assert_eq!(g.laser(Duration::from_secs(4)).map(|l| l.range_m), Some(0.0));
+        assert_eq!(
+            g.laser(Duration::from_secs(4)).map(|l| l.range_m),
+            Some(0.0)
+        );
         assert!(g.online(Duration::from_secs(3)));
         assert!(!g.online(Duration::from_secs(10)));
     }
@@ -266,7 +301,9 @@ mod tests {
     #[test]
     fn commands_are_clamped_and_nan_safe() {
         let g = GondolaClient::new(GondolaLinkConfig::default());
-        let MavMessage::SET_ACTUATOR_CONTROL_TARGET(m) = g.command(Duration::ZERO, [2.0, -3.0, f32::NAN, 0.5]) else {
+        let MavMessage::SET_ACTUATOR_CONTROL_TARGET(m) =
+            g.command(Duration::ZERO, [2.0, -3.0, f32::NAN, 0.5])
+        else {
             panic!("wrong message");
         };
         assert_eq!(&m.controls[..4], &[1.0, -1.0, 0.0, 0.5]);

@@ -52,9 +52,25 @@ pub struct GcsLinks {
 
 impl GcsLinks {
     /// Opens every endpoint. The vehicle's own ids are used in the headers it sends.
-    pub fn open(specs: &[EndpointSpec], system_id: u8, component_id: u8) -> Result<Self, RouterError> {
-        let endpoints = specs.iter().map(Endpoint::open).collect::<Result<Vec<_>, _>>()?;
-        Ok(Self { endpoints, tlog: None, system_id, component_id, sequence: 0, stats: RouterStats::default(), gcs_seen: BTreeMap::new(), frames: Vec::new() })
+    pub fn open(
+        specs: &[EndpointSpec],
+        system_id: u8,
+        component_id: u8,
+    ) -> Result<Self, RouterError> {
+        let endpoints = specs
+            .iter()
+            .map(Endpoint::open)
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            endpoints,
+            tlog: None,
+            system_id,
+            component_id,
+            sequence: 0,
+            stats: RouterStats::default(),
+            gcs_seen: BTreeMap::new(),
+            frames: Vec::new(),
+        })
     }
 
     /// Writes every frame sent and received to `tlog` from now on.
@@ -118,7 +134,12 @@ impl GcsLinks {
                     }
                     Err(_) => {
                         self.stats.undecodable += 1;
-                        if let Some(ack) = unsupported_command_ack(frame, self.system_id, self.component_id, self.sequence) {
+                        if let Some(ack) = unsupported_command_ack(
+                            frame,
+                            self.system_id,
+                            self.component_id,
+                            self.sequence,
+                        ) {
                             self.sequence = self.sequence.wrapping_add(1);
                             self.log(&ack);
                             for e in &mut self.endpoints {
@@ -144,7 +165,11 @@ impl GcsLinks {
 
     /// Sends one message from the vehicle to every endpoint.
     pub fn send(&mut self, msg: &MavMessage) -> Result<(), RouterError> {
-        let header = MavHeader { system_id: u32::from(self.system_id), component_id: self.component_id, sequence: self.sequence };
+        let header = MavHeader {
+            system_id: u32::from(self.system_id),
+            component_id: self.component_id,
+            sequence: self.sequence,
+        };
         self.sequence = self.sequence.wrapping_add(1);
         let bytes = encode(header, msg);
         self.log(&bytes);
@@ -171,7 +196,9 @@ impl GcsLinks {
 
     fn log(&mut self, bytes: &[u8]) {
         if let Some(t) = &mut self.tlog {
-            let us = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64);
+            let us = SystemTime::now()
+                .duration_since(UNIX_EPOCH)
+                .map_or(0, |d| d.as_micros() as u64);
             if let Err(e) = t.write(us, bytes) {
                 tracing::warn!("tlog write failed, logging stopped: {e}");
                 self.tlog = None;
@@ -182,7 +209,12 @@ impl GcsLinks {
 
 /// A COMMAND_LONG or COMMAND_INT whose command the dialect does not know cannot be decoded,
 /// so its COMMAND_ACK (MAV_RESULT_UNSUPPORTED) is built from the raw payload here.
-pub fn unsupported_command_ack(frame: &RawFrame, system_id: u8, component_id: u8, sequence: u8) -> Option<Vec<u8>> {
+pub fn unsupported_command_ack(
+    frame: &RawFrame,
+    system_id: u8,
+    component_id: u8,
+    sequence: u8,
+) -> Option<Vec<u8>> {
     const COMMAND_INT: u32 = 75;
     const COMMAND_LONG: u32 = 76;
     const COMMAND_ACK: u32 = 77;
@@ -205,7 +237,15 @@ pub fn unsupported_command_ack(frame: &RawFrame, system_id: u8, component_id: u8
     ack[2] = 3; // MAV_RESULT_UNSUPPORTED
     ack[8] = frame.system_id;
     ack[9] = frame.component_id;
-    let mut bytes = vec![0xFD, ack.len() as u8, 0, 0, sequence, system_id, component_id];
+    let mut bytes = vec![
+        0xFD,
+        ack.len() as u8,
+        0,
+        0,
+        sequence,
+        system_id,
+        component_id,
+    ];
     bytes.extend_from_slice(&COMMAND_ACK.to_le_bytes()[..3]);
     bytes.extend_from_slice(&ack);
     let crc = mavlink::calculate_crc(&bytes[1..], COMMAND_ACK_CRC_EXTRA);

@@ -56,8 +56,14 @@ const PARAMS_FILE: &str = "params.json";
 impl StateDir {
     /// Opens (and creates) a state directory.
     pub fn open(root: &Path) -> Result<Self, StoreError> {
-        fs::create_dir_all(root).map_err(|source| StoreError::Io { action: "creating", path: root.to_path_buf(), source })?;
-        Ok(Self { root: root.to_path_buf() })
+        fs::create_dir_all(root).map_err(|source| StoreError::Io {
+            action: "creating",
+            path: root.to_path_buf(),
+            source,
+        })?;
+        Ok(Self {
+            root: root.to_path_buf(),
+        })
     }
 
     /// The directory.
@@ -68,10 +74,16 @@ impl StateDir {
     /// Writes `bytes` to `name` atomically.
     pub fn write_atomic(&self, name: &str, bytes: &[u8]) -> Result<(), StoreError> {
         let path = self.root.join(name);
-        let tmp = self.root.join(format!(".{name}.tmp-{}", std::process::id()));
+        let tmp = self
+            .root
+            .join(format!(".{name}.tmp-{}", std::process::id()));
         let io = |action: &'static str, p: &Path| {
             let p = p.to_path_buf();
-            move |source| StoreError::Io { action, path: p, source }
+            move |source| StoreError::Io {
+                action,
+                path: p,
+                source,
+            }
         };
         let mut f = fs::File::create(&tmp).map_err(io("creating", &tmp))?;
         f.write_all(bytes).map_err(io("writing", &tmp))?;
@@ -84,20 +96,39 @@ impl StateDir {
         Ok(())
     }
 
-    fn read_json<T: serde::de::DeserializeOwned>(&self, name: &str) -> Result<Option<T>, StoreError> {
+    fn read_json<T: serde::de::DeserializeOwned>(
+        &self,
+        name: &str,
+    ) -> Result<Option<T>, StoreError> {
         let path = self.root.join(name);
         let text = match fs::read(&path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(source) => return Err(StoreError::Io { action: "reading", path, source }),
+            Err(source) => {
+                return Err(StoreError::Io {
+                    action: "reading",
+                    path,
+                    source,
+                });
+            }
         };
         match serde_json::from_slice(&text) {
             Ok(v) => Ok(Some(v)),
             Err(e) => {
-                let stamp = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs());
+                let stamp = SystemTime::now()
+                    .duration_since(UNIX_EPOCH)
+                    .map_or(0, |d| d.as_secs());
                 let moved_to = self.root.join(format!("{name}.corrupt-{stamp}"));
-                fs::rename(&path, &moved_to).map_err(|source| StoreError::Io { action: "moving aside", path: path.clone(), source })?;
-                Err(StoreError::Corrupt { path, reason: e.to_string(), moved_to })
+                fs::rename(&path, &moved_to).map_err(|source| StoreError::Io {
+                    action: "moving aside",
+                    path: path.clone(),
+                    source,
+                })?;
+                Err(StoreError::Corrupt {
+                    path,
+                    reason: e.to_string(),
+                    moved_to,
+                })
             }
         }
     }
@@ -140,7 +171,9 @@ mod tests {
         assert_eq!(store.load_params().expect("load"), Some(p));
         fs::write(dir.path().join(PARAMS_FILE), b"{ not json").expect("corrupt");
         let err = store.load_params().expect_err("corrupt");
-        let StoreError::Corrupt { moved_to, .. } = &err else { panic!("{err}") };
+        let StoreError::Corrupt { moved_to, .. } = &err else {
+            panic!("{err}")
+        };
         assert!(moved_to.exists(), "the corrupt file is kept");
         assert!(err.to_string().contains("params.json"));
         assert!(store.load_params().expect("gone").is_none());

@@ -97,7 +97,11 @@ impl Laser {
         if dropped || tilt <= 0.0 {
             return LaserSample::NoReturn;
         }
-        let std = if self.config.noise_std_m.is_finite() { self.config.noise_std_m.max(0.0) } else { 0.0 };
+        let std = if self.config.noise_std_m.is_finite() {
+            self.config.noise_std_m.max(0.0)
+        } else {
+            0.0
+        };
         let range_m = state.height_m() / tilt + std * noise;
         if range_m < self.config.min_range_m {
             LaserSample::TooClose

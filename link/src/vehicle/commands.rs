@@ -20,9 +20,18 @@ const FORCE_MAGIC: f32 = 21196.0;
 
 impl Vehicle {
     /// `xy` carries COMMAND_INT's frame and integer x/y (degE7 in global frames).
-    pub(super) fn handle_command(&mut self, now: Duration, from: (u8, u8), command: MavCmd, params: [f32; 7], xy: Option<(u8, i32, i32)>, confirmation: u8) {
+    pub(super) fn handle_command(
+        &mut self,
+        now: Duration,
+        from: (u8, u8),
+        command: MavCmd,
+        params: [f32; 7],
+        xy: Option<(u8, i32, i32)>,
+        confirmation: u8,
+    ) {
         let key = (from.0, from.1, command as u16);
-        self.command_cache.retain(|_, (_, at)| now.saturating_sub(*at) < RETRY_MEMORY);
+        self.command_cache
+            .retain(|_, (_, at)| now.saturating_sub(*at) < RETRY_MEMORY);
         if confirmation > 0 {
             if let Some((result, _)) = self.command_cache.get(&key).copied() {
                 self.ack(from, command, result);
@@ -33,15 +42,24 @@ impl Vehicle {
             Ok(()) => MavResult::MAV_RESULT_ACCEPTED,
             Err(Refuse::Unsupported) => MavResult::MAV_RESULT_UNSUPPORTED,
             Err(Refuse::Denied(why)) => {
-                self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("{command:?} denied: {why}").replace("MAV_CMD_", ""));
+                self.text(
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    format!("{command:?} denied: {why}").replace("MAV_CMD_", ""),
+                );
                 MavResult::MAV_RESULT_DENIED
             }
             Err(Refuse::Failed(why)) => {
-                self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("{command:?} failed: {why}").replace("MAV_CMD_", ""));
+                self.text(
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    format!("{command:?} failed: {why}").replace("MAV_CMD_", ""),
+                );
                 MavResult::MAV_RESULT_FAILED
             }
             Err(Refuse::Invalid(why)) => {
-                self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("{command:?}: {why}").replace("MAV_CMD_", ""));
+                self.text(
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    format!("{command:?}: {why}").replace("MAV_CMD_", ""),
+                );
                 MavResult::MAV_RESULT_DENIED
             }
         };
@@ -54,19 +72,26 @@ impl Vehicle {
     }
 
     fn ack(&mut self, to: (u8, u8), command: MavCmd, result: MavResult) {
-        self.outbox.push_back(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
-            command,
-            result,
-            progress: 0,
-            result_param2: 0,
-            target_system: to.0,
-            target_component: to.1,
-        }));
+        self.outbox
+            .push_back(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                command,
+                result,
+                progress: 0,
+                result_param2: 0,
+                target_system: to.0,
+                target_component: to.1,
+            }));
     }
 
     // Superseded commands are still answered: older ground stations send them.
     #[allow(deprecated)]
-    fn run_command(&mut self, now: Duration, command: MavCmd, p: [f32; 7], xy: Option<(u8, i32, i32)>) -> Result<(), Refuse> {
+    fn run_command(
+        &mut self,
+        now: Duration,
+        command: MavCmd,
+        p: [f32; 7],
+        xy: Option<(u8, i32, i32)>,
+    ) -> Result<(), Refuse> {
         self.pending_before_command = self.outbox.len();
         let pose = self.last_input.pose;
         match command {
@@ -89,7 +114,10 @@ impl Vehicle {
                         return Ok(());
                     }
                     if !force && pose.height_m() > 0.3 && !self.manual {
-                        return Err(Refuse::Denied(format!("in the air ({:.2} m); land first or force", pose.height_m())));
+                        return Err(Refuse::Denied(format!(
+                            "in the air ({:.2} m); land first or force",
+                            pose.height_m()
+                        )));
                     }
                     self.autopilot.disarm();
                     self.events.push_back(VehicleEvent::Armed(false));
@@ -112,7 +140,9 @@ impl Vehicle {
             MavCmd::MAV_CMD_MISSION_START => {
                 let first = (p[0] > 0.0 && p[0].is_finite()).then_some(p[0] as u16);
                 self.manual = false;
-                self.autopilot.start_mission(first).map_err(|e| Refuse::Denied(e.to_string()))?;
+                self.autopilot
+                    .start_mission(first)
+                    .map_err(|e| Refuse::Denied(e.to_string()))?;
                 self.mode_changed();
                 Ok(())
             }
@@ -121,7 +151,9 @@ impl Vehicle {
                 self.takeoff(height)
             }
             MavCmd::MAV_CMD_NAV_LAND => self.change_mode(VehicleMode::Auto(Mode::Land)),
-            MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH => self.change_mode(VehicleMode::Auto(Mode::Return)),
+            MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH => {
+                self.change_mode(VehicleMode::Auto(Mode::Return))
+            }
             MavCmd::MAV_CMD_DO_REPOSITION => {
                 if !self.autopilot.armed() {
                     return Err(Refuse::Denied("not armed".into()));
@@ -142,7 +174,9 @@ impl Vehicle {
                 if !(seq.is_finite() && seq >= 0.0) {
                     return Err(Refuse::Invalid("bad sequence number".into()));
                 }
-                self.autopilot.set_current_item(seq as u16).map_err(|e| Refuse::Denied(e.to_string()))?;
+                self.autopilot
+                    .set_current_item(seq as u16)
+                    .map_err(|e| Refuse::Denied(e.to_string()))?;
                 self.schedule.trigger(ids::MISSION_CURRENT, now);
                 Ok(())
             }
@@ -183,12 +217,23 @@ impl Vehicle {
                 if !(id.is_finite() && us.is_finite()) {
                     return Err(Refuse::Invalid("bad arguments".into()));
                 }
-                if self.schedule.set_interval(id as u32, us as i64, now) { Ok(()) } else { Err(Refuse::Unsupported) }
+                if self.schedule.set_interval(id as u32, us as i64, now) {
+                    Ok(())
+                } else {
+                    Err(Refuse::Unsupported)
+                }
             }
             MavCmd::MAV_CMD_GET_MESSAGE_INTERVAL => {
                 let id = p[0] as u32;
-                let interval_us = self.schedule.interval(id).map_or(-1, |d| d.as_micros() as i32);
-                self.outbox.push_back(MavMessage::MESSAGE_INTERVAL(MESSAGE_INTERVAL_DATA { interval_us, message_id: id as u16 }));
+                let interval_us = self
+                    .schedule
+                    .interval(id)
+                    .map_or(-1, |d| d.as_micros() as i32);
+                self.outbox
+                    .push_back(MavMessage::MESSAGE_INTERVAL(MESSAGE_INTERVAL_DATA {
+                        interval_us,
+                        message_id: id as u16,
+                    }));
                 Ok(())
             }
             _ => Err(Refuse::Unsupported),
@@ -202,12 +247,15 @@ impl Vehicle {
         let pose = self.last_input.pose;
         let h = height_m.unwrap_or(self.settings.autopilot.guidance.takeoff_height_m);
         if !(0.1..=3.0).contains(&h) {
-            return Err(Refuse::Invalid(format!("takeoff height {h:.2} m outside [0.1, 3]")));
+            return Err(Refuse::Invalid(format!(
+                "takeoff height {h:.2} m outside [0.1, 3]"
+            )));
         }
         self.manual = false;
         self.guided_streaming = false;
         let p = pose.position_ned_m;
-        self.autopilot.set_guided_target([p[0], p[1], -h], Some(pose.yaw_rad));
+        self.autopilot
+            .set_guided_target([p[0], p[1], -h], Some(pose.yaw_rad));
         self.mode_changed();
         Ok(())
     }
@@ -220,28 +268,52 @@ impl Vehicle {
                 self.manual = true;
             }
             VehicleMode::Auto(m) => {
-                if armed && matches!(m, Mode::Auto | Mode::Guided | Mode::Return) && !self.last_input.pose_valid {
+                if armed
+                    && matches!(m, Mode::Auto | Mode::Guided | Mode::Return)
+                    && !self.last_input.pose_valid
+                {
                     return Err(Refuse::Denied("no valid localization".into()));
                 }
-                self.autopilot.set_mode(m, &pose).map_err(|e| Refuse::Denied(e.to_string()))?;
+                self.autopilot
+                    .set_mode(m, &pose)
+                    .map_err(|e| Refuse::Denied(e.to_string()))?;
                 self.manual = false;
             }
         }
-        self.text(MavSeverity::MAV_SEVERITY_INFO, format!("Mode {}", mode.name()));
+        self.text(
+            MavSeverity::MAV_SEVERITY_INFO,
+            format!("Mode {}", mode.name()),
+        );
         self.mode_changed();
         Ok(())
     }
 
     /// A target position from a command's params 5-7 (COMMAND_LONG: degrees; COMMAND_INT:
     /// degE7 or local metres x1e4, by frame). NaN lat/lon keeps the current position.
-    fn command_position(&self, p: [f32; 7], xy: Option<(u8, i32, i32)>) -> Result<[f64; 3], Refuse> {
+    fn command_position(
+        &self,
+        p: [f32; 7],
+        xy: Option<(u8, i32, i32)>,
+    ) -> Result<[f64; 3], Refuse> {
         let pose = self.last_input.pose.position_ned_m;
-        let alt = if p[6].is_finite() { Some(f64::from(p[6])) } else { None };
+        let alt = if p[6].is_finite() {
+            Some(f64::from(p[6]))
+        } else {
+            None
+        };
         let frame = xy.map_or(MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT as u8, |(f, _, _)| f);
         let (lat_lon, local) = match xy {
-            Some((f, x, y)) if matches!(f, 1 | 4 | 7) => (None, Some((f64::from(x) / 1e4, f64::from(y) / 1e4))),
-            Some((_, x, y)) => ((x != i32::MAX && y != i32::MAX).then(|| (f64::from(x) / 1e7, f64::from(y) / 1e7)), None),
-            None => ((p[4].is_finite() && p[5].is_finite()).then(|| (f64::from(p[4]), f64::from(p[5]))), None),
+            Some((f, x, y)) if matches!(f, 1 | 4 | 7) => {
+                (None, Some((f64::from(x) / 1e4, f64::from(y) / 1e4)))
+            }
+            Some((_, x, y)) => (
+                (x != i32::MAX && y != i32::MAX).then(|| (f64::from(x) / 1e7, f64::from(y) / 1e7)),
+                None,
+            ),
+            None => (
+                (p[4].is_finite() && p[5].is_finite()).then(|| (f64::from(p[4]), f64::from(p[5]))),
+                None,
+            ),
         };
         if let Some((n, e)) = local {
             let down = alt.map_or(pose[2], |a| if frame == 4 { -a } else { a });
@@ -253,7 +325,10 @@ impl Vehicle {
         }
         let mut target = pose;
         if let Some((lat, lon)) = lat_lon {
-            let ned = self.config.origin.to_ned(lat, lon, self.config.origin.alt_amsl_m);
+            let ned = self
+                .config
+                .origin
+                .to_ned(lat, lon, self.config.origin.alt_amsl_m);
             target[0] = ned[0];
             target[1] = ned[1];
         }
@@ -264,7 +339,10 @@ impl Vehicle {
             };
         }
         if -target[2] < 0.0 || -target[2] > 3.0 {
-            return Err(Refuse::Invalid(format!("target height {:.2} m outside the room", -target[2])));
+            return Err(Refuse::Invalid(format!(
+                "target height {:.2} m outside the room",
+                -target[2]
+            )));
         }
         Ok(target)
     }
@@ -283,18 +361,21 @@ impl Vehicle {
                 let which = param2 as i64;
                 let n = VehicleMode::ALL.len() as i64;
                 if which != 0 && !(1..=n).contains(&which) {
-                    return Err(Refuse::Invalid(format!("mode index {which} outside 1..={n}")));
+                    return Err(Refuse::Invalid(format!(
+                        "mode index {which} outside 1..={n}"
+                    )));
                 }
                 for (i, m) in VehicleMode::ALL.iter().enumerate() {
                     if which == 0 || which == i as i64 + 1 {
-                        self.outbox.push_back(MavMessage::AVAILABLE_MODES(AVAILABLE_MODES_DATA {
-                            custom_mode: m.custom_mode(),
-                            properties: MavModeProperty::empty(),
-                            number_modes: n as u8,
-                            mode_index: i as u8 + 1,
-                            standard_mode: super::standard_mode(m.standard_mode()),
-                            mode_name: m.name().into(),
-                        }));
+                        self.outbox
+                            .push_back(MavMessage::AVAILABLE_MODES(AVAILABLE_MODES_DATA {
+                                custom_mode: m.custom_mode(),
+                                properties: MavModeProperty::empty(),
+                                number_modes: n as u8,
+                                mode_index: i as u8 + 1,
+                                standard_mode: super::standard_mode(m.standard_mode()),
+                                mode_name: m.name().into(),
+                            }));
                     }
                 }
                 return Ok(());
@@ -313,8 +394,15 @@ impl Vehicle {
             | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
             | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
             | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED;
-        let version = env!("CARGO_PKG_VERSION").split('.').map(|s| s.parse::<u32>().unwrap_or(0)).collect::<Vec<_>>();
-        let (major, minor, patch) = (version.first().copied().unwrap_or(0), version.get(1).copied().unwrap_or(0), version.get(2).copied().unwrap_or(0));
+        let version = env!("CARGO_PKG_VERSION")
+            .split('.')
+            .map(|s| s.parse::<u32>().unwrap_or(0))
+            .collect::<Vec<_>>();
+        let (major, minor, patch) = (
+            version.first().copied().unwrap_or(0),
+            version.get(1).copied().unwrap_or(0),
+            version.get(2).copied().unwrap_or(0),
+        );
         // flight_sw_version: major << 24 | minor << 16 | patch << 8 | type (255 = release).
         let sw = (major << 24) | (minor << 16) | (patch << 8) | 255;
         let _ = MissionType::Mission;

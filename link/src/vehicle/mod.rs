@@ -16,8 +16,8 @@ use std::collections::{BTreeMap, VecDeque};
 use std::time::Duration;
 
 use autopilot::{Autopilot, ControlOutput, Event as ApEvent, Mode, PoseEstimate, Wrench, mix};
-use mavlink::{MavHeader, Message};
 use mavlink::dialects::common::*;
+use mavlink::{MavHeader, Message};
 use missions::{GeoOrigin, MissionServer, MissionType, TransferConfig};
 use serde::{Deserialize, Serialize};
 
@@ -43,7 +43,12 @@ pub struct VehicleConfig {
 
 impl Default for VehicleConfig {
     fn default() -> Self {
-        Self { system_id: 1, component_id: 1, origin: GeoOrigin::default(), max_mission_items: 1000 }
+        Self {
+            system_id: 1,
+            component_id: 1,
+            origin: GeoOrigin::default(),
+            max_mission_items: 1000,
+        }
     }
 }
 
@@ -138,7 +143,10 @@ impl Vehicle {
         let missions = MissionServer::new(
             config.system_id,
             config.component_id,
-            TransferConfig { max_items: config.max_mission_items, ..TransferConfig::default() },
+            TransferConfig {
+                max_items: config.max_mission_items,
+                ..TransferConfig::default()
+            },
         );
         Self {
             autopilot: Autopilot::new(settings.autopilot.clone()),
@@ -189,7 +197,11 @@ impl Vehicle {
 
     /// The mode as reported.
     pub fn mode(&self) -> VehicleMode {
-        if self.manual { VehicleMode::Manual } else { VehicleMode::Auto(self.autopilot.mode()) }
+        if self.manual {
+            VehicleMode::Manual
+        } else {
+            VehicleMode::Auto(self.autopilot.mode())
+        }
     }
 
     /// The last control step's output (PID terms, target).
@@ -199,11 +211,17 @@ impl Vehicle {
 
     /// Milliseconds since the vehicle's first step (MAVLink time_boot_ms).
     pub fn time_boot_ms(&self) -> u32 {
-        self.now.saturating_sub(self.boot.unwrap_or(self.now)).as_millis() as u32
+        self.now
+            .saturating_sub(self.boot.unwrap_or(self.now))
+            .as_millis() as u32
     }
 
     /// Loads a stored plan (at start-up, from the state directory or a mission file).
-    pub fn load_plan(&mut self, mission_type: MissionType, plan: missions::StoredPlan) -> Result<(), (u16, MavMissionResult)> {
+    pub fn load_plan(
+        &mut self,
+        mission_type: MissionType,
+        plan: missions::StoredPlan,
+    ) -> Result<(), (u16, MavMissionResult)> {
         self.missions.set_plan(mission_type, plan)?;
         self.apply_plan(mission_type);
         Ok(())
@@ -217,7 +235,9 @@ impl Vehicle {
             return Err(reason);
         }
         self.autopilot.arm(&pose);
-        self.autopilot.start_mission(None).map_err(|e| e.to_string())?;
+        self.autopilot
+            .start_mission(None)
+            .map_err(|e| e.to_string())?;
         self.events.push_back(VehicleEvent::Armed(true));
         self.mode_changed();
         Ok(())
@@ -258,13 +278,17 @@ impl Vehicle {
             }
             MavMessage::COMMAND_LONG(c) => {
                 if c.target_component == 0 || c.target_component == self.config.component_id {
-                    let params = [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7];
+                    let params = [
+                        c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
+                    ];
                     self.handle_command(now, from, c.command, params, None, c.confirmation);
                 }
             }
             MavMessage::COMMAND_INT(c) => {
                 if c.target_component == 0 || c.target_component == self.config.component_id {
-                    let params = [c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z];
+                    let params = [
+                        c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z,
+                    ];
                     let xy = Some((c.frame as u8, c.x, c.y));
                     self.handle_command(now, from, c.command, params, xy, 0);
                 }
@@ -277,7 +301,12 @@ impl Vehicle {
                 }
             }
             MavMessage::PARAM_REQUEST_READ(r) => {
-                let name = r.param_id.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+                let name = r
+                    .param_id
+                    .to_str()
+                    .unwrap_or("")
+                    .trim_end_matches('\0')
+                    .to_string();
                 let p = if r.param_index >= 0 {
                     params::by_index(&self.settings, r.param_index as u16)
                 } else {
@@ -285,11 +314,19 @@ impl Vehicle {
                 };
                 match p {
                     Some(p) => self.send_param(&p),
-                    None => self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("no parameter {name:?} / index {}", r.param_index)),
+                    None => self.text(
+                        MavSeverity::MAV_SEVERITY_WARNING,
+                        format!("no parameter {name:?} / index {}", r.param_index),
+                    ),
                 }
             }
             MavMessage::PARAM_SET(s) => {
-                let name = s.param_id.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+                let name = s
+                    .param_id
+                    .to_str()
+                    .unwrap_or("")
+                    .trim_end_matches('\0')
+                    .to_string();
                 let mut settings = self.settings.clone();
                 match params::set(&mut settings, &name, s.param_value, s.param_type) {
                     Ok(p) => {
@@ -303,7 +340,10 @@ impl Vehicle {
                         if let Some(p) = params::by_name(&self.settings, &name) {
                             self.send_param(&p);
                         }
-                        self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("PARAM_SET refused: {e}"));
+                        self.text(
+                            MavSeverity::MAV_SEVERITY_WARNING,
+                            format!("PARAM_SET refused: {e}"),
+                        );
                     }
                 }
             }
@@ -318,12 +358,13 @@ impl Vehicle {
             }
             // Superseded by MAV_CMD_DO_SET_MISSION_CURRENT, still sent by older ground stations.
             #[allow(deprecated)]
-            MavMessage::MISSION_SET_CURRENT(m) => {
-                match self.autopilot.set_current_item(m.seq) {
-                    Ok(()) => self.schedule.trigger(ids::MISSION_CURRENT, now),
-                    Err(e) => self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("set current refused: {e}")),
-                }
-            }
+            MavMessage::MISSION_SET_CURRENT(m) => match self.autopilot.set_current_item(m.seq) {
+                Ok(()) => self.schedule.trigger(ids::MISSION_CURRENT, now),
+                Err(e) => self.text(
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    format!("set current refused: {e}"),
+                ),
+            },
             _ => {}
         }
     }
@@ -365,14 +406,20 @@ impl Vehicle {
         if !self.autopilot.armed() {
             return [0.0; 4];
         }
-        let input = self.manual_input.filter(|m| now.saturating_sub(m.at) < Duration::from_millis(500));
+        let input = self
+            .manual_input
+            .filter(|m| now.saturating_sub(m.at) < Duration::from_millis(500));
         let Some(m) = input else { return [0.0; 4] };
         let mixer = &self.settings.autopilot.mixer;
         let max_fwd = mixer.left.max_forward_n + mixer.right.max_forward_n;
         let max_up = mixer.vertical_1.max_forward_n + mixer.vertical_2.max_forward_n;
         let max_yaw = mixer.left.max_forward_n * mixer.lever_arm_m;
         // Sticks: x forward [-1, 1], r yaw [-1, 1], z throttle [0, 1] with 0.5 neutral.
-        let demand = Wrench { forward_n: m.x.clamp(-1.0, 1.0) * max_fwd, up_n: (m.z.clamp(0.0, 1.0) - 0.5) * 2.0 * max_up, yaw_nm: m.r.clamp(-1.0, 1.0) * max_yaw };
+        let demand = Wrench {
+            forward_n: m.x.clamp(-1.0, 1.0) * max_fwd,
+            up_n: (m.z.clamp(0.0, 1.0) - 0.5) * 2.0 * max_up,
+            yaw_nm: m.r.clamp(-1.0, 1.0) * max_yaw,
+        };
         mix(mixer, demand).controls
     }
 
@@ -383,9 +430,14 @@ impl Vehicle {
                 self.events.push_back(VehicleEvent::CurrentItem(seq));
             }
             ApEvent::ItemReached(seq) => {
-                self.outbox.push_back(MavMessage::MISSION_ITEM_REACHED(MISSION_ITEM_REACHED_DATA { seq }));
+                self.outbox.push_back(MavMessage::MISSION_ITEM_REACHED(
+                    MISSION_ITEM_REACHED_DATA { seq },
+                ));
                 self.events.push_back(VehicleEvent::ItemReached(seq));
-                self.text(MavSeverity::MAV_SEVERITY_INFO, format!("Reached waypoint #{seq}"));
+                self.text(
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    format!("Reached waypoint #{seq}"),
+                );
             }
             ApEvent::MissionComplete => {
                 self.events.push_back(VehicleEvent::MissionComplete);
@@ -412,24 +464,39 @@ impl Vehicle {
     fn text(&mut self, severity: MavSeverity, text: String) {
         // STATUSTEXT carries 50 characters per chunk; longer texts go in chunks with an id.
         let bytes = text.as_bytes();
-        let chunks: Vec<&[u8]> = if bytes.is_empty() { vec![&[][..]] } else { bytes.chunks(50).collect() };
-        let id = if chunks.len() > 1 { (self.now.as_millis() as u16).max(1) } else { 0 };
+        let chunks: Vec<&[u8]> = if bytes.is_empty() {
+            vec![&[][..]]
+        } else {
+            bytes.chunks(50).collect()
+        };
+        let id = if chunks.len() > 1 {
+            (self.now.as_millis() as u16).max(1)
+        } else {
+            0
+        };
         for (i, chunk) in chunks.iter().enumerate() {
             let mut buf = [0u8; 50];
             buf[..chunk.len()].copy_from_slice(chunk);
-            self.outbox.push_back(MavMessage::STATUSTEXT(STATUSTEXT_DATA { severity, text: buf.into(), id, chunk_seq: i as u8 }));
+            self.outbox
+                .push_back(MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+                    severity,
+                    text: buf.into(),
+                    id,
+                    chunk_seq: i as u8,
+                }));
         }
         self.events.push_back(VehicleEvent::Text(severity, text));
     }
 
     fn send_param(&mut self, p: &params::ParamValue) {
-        self.outbox.push_back(MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
-            param_value: p.wire_value,
-            param_count: params::count(),
-            param_index: p.index,
-            param_id: p.name.into(),
-            param_type: p.param_type,
-        }));
+        self.outbox
+            .push_back(MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+                param_value: p.wire_value,
+                param_count: params::count(),
+                param_index: p.index,
+                param_id: p.name.into(),
+                param_type: p.param_type,
+            }));
     }
 
     fn drain_missions(&mut self) {
@@ -440,12 +507,23 @@ impl Vehicle {
             match ev {
                 missions::Event::PlanChanged { mission_type, .. } => {
                     self.apply_plan(mission_type);
-                    self.events.push_back(VehicleEvent::PlanChanged(mission_type));
+                    self.events
+                        .push_back(VehicleEvent::PlanChanged(mission_type));
                     let n = self.missions.plan(mission_type).items.len();
-                    self.text(MavSeverity::MAV_SEVERITY_INFO, format!("{mission_type:?} plan accepted: {n} items"));
+                    self.text(
+                        MavSeverity::MAV_SEVERITY_INFO,
+                        format!("{mission_type:?} plan accepted: {n} items"),
+                    );
                 }
-                missions::Event::TransferFailed { mission_type, reason, .. } => {
-                    self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("{mission_type:?} transfer failed: {reason:?}"));
+                missions::Event::TransferFailed {
+                    mission_type,
+                    reason,
+                    ..
+                } => {
+                    self.text(
+                        MavSeverity::MAV_SEVERITY_WARNING,
+                        format!("{mission_type:?} transfer failed: {reason:?}"),
+                    );
                 }
                 #[allow(unreachable_patterns)]
                 _ => {}
@@ -460,11 +538,19 @@ impl Vehicle {
                 match missions::decode_mission(&plan.items) {
                     Ok(items) => {
                         let start = self.last_input.pose.position_ned_m;
-                        let steps = steps::to_steps(&items, &self.config.origin, start, self.settings.autopilot.guidance.takeoff_height_m);
+                        let steps = steps::to_steps(
+                            &items,
+                            &self.config.origin,
+                            start,
+                            self.settings.autopilot.guidance.takeoff_height_m,
+                        );
                         self.autopilot.set_mission(steps);
                     }
                     Err((seq, e)) => {
-                        self.text(MavSeverity::MAV_SEVERITY_ERROR, format!("stored mission invalid at item {seq}: {e:?}"));
+                        self.text(
+                            MavSeverity::MAV_SEVERITY_ERROR,
+                            format!("stored mission invalid at item {seq}: {e:?}"),
+                        );
                     }
                 }
                 self.mission_current_sent = None;
@@ -494,9 +580,19 @@ impl Vehicle {
         let last_gcs = self.gcs_heartbeats.values().max().copied();
         if let Some(last) = last_gcs {
             let lost = now.saturating_sub(last).as_secs_f64() > fs.gcs_timeout_s;
-            if lost && !self.gcs_failsafe_active && self.autopilot.armed() && self.mode() == VehicleMode::Auto(Mode::Guided) {
+            if lost
+                && !self.gcs_failsafe_active
+                && self.autopilot.armed()
+                && self.mode() == VehicleMode::Auto(Mode::Guided)
+            {
                 self.gcs_failsafe_active = true;
-                self.text(MavSeverity::MAV_SEVERITY_CRITICAL, format!("GCS link lost for {:.1} s: failsafe {:?}", fs.gcs_timeout_s, fs.gcs_action));
+                self.text(
+                    MavSeverity::MAV_SEVERITY_CRITICAL,
+                    format!(
+                        "GCS link lost for {:.1} s: failsafe {:?}",
+                        fs.gcs_timeout_s, fs.gcs_action
+                    ),
+                );
                 self.failsafe_action(fs.gcs_action);
             }
         }
@@ -505,7 +601,10 @@ impl Vehicle {
             if let Some(at) = self.guided_setpoint_at {
                 if now.saturating_sub(at).as_secs_f64() > fs.setpoint_timeout_s {
                     self.guided_streaming = false;
-                    self.text(MavSeverity::MAV_SEVERITY_WARNING, "guided setpoints stopped: hold".into());
+                    self.text(
+                        MavSeverity::MAV_SEVERITY_WARNING,
+                        "guided setpoints stopped: hold".into(),
+                    );
                     self.failsafe_action(FailsafeAction::Hold);
                 }
             }
@@ -516,13 +615,25 @@ impl Vehicle {
             if self.localization_failsafe_active {
                 self.localization_failsafe_active = false;
                 self.autopilot.set_horizontal_inhibit(false);
-                self.text(MavSeverity::MAV_SEVERITY_INFO, "localization regained".into());
+                self.text(
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    "localization regained".into(),
+                );
             }
         } else {
             let since = *self.localization_lost_since.get_or_insert(now);
-            if !self.localization_failsafe_active && now.saturating_sub(since).as_secs_f64() > fs.localization_timeout_s && self.autopilot.armed() {
+            if !self.localization_failsafe_active
+                && now.saturating_sub(since).as_secs_f64() > fs.localization_timeout_s
+                && self.autopilot.armed()
+            {
                 self.localization_failsafe_active = true;
-                self.text(MavSeverity::MAV_SEVERITY_CRITICAL, format!("no valid localization for {:.1} s: failsafe {:?}", fs.localization_timeout_s, fs.localization_action));
+                self.text(
+                    MavSeverity::MAV_SEVERITY_CRITICAL,
+                    format!(
+                        "no valid localization for {:.1} s: failsafe {:?}",
+                        fs.localization_timeout_s, fs.localization_action
+                    ),
+                );
                 self.failsafe_action(fs.localization_action);
             }
         }
@@ -556,7 +667,10 @@ impl Vehicle {
         // setpoints are not supported by the three PIDs.
         let ignore_pos = sp.type_mask.bits() & 0b111 != 0;
         if ignore_pos || !(sp.x.is_finite() && sp.y.is_finite() && sp.z.is_finite()) {
-            self.text(MavSeverity::MAV_SEVERITY_WARNING, "SET_POSITION_TARGET_LOCAL_NED needs a position".into());
+            self.text(
+                MavSeverity::MAV_SEVERITY_WARNING,
+                "SET_POSITION_TARGET_LOCAL_NED needs a position".into(),
+            );
             return;
         }
         let (x, y, z) = match sp.coordinate_frame {
@@ -564,10 +678,17 @@ impl Vehicle {
             MavFrame::MAV_FRAME_LOCAL_ENU => (f64::from(sp.y), f64::from(sp.x), -f64::from(sp.z)),
             MavFrame::MAV_FRAME_LOCAL_OFFSET_NED => {
                 let p = self.last_input.pose.position_ned_m;
-                (p[0] + f64::from(sp.x), p[1] + f64::from(sp.y), p[2] + f64::from(sp.z))
+                (
+                    p[0] + f64::from(sp.x),
+                    p[1] + f64::from(sp.y),
+                    p[2] + f64::from(sp.z),
+                )
             }
             f => {
-                self.text(MavSeverity::MAV_SEVERITY_WARNING, format!("setpoint frame {f:?} not supported"));
+                self.text(
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    format!("setpoint frame {f:?} not supported"),
+                );
                 return;
             }
         };
@@ -592,7 +713,16 @@ impl Vehicle {
         if self.schedule.take_due(ids::LOCAL_POSITION_NED, now) {
             let [x, y, z] = pose.position_ned_m.map(|v| v as f32);
             let [vx, vy, vz] = pose.velocity_ned_mps.map(|v| v as f32);
-            self.outbox.push_back(MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA { time_boot_ms: t, x, y, z, vx, vy, vz }));
+            self.outbox
+                .push_back(MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+                    time_boot_ms: t,
+                    x,
+                    y,
+                    z,
+                    vx,
+                    vy,
+                    vz,
+                }));
         }
         if self.schedule.take_due(ids::ATTITUDE, now) {
             self.outbox.push_back(MavMessage::ATTITUDE(ATTITUDE_DATA {
@@ -609,17 +739,18 @@ impl Vehicle {
             let (lat, lon, alt) = self.config.origin.to_global(pose.position_ned_m);
             let hdg = (pose.yaw_rad.to_degrees().rem_euclid(360.0) * 100.0) as u16;
             let v = pose.velocity_ned_mps;
-            self.outbox.push_back(MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
-                time_boot_ms: t,
-                lat: (lat * 1e7).round() as i32,
-                lon: (lon * 1e7).round() as i32,
-                alt: (alt * 1000.0).round() as i32,
-                relative_alt: (pose.height_m() * 1000.0).round() as i32,
-                vx: (v[0] * 100.0).round() as i16,
-                vy: (v[1] * 100.0).round() as i16,
-                vz: (v[2] * 100.0).round() as i16,
-                hdg,
-            }));
+            self.outbox
+                .push_back(MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+                    time_boot_ms: t,
+                    lat: (lat * 1e7).round() as i32,
+                    lon: (lon * 1e7).round() as i32,
+                    alt: (alt * 1000.0).round() as i32,
+                    relative_alt: (pose.height_m() * 1000.0).round() as i32,
+                    vx: (v[0] * 100.0).round() as i16,
+                    vy: (v[1] * 100.0).round() as i16,
+                    vz: (v[2] * 100.0).round() as i16,
+                    hdg,
+                }));
         }
         if self.schedule.take_due(ids::HOME_POSITION, now) || !self.home_sent {
             self.home_sent = true;
@@ -645,7 +776,12 @@ impl Vehicle {
                 self.outbox.push_back(msg);
             }
         }
-        let current = (self.autopilot.current_item().unwrap_or(self.autopilot.mission_len() as u16), self.autopilot.mission_len() as u16);
+        let current = (
+            self.autopilot
+                .current_item()
+                .unwrap_or(self.autopilot.mission_len() as u16),
+            self.autopilot.mission_len() as u16,
+        );
         if self.mission_current_sent != Some(current) {
             self.schedule.trigger(ids::MISSION_CURRENT, now);
         }
@@ -657,11 +793,15 @@ impl Vehicle {
 
     fn heartbeat(&self) -> MavMessage {
         let armed = self.autopilot.armed();
-        let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MavModeFlag::MAV_MODE_FLAG_STABILIZE_ENABLED;
+        let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            | MavModeFlag::MAV_MODE_FLAG_STABILIZE_ENABLED;
         match self.mode() {
             VehicleMode::Manual => base |= MavModeFlag::MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
             VehicleMode::Auto(Mode::Guided) => base |= MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED,
-            VehicleMode::Auto(_) => base |= MavModeFlag::MAV_MODE_FLAG_AUTO_ENABLED | MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED,
+            VehicleMode::Auto(_) => {
+                base |= MavModeFlag::MAV_MODE_FLAG_AUTO_ENABLED
+                    | MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED
+            }
         }
         if armed {
             base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
@@ -735,8 +875,12 @@ impl Vehicle {
             onboard_control_sensors_enabled: present,
             onboard_control_sensors_health: health,
             load: 0,
-            voltage_battery: b.voltage_v.map_or(u16::MAX, |v| (v * 1000.0).round().clamp(0.0, 65534.0) as u16),
-            current_battery: b.current_a.map_or(-1, |a| (a * 100.0).round().clamp(0.0, 32767.0) as i16),
+            voltage_battery: b.voltage_v.map_or(u16::MAX, |v| {
+                (v * 1000.0).round().clamp(0.0, 65534.0) as u16
+            }),
+            current_battery: b
+                .current_a
+                .map_or(-1, |a| (a * 100.0).round().clamp(0.0, 32767.0) as i16),
             drop_rate_comm: 0,
             errors_comm: 0,
             errors_count1: 0,
@@ -758,7 +902,10 @@ impl Vehicle {
         } else {
             MavLandedState::MAV_LANDED_STATE_IN_AIR
         };
-        MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA { vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED, landed_state })
+        MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+            vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+            landed_state,
+        })
     }
 
     fn current_mode(&self) -> MavMessage {
@@ -778,7 +925,11 @@ impl Vehicle {
         } else if self.autopilot.current_item().is_none() {
             MissionState::MISSION_STATE_COMPLETE
         } else if self.mode() == VehicleMode::Auto(Mode::Auto) && self.autopilot.armed() {
-            if self.autopilot.paused() { MissionState::MISSION_STATE_PAUSED } else { MissionState::MISSION_STATE_ACTIVE }
+            if self.autopilot.paused() {
+                MissionState::MISSION_STATE_PAUSED
+            } else {
+                MissionState::MISSION_STATE_ACTIVE
+            }
         } else {
             MissionState::MISSION_STATE_NOT_STARTED
         };
@@ -814,7 +965,9 @@ fn battery_status(b: &Battery) -> MavMessage {
         energy_consumed: -1,
         temperature: i16::MAX,
         voltages,
-        current_battery: b.current_a.map_or(-1, |a| (a * 100.0).round().clamp(0.0, 32767.0) as i16),
+        current_battery: b
+            .current_a
+            .map_or(-1, |a| (a * 100.0).round().clamp(0.0, 32767.0) as i16),
         id: 0,
         battery_function: MavBatteryFunction::MAV_BATTERY_FUNCTION_ALL,
         mavtype: MavBatteryType::MAV_BATTERY_TYPE_LIPO,
@@ -829,7 +982,9 @@ fn battery_status(b: &Battery) -> MavMessage {
 
 fn distance_sensor(time_boot_ms: u32, input: &StepInput) -> Option<MavMessage> {
     let (min_m, max_m) = input.laser_limits_m?;
-    let current = input.laser_range_m.map_or(u16::MAX, |r| (r * 100.0).round().clamp(0.0, 65534.0) as u16);
+    let current = input
+        .laser_range_m
+        .map_or(u16::MAX, |r| (r * 100.0).round().clamp(0.0, 65534.0) as u16);
     Some(MavMessage::DISTANCE_SENSOR(DISTANCE_SENSOR_DATA {
         time_boot_ms,
         min_distance: (min_m * 100.0).round() as u16,
@@ -842,6 +997,10 @@ fn distance_sensor(time_boot_ms: u32, input: &StepInput) -> Option<MavMessage> {
         horizontal_fov: 0.0,
         vertical_fov: 0.0,
         quaternion: [0.0; 4],
-        signal_quality: if input.laser_range_m.is_some() { 100 } else { 0 },
+        signal_quality: if input.laser_range_m.is_some() {
+            100
+        } else {
+            0
+        },
     }))
 }

@@ -80,11 +80,11 @@ impl VehicleMode {
     pub fn standard_mode(self) -> u8 {
         match self {
             VehicleMode::Manual => 0,
-            VehicleMode::Auto(Mode::Hold) => 1,   // MAV_STANDARD_MODE_POSITION_HOLD
-            VehicleMode::Auto(Mode::Auto) => 6,   // MAV_STANDARD_MODE_MISSION
+            VehicleMode::Auto(Mode::Hold) => 1, // MAV_STANDARD_MODE_POSITION_HOLD
+            VehicleMode::Auto(Mode::Auto) => 6, // MAV_STANDARD_MODE_MISSION
             VehicleMode::Auto(Mode::Guided) => 0, // not a standard mode
             VehicleMode::Auto(Mode::Return) => 5, // MAV_STANDARD_MODE_SAFE_RECOVERY
-            VehicleMode::Auto(Mode::Land) => 7,   // MAV_STANDARD_MODE_LAND
+            VehicleMode::Auto(Mode::Land) => 7, // MAV_STANDARD_MODE_LAND
         }
     }
 }
@@ -106,7 +106,10 @@ pub fn from_px4(main: u8, sub: u8) -> Option<ModeRequest> {
 
 /// Decodes a `custom_mode` word.
 pub fn from_custom_mode(custom_mode: u32) -> Option<ModeRequest> {
-    from_px4(((custom_mode >> 16) & 0xff) as u8, ((custom_mode >> 24) & 0xff) as u8)
+    from_px4(
+        ((custom_mode >> 16) & 0xff) as u8,
+        ((custom_mode >> 24) & 0xff) as u8,
+    )
 }
 
 #[cfg(test)]
@@ -116,10 +119,17 @@ mod tests {
     #[test]
     fn every_mode_round_trips_through_custom_mode() {
         for m in VehicleMode::ALL {
-            assert_eq!(from_custom_mode(m.custom_mode()), Some(ModeRequest::Mode(m)), "{m:?}");
+            assert_eq!(
+                from_custom_mode(m.custom_mode()),
+                Some(ModeRequest::Mode(m)),
+                "{m:?}"
+            );
         }
         // MAVSDK's Mission mode: main 4, sub 4.
-        assert_eq!(VehicleMode::Auto(Mode::Auto).custom_mode(), (4 << 16) | (4 << 24));
+        assert_eq!(
+            VehicleMode::Auto(Mode::Auto).custom_mode(),
+            (4 << 16) | (4 << 24)
+        );
         assert_eq!(from_px4(9, 9), None);
     }
 }

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use super::failsafe::{FailsafeAction, FailsafeConfig};
 
 /// Everything the parameter protocol can change.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Settings {
     /// Gains, limits, guidance.
@@ -22,6 +22,16 @@ pub struct Settings {
     pub failsafe: FailsafeConfig,
     /// Position telemetry rate (LOCAL_POSITION_NED, ATTITUDE cap), Hz.
     pub pose_rate_hz: f64,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            autopilot: AutopilotConfig::default(),
+            failsafe: FailsafeConfig::default(),
+            pose_rate_hz: 30.0,
+        }
+    }
 }
 
 /// How a parameter is typed on the wire.
@@ -64,19 +74,64 @@ const TABLE: &[ParamDef] = &[
     real!("HDG_KD", 0.0, 1.0, autopilot.heading.kd),
     real!("HDG_IMAX", 0.0, 0.1, autopilot.heading.integral_limit),
     real!("HDG_OMAX", 0.0, 0.1, autopilot.heading.output_limit),
-    real!("NAV_ACC_RAD", 0.02, 5.0, autopilot.guidance.acceptance_radius_m),
+    real!(
+        "NAV_ACC_RAD",
+        0.02,
+        5.0,
+        autopilot.guidance.acceptance_radius_m
+    ),
     real!("NAV_STA_RAD", 0.0, 5.0, autopilot.guidance.station_radius_m),
     real!("NAV_CRUISE", 0.02, 2.0, autopilot.guidance.cruise_speed_mps),
-    real!("NAV_SPD_GAIN", 0.0, 10.0, autopilot.guidance.speed_gain_n_per_mps),
-    real!("NAV_APPR_GAIN", 0.05, 10.0, autopilot.guidance.approach_gain_per_s),
+    real!(
+        "NAV_SPD_GAIN",
+        0.0,
+        10.0,
+        autopilot.guidance.speed_gain_n_per_mps
+    ),
+    real!(
+        "NAV_APPR_GAIN",
+        0.05,
+        10.0,
+        autopilot.guidance.approach_gain_per_s
+    ),
     real!("NAV_DRIFT_GAIN", 0.0, 10.0, autopilot.guidance.drift_gain),
-    real!("NAV_DRIFT_MAX", 0.0, 1.5, autopilot.guidance.max_drift_correction_rad),
-    real!("NAV_FADE_START", 0.0, 3.2, autopilot.guidance.fade_start_rad),
+    real!(
+        "NAV_DRIFT_MAX",
+        0.0,
+        1.5,
+        autopilot.guidance.max_drift_correction_rad
+    ),
+    real!(
+        "NAV_FADE_START",
+        0.0,
+        3.2,
+        autopilot.guidance.fade_start_rad
+    ),
     real!("NAV_FADE_END", 0.0, 3.2, autopilot.guidance.fade_end_rad),
-    real!("NAV_TKOFF_ALT", 0.2, 3.0, autopilot.guidance.takeoff_height_m),
-    real!("NAV_HGT_TOL", 0.01, 1.0, autopilot.guidance.height_tolerance_m),
-    real!("NAV_YAW_TOL", 0.005, 1.0, autopilot.guidance.yaw_tolerance_rad),
-    real!("NAV_DESC_RATE", 0.02, 1.0, autopilot.guidance.descent_rate_mps),
+    real!(
+        "NAV_TKOFF_ALT",
+        0.2,
+        3.0,
+        autopilot.guidance.takeoff_height_m
+    ),
+    real!(
+        "NAV_HGT_TOL",
+        0.01,
+        1.0,
+        autopilot.guidance.height_tolerance_m
+    ),
+    real!(
+        "NAV_YAW_TOL",
+        0.005,
+        1.0,
+        autopilot.guidance.yaw_tolerance_rad
+    ),
+    real!(
+        "NAV_DESC_RATE",
+        0.02,
+        1.0,
+        autopilot.guidance.descent_rate_mps
+    ),
     real!("NAV_LAND_HGT", 0.0, 0.5, autopilot.guidance.landed_height_m),
     real!("MIX_LEVER_ARM", 0.005, 0.5, autopilot.mixer.lever_arm_m),
     real!("FS_GCS_TIMEOUT", 0.5, 120.0, failsafe.gcs_timeout_s),
@@ -153,34 +208,70 @@ fn to_wire(def: &ParamDef, index: usize, settings: &Settings) -> ParamValue {
     let v = (def.get)(settings);
     let (wire_value, param_type) = match def.kind {
         ParamKind::Real => (v as f32, MavParamType::MAV_PARAM_TYPE_REAL32),
-        ParamKind::Int => (f32::from_bits((v as i32) as u32), MavParamType::MAV_PARAM_TYPE_INT32),
+        ParamKind::Int => (
+            f32::from_bits((v as i32) as u32),
+            MavParamType::MAV_PARAM_TYPE_INT32,
+        ),
     };
-    ParamValue { name: def.name, index: index as u16, wire_value, param_type }
+    ParamValue {
+        name: def.name,
+        index: index as u16,
+        wire_value,
+        param_type,
+    }
 }
 
 /// The parameter at `index`.
 pub fn by_index(settings: &Settings, index: u16) -> Option<ParamValue> {
-    TABLE.get(usize::from(index)).map(|d| to_wire(d, usize::from(index), settings))
+    TABLE
+        .get(usize::from(index))
+        .map(|d| to_wire(d, usize::from(index), settings))
 }
 
 /// The parameter called `name`.
 pub fn by_name(settings: &Settings, name: &str) -> Option<ParamValue> {
-    TABLE.iter().position(|d| d.name == name).map(|i| to_wire(&TABLE[i], i, settings))
+    TABLE
+        .iter()
+        .position(|d| d.name == name)
+        .map(|i| to_wire(&TABLE[i], i, settings))
 }
 
 /// Sets `name` from a PARAM_SET. Integers must be sent as INT32 (byte-wise) or as a float
 /// holding a whole number (C-cast clients); reals as REAL32.
-pub fn set(settings: &mut Settings, name: &str, wire_value: f32, param_type: MavParamType) -> Result<ParamValue, ParamError> {
-    let index = TABLE.iter().position(|d| d.name == name).ok_or_else(|| ParamError::Unknown(name.to_string()))?;
+pub fn set(
+    settings: &mut Settings,
+    name: &str,
+    wire_value: f32,
+    param_type: MavParamType,
+) -> Result<ParamValue, ParamError> {
+    let index = TABLE
+        .iter()
+        .position(|d| d.name == name)
+        .ok_or_else(|| ParamError::Unknown(name.to_string()))?;
     let def = &TABLE[index];
     let value = match (def.kind, param_type) {
         (ParamKind::Real, MavParamType::MAV_PARAM_TYPE_REAL32) => f64::from(wire_value),
-        (ParamKind::Int, MavParamType::MAV_PARAM_TYPE_INT32) => f64::from(wire_value.to_bits() as i32),
-        (ParamKind::Int, MavParamType::MAV_PARAM_TYPE_REAL32) if wire_value.fract() == 0.0 => f64::from(wire_value),
-        (kind, got) => return Err(ParamError::WrongType { name: def.name, expected: kind, got }),
+        (ParamKind::Int, MavParamType::MAV_PARAM_TYPE_INT32) => {
+            f64::from(wire_value.to_bits() as i32)
+        }
+        (ParamKind::Int, MavParamType::MAV_PARAM_TYPE_REAL32) if wire_value.fract() == 0.0 => {
+            f64::from(wire_value)
+        }
+        (kind, got) => {
+            return Err(ParamError::WrongType {
+                name: def.name,
+                expected: kind,
+                got,
+            });
+        }
     };
     if !value.is_finite() || value < def.min || value > def.max {
-        return Err(ParamError::OutOfRange { name: def.name, value, min: def.min, max: def.max });
+        return Err(ParamError::OutOfRange {
+            name: def.name,
+            value,
+            min: def.min,
+            max: def.max,
+        });
     }
     (def.set)(settings, value);
     Ok(to_wire(def, index, settings))
@@ -188,7 +279,10 @@ pub fn set(settings: &mut Settings, name: &str, wire_value: f32, param_type: Mav
 
 /// All values by name (for persistence).
 pub fn snapshot(settings: &Settings) -> BTreeMap<String, f64> {
-    TABLE.iter().map(|d| (d.name.to_string(), (d.get)(settings))).collect()
+    TABLE
+        .iter()
+        .map(|d| (d.name.to_string(), (d.get)(settings)))
+        .collect()
 }
 
 /// Applies saved values; unknown names and out-of-range values are reported and skipped.
@@ -198,7 +292,12 @@ pub fn restore(settings: &mut Settings, saved: &BTreeMap<String, f64>) -> Vec<Pa
         match TABLE.iter().find(|d| d.name == name) {
             None => errors.push(ParamError::Unknown(name.clone())),
             Some(d) if !(value.is_finite() && *value >= d.min && *value <= d.max) => {
-                errors.push(ParamError::OutOfRange { name: d.name, value: *value, min: d.min, max: d.max })
+                errors.push(ParamError::OutOfRange {
+                    name: d.name,
+                    value: *value,
+                    min: d.min,
+                    max: d.max,
+                })
             }
             Some(d) => (d.set)(settings, *value),
         }
@@ -218,7 +317,11 @@ mod tests {
             assert!(d.name.len() <= 16, "{}", d.name);
             assert!(seen.insert(d.name), "duplicate {}", d.name);
             let v = (d.get)(&s);
-            assert!(v >= d.min && v <= d.max, "{} default {v} outside range", d.name);
+            assert!(
+                v >= d.min && v <= d.max,
+                "{} default {v} outside range",
+                d.name
+            );
             assert_eq!(by_index(&s, i as u16).map(|p| p.name), Some(d.name));
         }
     }
@@ -229,13 +332,34 @@ mod tests {
         let v = set(&mut s, "DIST_KP", 0.2, MavParamType::MAV_PARAM_TYPE_REAL32).expect("set");
         assert_eq!(v.wire_value, 0.2);
         assert!((s.autopilot.distance.kp - 0.2).abs() < 1e-6);
-        assert!(matches!(set(&mut s, "DIST_KP", -1.0, MavParamType::MAV_PARAM_TYPE_REAL32), Err(ParamError::OutOfRange { .. })));
-        assert!(matches!(set(&mut s, "NOPE", 1.0, MavParamType::MAV_PARAM_TYPE_REAL32), Err(ParamError::Unknown(_))));
-        assert!(matches!(set(&mut s, "DIST_KP", 1.0, MavParamType::MAV_PARAM_TYPE_INT32), Err(ParamError::WrongType { .. })));
+        assert!(matches!(
+            set(&mut s, "DIST_KP", -1.0, MavParamType::MAV_PARAM_TYPE_REAL32),
+            Err(ParamError::OutOfRange { .. })
+        ));
+        assert!(matches!(
+            set(&mut s, "NOPE", 1.0, MavParamType::MAV_PARAM_TYPE_REAL32),
+            Err(ParamError::Unknown(_))
+        ));
+        assert!(matches!(
+            set(&mut s, "DIST_KP", 1.0, MavParamType::MAV_PARAM_TYPE_INT32),
+            Err(ParamError::WrongType { .. })
+        ));
         // Integers byte-wise, and C-cast whole floats.
-        let v = set(&mut s, "FS_GCS_ACTION", f32::from_bits(2), MavParamType::MAV_PARAM_TYPE_INT32).expect("int");
+        let v = set(
+            &mut s,
+            "FS_GCS_ACTION",
+            f32::from_bits(2),
+            MavParamType::MAV_PARAM_TYPE_INT32,
+        )
+        .expect("int");
         assert_eq!(v.wire_value.to_bits(), 2);
-        set(&mut s, "FS_GCS_ACTION", 1.0, MavParamType::MAV_PARAM_TYPE_REAL32).expect("c-cast");
+        set(
+            &mut s,
+            "FS_GCS_ACTION",
+            1.0,
+            MavParamType::MAV_PARAM_TYPE_REAL32,
+        )
+        .expect("c-cast");
         assert_eq!(s.failsafe.gcs_action as i32, 1);
     }
 

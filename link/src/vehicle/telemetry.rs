@@ -58,7 +58,14 @@ impl Schedule {
     pub fn new(pose_interval: Duration) -> Self {
         let mut entries = BTreeMap::new();
         let mut add = |id: u32, every: Option<Duration>| {
-            entries.insert(id, Entry { default: every, interval: every, next: Duration::ZERO });
+            entries.insert(
+                id,
+                Entry {
+                    default: every,
+                    interval: every,
+                    next: Duration::ZERO,
+                },
+            );
         };
         let s = Duration::from_secs(1);
         add(ids::HEARTBEAT, Some(s));
@@ -78,29 +85,46 @@ impl Schedule {
 
     /// Is `id` due at `now`? If so, books its next slot.
     pub fn take_due(&mut self, id: u32, now: Duration) -> bool {
-        let Some(e) = self.entries.get_mut(&id) else { return false };
-        let Some(interval) = e.interval else { return false };
-        if now < e.next {
+        let Some(e) = self.entries.get_mut(&id) else {
+            return false;
+        };
+        let Some(interval) = e.interval else {
+            return false;
+        };
+        // A slightly early update (jitter of the caller's loop) still counts as on time; the
+        // nominal phase is kept, so the tolerance never accumulates into a higher rate.
+        let tolerance = if interval > Duration::from_millis(5) {
+            Duration::from_millis(2)
+        } else {
+            Duration::ZERO
+        };
+        if now + tolerance < e.next {
             return false;
         }
-        // Keep the phase; after a long gap don't burst.
-        e.next = if now - e.next > interval { now + interval } else { e.next + interval };
-        // A slightly early pose update (jitter) should not skip a whole period.
-        if interval > Duration::from_millis(5) {
-            e.next = e.next.saturating_sub(Duration::from_millis(2)).max(now);
-        }
+        // After a long gap, restart the phase instead of bursting.
+        e.next = if now > e.next + interval {
+            now + interval
+        } else {
+            e.next + interval
+        };
         true
     }
 
     /// The earliest due time of any scheduled message.
     pub fn next_due(&self) -> Option<Duration> {
-        self.entries.values().filter(|e| e.interval.is_some()).map(|e| e.next).min()
+        self.entries
+            .values()
+            .filter(|e| e.interval.is_some())
+            .map(|e| e.next)
+            .min()
     }
 
     /// MAV_CMD_SET_MESSAGE_INTERVAL: `interval_us` -1 disables, 0 restores the default,
     /// otherwise the interval in microseconds. Returns false for a message we cannot stream.
     pub fn set_interval(&mut self, id: u32, interval_us: i64, now: Duration) -> bool {
-        let Some(e) = self.entries.get_mut(&id) else { return false };
+        let Some(e) = self.entries.get_mut(&id) else {
+            return false;
+        };
         e.interval = match interval_us {
             -1 => None,
             0 => e.default,

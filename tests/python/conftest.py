@@ -1,0 +1,61 @@
+"""Shared helpers for the real-client tests: the blimp binary, free ports, a running bridge."""
+
+import os
+import pathlib
+import signal
+import socket
+import subprocess
+import time
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+
+def blimp_bin() -> pathlib.Path:
+    """The binary under test: $BLIMP_BIN, else the release build (tests/run.sh builds it)."""
+    path = pathlib.Path(os.environ.get("BLIMP_BIN", ROOT / "target" / "release" / "blimp"))
+    if not path.exists():
+        raise RuntimeError(f"blimp binary not found at {path}; run `cargo build --release` or set BLIMP_BIN")
+    return path
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Bridge:
+    """A `blimp sim --serve` process; stops it (SIGTERM, then SIGKILL) on exit."""
+
+    def __init__(self, args, log_path):
+        self.log = open(log_path, "w")
+        self.proc = subprocess.Popen([str(blimp_bin()), *args], stdout=self.log, stderr=subprocess.STDOUT)
+
+    def stop(self, timeout=10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.log.close()
+        return self.proc.returncode
+
+
+@pytest.fixture
+def bridge_factory(tmp_path):
+    started = []
+
+    def start(*args):
+        b = Bridge(list(args), tmp_path / f"bridge-{len(started)}.log")
+        started.append(b)
+        time.sleep(0.2)
+        assert b.proc.poll() is None, (tmp_path / f"bridge-{len(started) - 1}.log").read_text()
+        return b
+
+    yield start
+    for b in started:
+        b.stop()
