@@ -130,7 +130,7 @@ impl Pid {
             setpoint - measurement
         };
         let p = c.kp * error;
-        if !(dt_s > 0.0 && dt_s.is_finite()) || !error.is_finite() {
+        if !(dt_s > 0.0 && dt_s.is_finite() && error.is_finite()) {
             let output = clamp_sym(p + self.integral, c.output_limit);
             return PidOutput {
                 p,

@@ -32,12 +32,11 @@ impl Vehicle {
         let key = (from.0, from.1, command as u16);
         self.command_cache
             .retain(|_, (_, at)| now.saturating_sub(*at) < RETRY_MEMORY);
-        if confirmation > 0 {
-            if let Some((result, _)) = self.command_cache.get(&key).copied() {
+        if confirmation > 0
+            && let Some((result, _)) = self.command_cache.get(&key).copied() {
                 self.ack(from, command, result);
                 return;
             }
-        }
         let result = match self.run_command(now, command, params, xy) {
             Ok(()) => MavResult::MAV_RESULT_ACCEPTED,
             Err(Refuse::Unsupported) => MavResult::MAV_RESULT_UNSUPPORTED,
@@ -101,11 +100,10 @@ impl Vehicle {
                     if self.autopilot.armed() {
                         return Ok(());
                     }
-                    if !force {
-                        if let Some(why) = self.arming_refusal() {
+                    if !force
+                        && let Some(why) = self.arming_refusal() {
                             return Err(Refuse::Denied(why));
                         }
-                    }
                     self.autopilot.arm(&pose);
                     self.events.push_back(VehicleEvent::Armed(true));
                     self.text(MavSeverity::MAV_SEVERITY_INFO, "Armed".into());
@@ -303,7 +301,7 @@ impl Vehicle {
         };
         let frame = xy.map_or(MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT as u8, |(f, _, _)| f);
         let (lat_lon, local) = match xy {
-            Some((f, x, y)) if matches!(f, 1 | 4 | 7) => {
+            Some((1 | 4 | 7, x, y)) => {
                 (None, Some((f64::from(x) / 1e4, f64::from(y) / 1e4)))
             }
             Some((_, x, y)) => (

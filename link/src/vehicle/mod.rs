@@ -261,38 +261,34 @@ impl Vehicle {
             self.drain_missions();
             return;
         }
-        if let Some(t) = msg.target_system_id() {
-            if t != 0 && t != self.config.system_id {
+        if let Some(t) = msg.target_system_id()
+            && t != 0 && t != self.config.system_id {
                 return;
             }
-        }
         match msg {
-            MavMessage::HEARTBEAT(hb) => {
-                if hb.mavtype == MavType::MAV_TYPE_GCS {
+            MavMessage::HEARTBEAT(hb)
+                if hb.mavtype == MavType::MAV_TYPE_GCS => {
                     self.gcs_heartbeats.insert(from, now);
                     if self.gcs_failsafe_active {
                         self.gcs_failsafe_active = false;
                         self.text(MavSeverity::MAV_SEVERITY_INFO, "GCS link regained".into());
                     }
                 }
-            }
-            MavMessage::COMMAND_LONG(c) => {
-                if c.target_component == 0 || c.target_component == self.config.component_id {
+            MavMessage::COMMAND_LONG(c)
+                if (c.target_component == 0 || c.target_component == self.config.component_id) => {
                     let params = [
                         c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
                     ];
                     self.handle_command(now, from, c.command, params, None, c.confirmation);
                 }
-            }
-            MavMessage::COMMAND_INT(c) => {
-                if c.target_component == 0 || c.target_component == self.config.component_id {
+            MavMessage::COMMAND_INT(c)
+                if (c.target_component == 0 || c.target_component == self.config.component_id) => {
                     let params = [
                         c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z,
                     ];
                     let xy = Some((c.frame as u8, c.x, c.y));
                     self.handle_command(now, from, c.command, params, xy, 0);
                 }
-            }
             MavMessage::PARAM_REQUEST_LIST(_) => {
                 for i in 0..params::count() {
                     if let Some(p) = params::by_index(&self.settings, i) {
@@ -597,9 +593,9 @@ impl Vehicle {
             }
         }
         // Guided setpoint stream loss.
-        if self.guided_streaming && self.mode() == VehicleMode::Auto(Mode::Guided) {
-            if let Some(at) = self.guided_setpoint_at {
-                if now.saturating_sub(at).as_secs_f64() > fs.setpoint_timeout_s {
+        if self.guided_streaming && self.mode() == VehicleMode::Auto(Mode::Guided)
+            && let Some(at) = self.guided_setpoint_at
+                && now.saturating_sub(at).as_secs_f64() > fs.setpoint_timeout_s {
                     self.guided_streaming = false;
                     self.text(
                         MavSeverity::MAV_SEVERITY_WARNING,
@@ -607,8 +603,6 @@ impl Vehicle {
                     );
                     self.failsafe_action(FailsafeAction::Hold);
                 }
-            }
-        }
         // Localization loss.
         if input.pose_valid {
             self.localization_lost_since = None;
@@ -771,11 +765,10 @@ impl Vehicle {
         if self.schedule.take_due(ids::CURRENT_MODE, now) {
             self.outbox.push_back(self.current_mode());
         }
-        if self.schedule.take_due(ids::DISTANCE_SENSOR, now) {
-            if let Some(msg) = distance_sensor(t, input) {
+        if self.schedule.take_due(ids::DISTANCE_SENSOR, now)
+            && let Some(msg) = distance_sensor(t, input) {
                 self.outbox.push_back(msg);
             }
-        }
         let current = (
             self.autopilot
                 .current_item()
