@@ -116,6 +116,7 @@ pub struct Autopilot {
     guided: Option<Target>,
     land_height_sp_m: Option<f64>,
     home_ned_m: [f64; 3],
+    rally_ned_m: Vec<[f64; 3]>,
     speed_override_mps: Option<f64>,
     distance: Pid,
     height: Pid,
@@ -145,6 +146,7 @@ impl Autopilot {
             guided: None,
             land_height_sp_m: None,
             home_ned_m: [0.0; 3],
+            rally_ned_m: Vec::new(),
             speed_override_mps: None,
             last_now: None,
             last_mix: MixerOutput::default(),
@@ -186,6 +188,25 @@ impl Autopilot {
     pub fn set_home(&mut self, home_ned_m: [f64; 3]) {
         self.home_ned_m = home_ned_m;
         self.rebuild_navigator();
+    }
+
+    /// Rally points: RETURN goes to the nearest of these and home.
+    pub fn set_rally_points(&mut self, points_ned_m: Vec<[f64; 3]>) {
+        self.rally_ned_m = points_ned_m;
+    }
+
+    /// Where RETURN would go from `position_ned_m`: the nearest rally point or home.
+    pub fn return_target(&self, position_ned_m: [f64; 3]) -> [f64; 3] {
+        let mut best = self.home_ned_m;
+        let mut best_d = horizontal_distance_m(position_ned_m, best);
+        for r in &self.rally_ned_m {
+            let d = horizontal_distance_m(position_ned_m, *r);
+            if d < best_d {
+                best = *r;
+                best_d = d;
+            }
+        }
+        best
     }
 
     /// The current mission item, `None` without a mission or after its end.
@@ -320,10 +341,11 @@ impl Autopilot {
             self.land_height_sp_m = None;
         }
         if mode == Mode::Return {
+            let from = pose.map_or(self.home_ned_m, |p| p.position_ned_m);
             let steps = vec![Step::ReturnToLaunch { seq: 0 }];
             self.return_nav = Some(Navigator::new(
                 steps,
-                self.home_ned_m,
+                self.return_target(from),
                 nav_settings(&self.config),
             ));
         }

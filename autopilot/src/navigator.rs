@@ -375,16 +375,17 @@ impl Navigator {
             } => {
                 let i = self.index;
                 if self.jumps_done[i] < repeat
-                    && let Some(t) = self.steps.iter().position(|st| st.seq() == target_seq) {
-                        self.jumps_done[i] += 1;
-                        // Re-arm the counters of jumps inside the repeated span (nested loops).
-                        for j in (t..i).filter(|j| matches!(self.steps[*j], Step::Jump { .. })) {
-                            self.jumps_done[j] = 0;
-                        }
-                        self.index = t;
-                        self.phase = Phase::Start;
-                        return None;
+                    && let Some(t) = self.steps.iter().position(|st| st.seq() == target_seq)
+                {
+                    self.jumps_done[i] += 1;
+                    // Re-arm the counters of jumps inside the repeated span (nested loops).
+                    for j in (t..i).filter(|j| matches!(self.steps[*j], Step::Jump { .. })) {
+                        self.jumps_done[j] = 0;
                     }
+                    self.index = t;
+                    self.phase = Phase::Start;
+                    return None;
+                }
                 self.advance(events, false);
                 None
             }
@@ -461,11 +462,12 @@ impl Navigator {
             }
             Phase::Holding { since } => {
                 if let Some(h) = hold_s
-                    && now.saturating_sub(since).as_secs_f64() >= h {
-                        self.index += 1;
-                        self.phase = Phase::Start;
-                        return None;
-                    }
+                    && now.saturating_sub(since).as_secs_f64() >= h
+                {
+                    self.index += 1;
+                    self.phase = Phase::Start;
+                    return None;
+                }
                 let held = match self.last_target {
                     Some(Target::Station {
                         yaw_rad: Some(y), ..

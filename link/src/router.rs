@@ -126,9 +126,10 @@ impl GcsLinks {
                     Ok((header, msg)) => {
                         self.stats.to_vehicle += 1;
                         if let MavMessage::HEARTBEAT(hb) = &msg
-                            && hb.mavtype == mavlink::dialects::common::MavType::MAV_TYPE_GCS {
-                                self.gcs_seen.insert((i, frame.system_id), now);
-                            }
+                            && hb.mavtype == mavlink::dialects::common::MavType::MAV_TYPE_GCS
+                        {
+                            self.gcs_seen.insert((i, frame.system_id), now);
+                        }
                         vehicle.handle_message(now, &header, &msg);
                     }
                     Err(_) => {

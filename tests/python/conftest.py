@@ -59,3 +59,29 @@ def bridge_factory(tmp_path):
     yield start
     for b in started:
         b.stop()
+
+
+SPEED = "5"  # simulated seconds per wall second: keeps flights short
+
+
+@pytest.fixture
+def serve(bridge_factory, tmp_path):
+    """Starts `blimp sim --serve` sending to a fresh UDP port and returns a connected
+    pymavlink ground station (gcs.Gcs). `state` is the --state-dir (default: a temp dir);
+    extra arguments go to the bridge. The bridge is stopped at the end of the test."""
+    from gcs import Gcs
+
+    opened = []
+
+    def start(*extra, state=None, speed=SPEED):
+        port = free_udp_port()
+        state = state or (tmp_path / "state")
+        bridge = bridge_factory("sim", "--serve", "--speed", speed, "--mavlink", f"udpout:127.0.0.1:{port}",
+                                "--state-dir", str(state), "-q", *extra)
+        g = Gcs(port)
+        opened.append(g)
+        return bridge, g
+
+    yield start
+    for g in opened:
+        g.close()

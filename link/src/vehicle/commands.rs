@@ -33,10 +33,11 @@ impl Vehicle {
         self.command_cache
             .retain(|_, (_, at)| now.saturating_sub(*at) < RETRY_MEMORY);
         if confirmation > 0
-            && let Some((result, _)) = self.command_cache.get(&key).copied() {
-                self.ack(from, command, result);
-                return;
-            }
+            && let Some((result, _)) = self.command_cache.get(&key).copied()
+        {
+            self.ack(from, command, result);
+            return;
+        }
         let result = match self.run_command(now, command, params, xy) {
             Ok(()) => MavResult::MAV_RESULT_ACCEPTED,
             Err(Refuse::Unsupported) => MavResult::MAV_RESULT_UNSUPPORTED,
@@ -100,10 +101,9 @@ impl Vehicle {
                     if self.autopilot.armed() {
                         return Ok(());
                     }
-                    if !force
-                        && let Some(why) = self.arming_refusal() {
-                            return Err(Refuse::Denied(why));
-                        }
+                    if !force && let Some(why) = self.arming_refusal() {
+                        return Err(Refuse::Denied(why));
+                    }
                     self.autopilot.arm(&pose);
                     self.events.push_back(VehicleEvent::Armed(true));
                     self.text(MavSeverity::MAV_SEVERITY_INFO, "Armed".into());
@@ -157,6 +157,9 @@ impl Vehicle {
                     return Err(Refuse::Denied("not armed".into()));
                 }
                 let target = self.command_position(p, xy)?;
+                if !self.fence_allows(target) {
+                    return Err(Refuse::Denied("target outside the geofence".into()));
+                }
                 let yaw = p[3].is_finite().then(|| f64::from(p[3]).to_radians());
                 if p[0] > 0.0 && p[0].is_finite() {
                     self.autopilot.set_speed(Some(f64::from(p[0])));
@@ -301,9 +304,7 @@ impl Vehicle {
         };
         let frame = xy.map_or(MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT as u8, |(f, _, _)| f);
         let (lat_lon, local) = match xy {
-            Some((1 | 4 | 7, x, y)) => {
-                (None, Some((f64::from(x) / 1e4, f64::from(y) / 1e4)))
-            }
+            Some((1 | 4 | 7, x, y)) => (None, Some((f64::from(x) / 1e4, f64::from(y) / 1e4))),
             Some((_, x, y)) => (
                 (x != i32::MAX && y != i32::MAX).then(|| (f64::from(x) / 1e7, f64::from(y) / 1e7)),
                 None,

@@ -14,6 +14,8 @@ pub enum FailsafeAction {
     HoldHeight = 2,
     /// Land.
     Land = 3,
+    /// Return to the nearest rally point or home, and land.
+    Return = 4,
 }
 
 impl FailsafeAction {
@@ -23,6 +25,7 @@ impl FailsafeAction {
             0 => FailsafeAction::None,
             2 => FailsafeAction::HoldHeight,
             3 => FailsafeAction::Land,
+            4 => FailsafeAction::Return,
             _ => FailsafeAction::Hold,
         }
     }
@@ -44,6 +47,8 @@ pub struct FailsafeConfig {
     /// Seconds without a new guided setpoint (SET_POSITION_TARGET_LOCAL_NED stream) before
     /// guided mode falls back to hold.
     pub setpoint_timeout_s: f64,
+    /// Geofence breach action.
+    pub fence_action: FailsafeAction,
 }
 
 impl Default for FailsafeConfig {
@@ -54,6 +59,7 @@ impl Default for FailsafeConfig {
             localization_timeout_s: 1.0,
             localization_action: FailsafeAction::HoldHeight,
             setpoint_timeout_s: 3.0,
+            fence_action: FailsafeAction::Return,
         }
     }
 }

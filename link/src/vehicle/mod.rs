@@ -134,6 +134,8 @@ pub struct Vehicle {
     mission_current_sent: Option<(u16, u16)>,
     home_sent: bool,
     pending_before_command: usize,
+    fence: Option<missions::Geofence>,
+    fence_breached: bool,
 }
 
 impl Vehicle {
@@ -172,6 +174,8 @@ impl Vehicle {
             mission_current_sent: None,
             home_sent: false,
             pending_before_command: 0,
+            fence: None,
+            fence_breached: false,
         }
     }
 
@@ -262,33 +266,36 @@ impl Vehicle {
             return;
         }
         if let Some(t) = msg.target_system_id()
-            && t != 0 && t != self.config.system_id {
-                return;
-            }
+            && t != 0
+            && t != self.config.system_id
+        {
+            return;
+        }
         match msg {
-            MavMessage::HEARTBEAT(hb)
-                if hb.mavtype == MavType::MAV_TYPE_GCS => {
-                    self.gcs_heartbeats.insert(from, now);
-                    if self.gcs_failsafe_active {
-                        self.gcs_failsafe_active = false;
-                        self.text(MavSeverity::MAV_SEVERITY_INFO, "GCS link regained".into());
-                    }
+            MavMessage::HEARTBEAT(hb) if hb.mavtype == MavType::MAV_TYPE_GCS => {
+                self.gcs_heartbeats.insert(from, now);
+                if self.gcs_failsafe_active {
+                    self.gcs_failsafe_active = false;
+                    self.text(MavSeverity::MAV_SEVERITY_INFO, "GCS link regained".into());
                 }
+            }
             MavMessage::COMMAND_LONG(c)
-                if (c.target_component == 0 || c.target_component == self.config.component_id) => {
-                    let params = [
-                        c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
-                    ];
-                    self.handle_command(now, from, c.command, params, None, c.confirmation);
-                }
+                if (c.target_component == 0 || c.target_component == self.config.component_id) =>
+            {
+                let params = [
+                    c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
+                ];
+                self.handle_command(now, from, c.command, params, None, c.confirmation);
+            }
             MavMessage::COMMAND_INT(c)
-                if (c.target_component == 0 || c.target_component == self.config.component_id) => {
-                    let params = [
-                        c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z,
-                    ];
-                    let xy = Some((c.frame as u8, c.x, c.y));
-                    self.handle_command(now, from, c.command, params, xy, 0);
-                }
+                if (c.target_component == 0 || c.target_component == self.config.component_id) =>
+            {
+                let params = [
+                    c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z,
+                ];
+                let xy = Some((c.frame as u8, c.x, c.y));
+                self.handle_command(now, from, c.command, params, xy, 0);
+            }
             MavMessage::PARAM_REQUEST_LIST(_) => {
                 for i in 0..params::count() {
                     if let Some(p) = params::by_index(&self.settings, i) {
@@ -552,7 +559,41 @@ impl Vehicle {
                 self.mission_current_sent = None;
                 self.schedule.trigger(ids::MISSION_CURRENT, self.now);
             }
-            MissionType::Fence | MissionType::Rally => {}
+            MissionType::Fence => {
+                let plan = self.missions.plan(MissionType::Fence);
+                match missions::decode_fence(&plan.items) {
+                    Ok(f) if f.is_empty() => self.fence = None,
+                    Ok(f) => self.fence = Some(f),
+                    Err((seq, e)) => {
+                        self.fence = None;
+                        self.text(
+                            MavSeverity::MAV_SEVERITY_ERROR,
+                            format!("stored fence invalid at item {seq}: {e:?}"),
+                        );
+                    }
+                }
+                self.fence_breached = false;
+            }
+            MissionType::Rally => {
+                let plan = self.missions.plan(MissionType::Rally);
+                match missions::decode_rally(&plan.items) {
+                    Ok(points) => {
+                        let home = self.autopilot.home_ned_m();
+                        let ned = points
+                            .iter()
+                            .map(|p| p.resolve(&self.config.origin, home))
+                            .collect();
+                        self.autopilot.set_rally_points(ned);
+                    }
+                    Err((seq, e)) => {
+                        self.autopilot.set_rally_points(Vec::new());
+                        self.text(
+                            MavSeverity::MAV_SEVERITY_ERROR,
+                            format!("stored rally points invalid at item {seq}: {e:?}"),
+                        );
+                    }
+                }
+            }
         }
     }
 
@@ -592,17 +633,37 @@ impl Vehicle {
                 self.failsafe_action(fs.gcs_action);
             }
         }
+        // Geofence: a breach while armed triggers the fence action once; back inside re-arms it.
+        if let Some(fence) = &self.fence {
+            let inside = fence.contains(&self.config.origin, input.pose.position_ned_m);
+            if !inside && !self.fence_breached && self.autopilot.armed() && input.pose_valid {
+                self.fence_breached = true;
+                self.text(
+                    MavSeverity::MAV_SEVERITY_CRITICAL,
+                    format!("geofence breached: failsafe {:?}", fs.fence_action),
+                );
+                self.failsafe_action(fs.fence_action);
+            } else if inside && self.fence_breached {
+                self.fence_breached = false;
+                self.text(
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    "back inside the geofence".into(),
+                );
+            }
+        }
         // Guided setpoint stream loss.
-        if self.guided_streaming && self.mode() == VehicleMode::Auto(Mode::Guided)
+        if self.guided_streaming
+            && self.mode() == VehicleMode::Auto(Mode::Guided)
             && let Some(at) = self.guided_setpoint_at
-                && now.saturating_sub(at).as_secs_f64() > fs.setpoint_timeout_s {
-                    self.guided_streaming = false;
-                    self.text(
-                        MavSeverity::MAV_SEVERITY_WARNING,
-                        "guided setpoints stopped: hold".into(),
-                    );
-                    self.failsafe_action(FailsafeAction::Hold);
-                }
+            && now.saturating_sub(at).as_secs_f64() > fs.setpoint_timeout_s
+        {
+            self.guided_streaming = false;
+            self.text(
+                MavSeverity::MAV_SEVERITY_WARNING,
+                "guided setpoints stopped: hold".into(),
+            );
+            self.failsafe_action(FailsafeAction::Hold);
+        }
         // Localization loss.
         if input.pose_valid {
             self.localization_lost_since = None;
@@ -653,7 +714,19 @@ impl Vehicle {
                 let _ = self.autopilot.set_mode(Mode::Land, &pose);
                 self.mode_changed();
             }
+            FailsafeAction::Return => {
+                self.manual = false;
+                let _ = self.autopilot.set_mode(Mode::Return, &pose);
+                self.mode_changed();
+            }
         }
+    }
+
+    /// A guided target outside the geofence is refused.
+    pub(super) fn fence_allows(&self, target_ned_m: [f64; 3]) -> bool {
+        self.fence
+            .as_ref()
+            .is_none_or(|f| f.contains(&self.config.origin, target_ned_m))
     }
 
     fn handle_setpoint_local(&mut self, now: Duration, sp: &SET_POSITION_TARGET_LOCAL_NED_DATA) {
@@ -686,6 +759,13 @@ impl Vehicle {
                 return;
             }
         };
+        if !self.fence_allows([x, y, z]) {
+            self.text(
+                MavSeverity::MAV_SEVERITY_WARNING,
+                "setpoint outside the geofence refused".into(),
+            );
+            return;
+        }
         let yaw_ignored = sp.type_mask.bits() & (1 << 10) != 0;
         let yaw = (!yaw_ignored && sp.yaw.is_finite()).then_some(f64::from(sp.yaw));
         let was = self.mode();
@@ -766,9 +846,10 @@ impl Vehicle {
             self.outbox.push_back(self.current_mode());
         }
         if self.schedule.take_due(ids::DISTANCE_SENSOR, now)
-            && let Some(msg) = distance_sensor(t, input) {
-                self.outbox.push_back(msg);
-            }
+            && let Some(msg) = distance_sensor(t, input)
+        {
+            self.outbox.push_back(msg);
+        }
         let current = (
             self.autopilot
                 .current_item()
