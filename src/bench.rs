@@ -182,6 +182,7 @@ pub fn sim_speed(seed: u64) -> anyhow::Result<f64> {
             tlog: None,
             state_dir: None,
             start: (0.0, 0.0, 0.0),
+            plan: None,
         },
         laps: 1,
         out_dir: dir.clone(),

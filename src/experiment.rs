@@ -122,10 +122,18 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
         .autopilot
         .guidance
         .takeoff_height_m;
-    let (items, lap_seqs) = paper_mission(opts.laps, height);
-    sitl.vehicle_mut()
-        .load_plan(MissionType::Mission, StoredPlan::new(items))
-        .map_err(|(seq, e)| anyhow::anyhow!("built-in mission rejected at item {seq}: {e:?}"))?;
+    let custom = opts.sitl.plan.is_some();
+    let lap_seqs = if custom {
+        Vec::new()
+    } else {
+        let (items, lap_seqs) = paper_mission(opts.laps, height);
+        sitl.vehicle_mut()
+            .load_plan(MissionType::Mission, StoredPlan::new(items))
+            .map_err(|(seq, e)| {
+                anyhow::anyhow!("built-in mission rejected at item {seq}: {e:?}")
+            })?;
+        lap_seqs
+    };
     let say = |t: Duration, text: &str| {
         if opts.progress {
             println!("[{:7.2} s] {text}", t.as_secs_f64());
@@ -135,6 +143,7 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
     let mut started = false;
     let mut failure: Option<String> = None;
     let mut landed = false;
+    let mut completed = false;
     let mut last_refusal = String::new();
     let mut lap = 0u32;
     while !stop.load(Ordering::Relaxed) {
@@ -144,13 +153,18 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
             match sitl.vehicle_mut().arm_and_start() {
                 Ok(()) => {
                     started = true;
-                    say(
-                        now,
-                        &format!(
-                            "armed, mission started: take off to {height:.1} m, {} lap(s) of the 2 m square",
+                    let what = if custom {
+                        format!(
+                            "{} items from the plan file",
+                            sitl.vehicle().autopilot().mission_len()
+                        )
+                    } else {
+                        format!(
+                            "take off to {height:.1} m, {} lap(s) of the 2 m square",
                             opts.laps
-                        ),
-                    );
+                        )
+                    };
+                    say(now, &format!("armed, mission started: {what}"));
                 }
                 Err(why) => {
                     if why != last_refusal && now > Duration::from_secs(1) {
@@ -196,11 +210,20 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
                     say(now, "landed");
                     landed = true;
                 }
+                VehicleEvent::MissionComplete => {
+                    say(now, "mission complete");
+                    completed = true;
+                }
                 VehicleEvent::Text(_, text) if text.contains("failsafe") => say(now, &text),
                 _ => {}
             }
         }
-        if landed {
+        // The flight ends on landing; a plan file need not end with a landing, so for it the
+        // end of the mission is the end of the flight.
+        if landed || (custom && completed) {
+            if !completed {
+                failure = Some("landed before the mission was complete (failsafe)".into());
+            }
             break;
         }
         if now.as_secs_f64() > opts.max_sim_time_s {
@@ -216,7 +239,7 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
         failure = Some("interrupted".into());
     }
     sitl.finish();
-    let success = landed && failure.is_none();
+    let success = completed && failure.is_none();
     let report = FlightReport {
         localization: "truth".into(),
         seed: opts.sitl.seed,
@@ -230,7 +253,12 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
         table_ii: table_ii(&sitl.log),
         paper_table_ii: PAPER,
     };
-    report.write(&opts.out_dir, &sitl.log, &square_corners(height))?;
+    let waypoints = if custom {
+        sitl.vehicle().autopilot().mission_waypoints()
+    } else {
+        square_corners(height).to_vec()
+    };
+    report.write(&opts.out_dir, &sitl.log, &waypoints)?;
     Ok(report)
 }
 

@@ -7,6 +7,7 @@ pub mod config;
 pub mod emulator;
 pub mod experiment;
 pub mod localization;
+pub mod mission_cmd;
 pub mod plot;
 pub mod report;
 pub mod sitl;

@@ -40,6 +40,8 @@ enum Command {
     Gondola(GondolaArgs),
     /// Benchmarks (see BENCHMARKS.md).
     Bench(blimp::bench::BenchArgs),
+    /// Show or convert mission files (QGroundControl .plan, QGC WPL 110).
+    Mission(blimp::mission_cmd::MissionArgs),
 }
 
 #[derive(clap::Args)]
@@ -81,6 +83,10 @@ struct SimArgs {
     /// No progress lines.
     #[arg(long, short)]
     quiet: bool,
+    /// Fly this plan (QGroundControl .plan or QGC WPL 110: mission, fence, rally) instead of
+    /// the built-in experiment; with --serve, load it as the vehicle's plan.
+    #[arg(long)]
+    mission: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -157,6 +163,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 tlog: args.tlog,
                 state_dir,
                 start: (0.0, 0.0, 0.0),
+                plan: args
+                    .mission
+                    .as_deref()
+                    .map(blimp::mission_cmd::load)
+                    .transpose()?,
             };
             if args.serve {
                 if !args.quiet {
@@ -198,6 +209,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 &stop,
                 Duration::from_millis(2),
             )?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Mission(args) => {
+            blimp::mission_cmd::run(&args, &config.vehicle.origin)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench(args) => {

@@ -68,6 +68,8 @@ pub struct SitlOptions {
     pub state_dir: Option<PathBuf>,
     /// Where the blimp starts: x, y (m), yaw (rad), on the floor.
     pub start: (f64, f64, f64),
+    /// A plan file (QGroundControl .plan or WPL) to load instead of the stored plans.
+    pub plan: Option<missions::plan::PlanFile>,
 }
 
 /// The wired-up simulation. Drive it with [`Sitl::tick`].
@@ -126,6 +128,24 @@ impl Sitl {
                     }
                     Ok(None) => {}
                     Err(e) => tracing::error!("{e}"),
+                }
+            }
+        }
+        if let Some(file) = &opts.plan {
+            for (t, items) in [
+                (MissionType::Mission, &file.mission),
+                (MissionType::Fence, &file.fence),
+                (MissionType::Rally, &file.rally),
+            ] {
+                vehicle
+                    .load_plan(t, missions::StoredPlan::new(items.clone()))
+                    .map_err(|(seq, e)| {
+                        anyhow::anyhow!("{t:?} item {seq} of the plan file rejected: {e:?}")
+                    })?;
+                if let Some(store) = &store {
+                    if let Err(e) = store.save_plan(t, vehicle.missions().plan(t)) {
+                        tracing::error!("state directory: {e}");
+                    }
                 }
             }
         }

@@ -19,6 +19,7 @@ fn options(seed: u64, laps: u32, out: &std::path::Path) -> ExperimentOptions {
             tlog: None,
             state_dir: None,
             start: (0.0, 0.0, 0.0),
+            plan: None,
         },
         laps,
         out_dir: out.to_path_buf(),

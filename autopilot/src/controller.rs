@@ -214,6 +214,19 @@ impl Autopilot {
         self.navigator.current_seq()
     }
 
+    /// The positions the mission flies to, in order (for plots).
+    pub fn mission_waypoints(&self) -> Vec<[f64; 3]> {
+        self.mission
+            .iter()
+            .filter_map(|s| match s {
+                Step::Waypoint { target_ned_m, .. }
+                | Step::LoiterTime { target_ned_m, .. }
+                | Step::LoiterUnlimited { target_ned_m, .. } => Some(*target_ned_m),
+                _ => None,
+            })
+            .collect()
+    }
+
     /// Number of steps in the mission.
     pub fn mission_len(&self) -> usize {
         self.mission.len()

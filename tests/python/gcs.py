@@ -5,6 +5,7 @@ and speaks the command, parameter and mission protocols the way QGroundControl d
 
 import math
 import os
+import struct
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -21,6 +22,35 @@ def ned_to_global(origin, north_m, east_m):
     lat = lat0 + math.degrees(north_m / EARTH_RADIUS_M)
     lon = lon0 + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
     return lat, lon
+
+
+def payload(msg):
+    """The received payload, zero-extended to 255 bytes (MAVLink 2 trims trailing zeros)."""
+    buf = bytes(msg.get_msgbuf())
+    if buf[0] == 0xFD:
+        body = buf[10:10 + buf[1]]
+    else:
+        body = buf[6:6 + buf[1]]
+    return body + bytes(255 - len(body))
+
+
+def ext_u32(msg, offset):
+    """A uint32 extension field pymavlink 2.4.50's dialect does not know (e.g. the opaque ids
+    added to MISSION_ACK, MISSION_COUNT and MISSION_CURRENT), read from the wire bytes."""
+    return struct.unpack_from("<I", payload(msg), offset)[0]
+
+
+def opaque_id(msg):
+    """opaque_id of MISSION_ACK or MISSION_COUNT; (mission_id, fence_id, rally_points_id) of
+    MISSION_CURRENT."""
+    t = msg.get_type()
+    if t == "MISSION_ACK":
+        return ext_u32(msg, 4)
+    if t == "MISSION_COUNT":
+        return ext_u32(msg, 5)
+    if t == "MISSION_CURRENT":
+        return ext_u32(msg, 6), ext_u32(msg, 10), ext_u32(msg, 14)
+    raise ValueError(t)
 
 
 def e7(deg):
@@ -43,10 +73,6 @@ class Gcs:
         assert hb.mavlink_version == 3, hb
         self.m.target_system, self.m.target_component = 1, 1
         self.heartbeat(force=True)
-
-    @property
-    def mav(self):
-        return self.m.mav
 
     def close(self):
         self.m.close()
@@ -158,7 +184,7 @@ class Gcs:
         """Uploads `items` (dicts of MISSION_ITEM_INT fields, seq = index) answering each
         MISSION_REQUEST_INT (or MISSION_REQUEST) with MISSION_ITEM_INT; resends the COUNT if
         nothing comes (as QGroundControl does). Returns (MISSION_ACK, seqs requested)."""
-        self.m.mav.mission_count_send(1, 1, len(items), mission_type, 0)
+        self.m.mav.mission_count_send(1, 1, len(items), mission_type)
         requested = []
         deadline = time.time() + timeout
         last = time.time()
@@ -167,7 +193,7 @@ class Gcs:
                           cond=lambda r: r.mission_type == mission_type)
             if r is None:
                 if not requested and time.time() - last > 1.5:
-                    self.m.mav.mission_count_send(1, 1, len(items), mission_type, 0)
+                    self.m.mav.mission_count_send(1, 1, len(items), mission_type)
                     last = time.time()
                 continue
             if r.get_type() == "MISSION_ACK":

@@ -5,7 +5,7 @@ square twice with DO_JUMP; and the plans survive a restart with the same --state
 
 import time
 
-from gcs import diff_items, e7, item, mav, ned_to_global, px4_mode
+from gcs import diff_items, e7, item, mav, ned_to_global, opaque_id, px4_mode
 
 NAN = float("nan")
 HEIGHT_M = 1.5
@@ -67,15 +67,16 @@ def upload_ok(g, items, mission_type=mav.MAV_MISSION_TYPE_MISSION):
     assert ack.mission_type == mission_type, ack
     assert sorted(set(requested)) == list(range(len(items))), \
         f"the bridge ACKed before requesting every item: requested {requested}"
-    assert ack.opaque_id != 0, "MISSION_ACK.opaque_id must carry the new plan's id (0 = unsupported)"
-    return ack.opaque_id
+    new_id = opaque_id(ack)
+    assert new_id != 0, "MISSION_ACK.opaque_id must carry the new plan's id (0 = unsupported)"
+    return new_id
 
 
-def download_equal(g, items, opaque_id, mission_type=mav.MAV_MISSION_TYPE_MISSION):
+def download_equal(g, items, plan_id, mission_type=mav.MAV_MISSION_TYPE_MISSION):
     count, got = g.download(mission_type)
     assert count.count == len(items), f"MISSION_COUNT {count.count}, uploaded {len(items)}"
-    assert count.opaque_id == opaque_id, \
-        f"MISSION_COUNT.opaque_id {count.opaque_id} != MISSION_ACK.opaque_id {opaque_id}"
+    assert opaque_id(count) == plan_id, \
+        f"MISSION_COUNT.opaque_id {opaque_id(count)} != MISSION_ACK.opaque_id {plan_id}"
     diffs = diff_items(items, got)
     assert not diffs, "download differs from upload:\n" + "\n".join(diffs)
 
@@ -100,9 +101,8 @@ def test_upload_download_mission_fence_rally_and_restart(serve, tmp_path):
 
     cur = g.wait("MISSION_CURRENT", timeout=5, cond=lambda c: c.total == len(mission))
     assert cur is not None, "MISSION_CURRENT with the new total not sent"
-    assert cur.mission_id == ids[mav.MAV_MISSION_TYPE_MISSION], cur
-    assert cur.fence_id == ids[mav.MAV_MISSION_TYPE_FENCE], cur
-    assert cur.rally_points_id == ids[mav.MAV_MISSION_TYPE_RALLY], cur
+    want = (ids[mav.MAV_MISSION_TYPE_MISSION], ids[mav.MAV_MISSION_TYPE_FENCE], ids[mav.MAV_MISSION_TYPE_RALLY])
+    assert opaque_id(cur) == want, f"MISSION_CURRENT (mission_id, fence_id, rally_points_id) {opaque_id(cur)}, want {want}"
 
     g.close()
     assert bridge.stop() == 0
@@ -158,7 +158,7 @@ def test_fly_two_laps_with_do_jump(serve):
             auto_heartbeats += 1
         elif t == "MISSION_CURRENT":
             assert msg.total == len(mission), msg
-            assert msg.mission_id == opaque, msg
+            assert opaque_id(msg)[0] == opaque, (opaque_id(msg), opaque)
             if not current_seqs or current_seqs[-1] != msg.seq:
                 current_seqs.append(msg.seq)
             mission_states.add(msg.mission_state)
