@@ -37,6 +37,10 @@ pub enum Which {
     Sim,
     /// Pose-to-wire latency.
     PoseLatency,
+    /// 500-item mission upload and download over loopback UDP.
+    Mission,
+    /// Sustained MAVLink messages in and out, with the pose stream.
+    Throughput,
 }
 
 /// `blimp bench` arguments.
@@ -111,6 +115,35 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             "pose-to-wire latency (vehicle step -> LOCAL_POSITION_NED received over UDP loopback): median {:.1} µs, p99 {:.1} µs (medians over {runs} runs of 2000)",
             median(&mut medians),
             median(&mut p99s)
+        );
+    }
+    if all || args.which == Which::Mission {
+        let (mut up, mut down) = (Vec::new(), Vec::new());
+        for _ in 0..runs {
+            let (u, d) = mission_transfer_ms(500)?;
+            up.push(u);
+            down.push(d);
+        }
+        println!(
+            "500-item mission over loopback UDP: upload median {:.0} ms, download median {:.0} ms ({runs} runs)",
+            median(&mut up),
+            median(&mut down)
+        );
+    }
+    if all || args.which == Which::Throughput {
+        let (mut ins, mut outs, mut poses) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..runs.min(3) {
+            let (i, o, p) = throughput(5000, 3.0)?;
+            ins.push(i);
+            outs.push(o);
+            poses.push(p);
+        }
+        println!(
+            "throughput: {:.0} msg/s in, {:.0} answers/s out, LOCAL_POSITION_NED {:.1} Hz meanwhile (medians of {} runs of 3 s)",
+            median(&mut ins),
+            median(&mut outs),
+            median(&mut poses),
+            runs.min(3)
         );
     }
     Ok(())
@@ -247,4 +280,262 @@ pub fn pose_latency_us(n: usize) -> anyhow::Result<(f64, f64)> {
     let mut a = lat.clone();
     let mut b = lat;
     Ok((median(&mut a), percentile(&mut b, 0.99)))
+}
+
+/// A `blimp sim --serve`-like bridge on `udpin:127.0.0.1:0` in a thread, at real time.
+/// Returns its port, the stop flag and the thread.
+fn serve_in_thread() -> anyhow::Result<(
+    u16,
+    Arc<AtomicBool>,
+    std::thread::JoinHandle<anyhow::Result<()>>,
+)> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let (tx, rx) = std::sync::mpsc::channel();
+    let s = stop.clone();
+    let handle = std::thread::spawn(move || -> anyhow::Result<()> {
+        let opts = SitlOptions {
+            config: Config::default(),
+            seed: 1,
+            speed: Speed::Factor(1.0),
+            mavlink: vec!["udpin:127.0.0.1:0".parse().map_err(anyhow::Error::msg)?],
+            tlog: None,
+            state_dir: None,
+            start: (0.0, 0.0, 0.0),
+            plan: None,
+        };
+        let mut sitl = crate::sitl::Sitl::new(&opts)?;
+        let port = sitl.gcs().endpoints()[0]
+            .local_addr()
+            .map(|a| a.port())
+            .unwrap_or(0);
+        let _ = tx.send(port);
+        let pacer = crate::sitl::Pacer::new(opts.speed, sitl.now());
+        while !s.load(std::sync::atomic::Ordering::Relaxed) {
+            sitl.tick()?;
+            sitl.events.clear();
+            let now = sitl.now();
+            pacer.wait(now, &s, || sitl.service_gcs());
+        }
+        Ok(())
+    });
+    let port = rx
+        .recv_timeout(Duration::from_secs(10))
+        .context("bridge did not start")?;
+    Ok((port, stop, handle))
+}
+
+/// A minimal GCS for the benchmarks: an endpoint to the bridge and a receive helper.
+struct Gcs {
+    end: link::endpoint::Endpoint,
+    frames: Vec<link::frame::RawFrame>,
+    seq: u8,
+}
+
+impl Gcs {
+    fn connect(port: u16) -> anyhow::Result<Self> {
+        let spec = format!("udpout:127.0.0.1:{port}")
+            .parse()
+            .map_err(anyhow::Error::msg)?;
+        Ok(Self {
+            end: link::endpoint::Endpoint::open(&spec)?,
+            frames: Vec::new(),
+            seq: 0,
+        })
+    }
+
+    fn send(&mut self, msg: &MavMessage) -> anyhow::Result<()> {
+        let h = mavlink::MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence: self.seq,
+        };
+        self.seq = self.seq.wrapping_add(1);
+        self.end.send(&link::frame::encode(h, msg))?;
+        Ok(())
+    }
+
+    /// Waits up to `timeout` for a message `pick` accepts.
+    fn wait<T>(
+        &mut self,
+        timeout: Duration,
+        mut pick: impl FnMut(&MavMessage) -> Option<T>,
+    ) -> anyhow::Result<T> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            self.frames.clear();
+            self.end.poll_recv(&mut self.frames)?;
+            for f in std::mem::take(&mut self.frames) {
+                if let Ok((_, m)) = f.decode() {
+                    if let Some(v) = pick(&m) {
+                        return Ok(v);
+                    }
+                }
+            }
+            anyhow::ensure!(Instant::now() < deadline, "timed out");
+            std::thread::sleep(Duration::from_micros(50));
+        }
+    }
+}
+
+/// Upload then download of an `n`-item mission over loopback UDP: (upload ms, download ms).
+pub fn mission_transfer_ms(n: u16) -> anyhow::Result<(f64, f64)> {
+    use mavlink::dialects::common::*;
+    let (port, stop, handle) = serve_in_thread()?;
+    let mut gcs = Gcs::connect(port)?;
+    // Make the bridge hear us (udpin answers peers it has heard).
+    gcs.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_GCS,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+        base_mode: MavModeFlag::empty(),
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    }))?;
+    gcs.wait(Duration::from_secs(5), |m| {
+        matches!(m, MavMessage::HEARTBEAT(_)).then_some(())
+    })?;
+    let item = |seq: u16| MISSION_ITEM_INT_DATA {
+        param1: 0.0,
+        param2: 0.25,
+        param3: 0.0,
+        param4: f32::NAN,
+        x: i32::from(seq % 20) * 1000,
+        y: i32::from(seq / 20) * 1000,
+        z: -1.5,
+        seq,
+        command: MavCmd::MAV_CMD_NAV_WAYPOINT,
+        target_system: 1,
+        target_component: 1,
+        frame: MavFrame::MAV_FRAME_LOCAL_NED,
+        current: u8::from(seq == 0),
+        autocontinue: 1,
+        mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+    };
+    let t0 = Instant::now();
+    gcs.send(&MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
+        count: n,
+        target_system: 1,
+        target_component: 1,
+        mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+        opaque_id: 0,
+    }))?;
+    loop {
+        let next = gcs.wait(Duration::from_secs(5), |m| match m {
+            MavMessage::MISSION_REQUEST_INT(r) => Some(Some(r.seq)),
+            MavMessage::MISSION_ACK(a) => {
+                Some((a.mavtype != MavMissionResult::MAV_MISSION_ACCEPTED).then_some(u16::MAX))
+            }
+            _ => None,
+        })?;
+        match next {
+            Some(u16::MAX) => anyhow::bail!("upload refused"),
+            Some(seq) => gcs.send(&MavMessage::MISSION_ITEM_INT(item(seq)))?,
+            None => break,
+        }
+    }
+    let upload = t0.elapsed().as_secs_f64() * 1000.0;
+    let t1 = Instant::now();
+    gcs.send(&MavMessage::MISSION_REQUEST_LIST(
+        MISSION_REQUEST_LIST_DATA {
+            target_system: 1,
+            target_component: 1,
+            mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+        },
+    ))?;
+    let count = gcs.wait(Duration::from_secs(5), |m| match m {
+        MavMessage::MISSION_COUNT(c) => Some(c.count),
+        _ => None,
+    })?;
+    anyhow::ensure!(count == n, "downloaded count {count} != {n}");
+    for seq in 0..n {
+        gcs.send(&MavMessage::MISSION_REQUEST_INT(MISSION_REQUEST_INT_DATA {
+            seq,
+            target_system: 1,
+            target_component: 1,
+            mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+        }))?;
+        let got = gcs.wait(Duration::from_secs(5), |m| match m {
+            MavMessage::MISSION_ITEM_INT(i) if i.seq == seq => Some(i.clone()),
+            _ => None,
+        })?;
+        anyhow::ensure!(
+            got.x == item(seq).x && got.y == item(seq).y,
+            "item {seq} differs"
+        );
+    }
+    gcs.send(&MavMessage::MISSION_ACK(MISSION_ACK_DATA {
+        target_system: 1,
+        target_component: 1,
+        mavtype: MavMissionResult::MAV_MISSION_ACCEPTED,
+        mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+        opaque_id: 0,
+    }))?;
+    let download = t1.elapsed().as_secs_f64() * 1000.0;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    handle
+        .join()
+        .map_err(|_| anyhow::anyhow!("bridge thread panicked"))??;
+    Ok((upload, download))
+}
+
+/// Sends `rate` PARAM_REQUEST_READ per second for `secs` seconds; returns (messages in per s,
+/// PARAM_VALUE answers out per s, LOCAL_POSITION_NED per s received meanwhile).
+pub fn throughput(rate: u32, secs: f64) -> anyhow::Result<(f64, f64, f64)> {
+    use mavlink::dialects::common::*;
+    let (port, stop, handle) = serve_in_thread()?;
+    let mut gcs = Gcs::connect(port)?;
+    gcs.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_GCS,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+        base_mode: MavModeFlag::empty(),
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    }))?;
+    gcs.wait(Duration::from_secs(5), |m| {
+        matches!(m, MavMessage::HEARTBEAT(_)).then_some(())
+    })?;
+    let start = Instant::now();
+    let (mut sent, mut answers, mut poses) = (0u64, 0u64, 0u64);
+    let per_ms = f64::from(rate) / 1000.0;
+    let mut frames = Vec::new();
+    while start.elapsed().as_secs_f64() < secs {
+        let due = (start.elapsed().as_secs_f64() * 1000.0 * per_ms) as u64;
+        while sent < due {
+            gcs.send(&MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+                param_index: (sent % 20) as i16,
+                target_system: 1,
+                target_component: 1,
+                param_id: "".into(),
+            }))?;
+            sent += 1;
+        }
+        frames.clear();
+        gcs.end.poll_recv(&mut frames)?;
+        for f in &frames {
+            match f.message_id {
+                22 => answers += 1,
+                32 => poses += 1,
+                _ => {}
+            }
+        }
+        std::thread::sleep(Duration::from_micros(100));
+    }
+    // Collect stragglers for 100 ms.
+    let tail = Instant::now();
+    while tail.elapsed() < Duration::from_millis(100) {
+        frames.clear();
+        gcs.end.poll_recv(&mut frames)?;
+        answers += frames.iter().filter(|f| f.message_id == 22).count() as u64;
+        std::thread::sleep(Duration::from_micros(100));
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    handle
+        .join()
+        .map_err(|_| anyhow::anyhow!("bridge thread panicked"))??;
+    Ok((
+        sent as f64 / secs,
+        answers as f64 / secs,
+        poses as f64 / secs,
+    ))
 }

@@ -233,7 +233,7 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
             ));
             break;
         }
-        pacer.wait(now, stop);
+        pacer.wait(now, stop, || sitl.service_gcs());
     }
     if stop.load(Ordering::Relaxed) && !landed && failure.is_none() {
         failure = Some("interrupted".into());
@@ -281,7 +281,7 @@ pub fn serve(opts: &SitlOptions, stop: &Arc<AtomicBool>, progress: bool) -> anyh
                 }
             }
         }
-        pacer.wait(now, stop);
+        pacer.wait(now, stop, || sitl.service_gcs());
     }
     sitl.finish();
     Ok(())

@@ -80,7 +80,7 @@ pub struct Sitl {
     client: GondolaClient,
     vehicle: Vehicle,
     gcs: GcsLinks,
-    localizer: Box<dyn Localizer>,
+    localizer: Box<dyn Localizer + Send>,
     estimator: Estimator,
     last_fix_at: Option<Duration>,
     store: Option<StateDir>,
@@ -214,7 +214,6 @@ impl Sitl {
     /// One control period (1/30 s of simulated time).
     pub fn tick(&mut self) -> anyhow::Result<()> {
         self.tick += 1;
-        self.events.clear();
         // 1. The plant moves; the gondola reports.
         self.gondola.step(self.dt);
         let now = self.gondola.now();
@@ -301,6 +300,23 @@ impl Sitl {
         Ok(())
     }
 
+    /// Serves the ground stations between control steps: reads every endpoint, runs protocol
+    /// timeouts and sends the answers, at the current simulated time.
+    pub fn service_gcs(&mut self) {
+        let now = self.gondola.now();
+        if let Err(e) = self.gcs.poll(now, &mut self.vehicle) {
+            tracing::warn!("reading MAVLink endpoints: {e}");
+        }
+        self.vehicle.handle_timeout(now);
+        if let Err(e) = self.gcs.flush_vehicle(&mut self.vehicle) {
+            tracing::debug!("sending: {e}");
+        }
+        while let Some(ev) = self.vehicle.poll_event() {
+            self.persist(&ev);
+            self.events.push(ev);
+        }
+    }
+
     fn persist(&mut self, ev: &VehicleEvent) {
         let Some(store) = &self.store else { return };
         let result = match ev {
@@ -340,15 +356,20 @@ impl Pacer {
         }
     }
 
-    /// Sleeps until the wall clock catches up with `sim_now` (or returns at once at max speed,
-    /// or if `stop` is set).
-    pub fn wait(&self, sim_now: Duration, stop: &Arc<AtomicBool>) {
+    /// Waits until the wall clock catches up with `sim_now` (returns at once at max speed, or
+    /// if `stop` is set), calling `idle` about every 0.2 ms meanwhile: ground-station traffic
+    /// is served between control steps, not once per step.
+    pub fn wait(&self, sim_now: Duration, stop: &Arc<AtomicBool>, mut idle: impl FnMut()) {
         let Speed::Factor(f) = self.speed else { return };
         let target = self.start_wall
             + Duration::from_secs_f64(sim_now.saturating_sub(self.start_sim).as_secs_f64() / f);
-        let now = Instant::now();
-        if target > now && !stop.load(Ordering::Relaxed) {
-            std::thread::sleep(target - now);
+        loop {
+            let now = Instant::now();
+            if now >= target || stop.load(Ordering::Relaxed) {
+                return;
+            }
+            idle();
+            std::thread::sleep((target - now).min(Duration::from_micros(200)));
         }
     }
 }
