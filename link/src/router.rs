@@ -38,6 +38,13 @@ pub struct RouterStats {
     pub sent: u64,
 }
 
+/// Sees every message the vehicle sends (after framing), e.g. to mirror it elsewhere. Called
+/// on the control thread: an implementation must not block (queue and return).
+pub trait Tap: Send {
+    /// One message as it went out: its header, the decoded message and the wire frame.
+    fn sent(&mut self, header: &MavHeader, msg: &MavMessage, frame: &[u8]);
+}
+
 /// The set of GCS endpoints.
 pub struct GcsLinks {
     endpoints: Vec<Endpoint>,
@@ -48,6 +55,7 @@ pub struct GcsLinks {
     stats: RouterStats,
     gcs_seen: BTreeMap<(usize, u8), Duration>,
     frames: Vec<RawFrame>,
+    taps: Vec<Box<dyn Tap>>,
 }
 
 impl GcsLinks {
@@ -70,12 +78,18 @@ impl GcsLinks {
             stats: RouterStats::default(),
             gcs_seen: BTreeMap::new(),
             frames: Vec::new(),
+            taps: Vec::new(),
         })
     }
 
     /// Writes every frame sent and received to `tlog` from now on.
     pub fn set_tlog(&mut self, tlog: TlogWriter) {
         self.tlog = Some(tlog);
+    }
+
+    /// Adds a tap that sees every message the vehicle sends.
+    pub fn add_tap(&mut self, tap: Box<dyn Tap>) {
+        self.taps.push(tap);
     }
 
     /// The endpoints (for their addresses and statistics).
@@ -173,6 +187,9 @@ impl GcsLinks {
         self.sequence = self.sequence.wrapping_add(1);
         let bytes = encode(header, msg);
         self.log(&bytes);
+        for tap in &mut self.taps {
+            tap.sent(&header, msg, &bytes);
+        }
         self.stats.sent += 1;
         let mut first_err = None;
         for e in &mut self.endpoints {
