@@ -18,7 +18,6 @@ from mavsdk.plugins.telemetry import FlightMode, Telemetry  # noqa: E402
 
 FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 NAV_WAYPOINT, NAV_LAND, NAV_TAKEOFF = 16, 21, 22
-ORIGIN_FALLBACK = None
 
 
 def wait_for(pred, timeout, what):
