@@ -157,6 +157,8 @@ pub struct Estimator {
     axes: [Axis; 4],
     time: Option<Duration>,
     stats: EstimatorStats,
+    raw: bool,
+    last_seen: [Option<Duration>; 4],
 }
 
 impl Estimator {
@@ -172,7 +174,58 @@ impl Estimator {
             ],
             time: None,
             stats: EstimatorStats::default(),
+            raw: false,
+            last_seen: [None; 4],
         }
+    }
+
+    /// The paper's unfiltered behaviour, for comparison: every measurement is taken as it is
+    /// (no motion model, no gating); velocities are finite differences of consecutive
+    /// measurements.
+    pub fn raw() -> Self {
+        Self {
+            raw: true,
+            ..Self::new(EstimatorConfig::default())
+        }
+    }
+
+    /// This is the unfiltered pass-through.
+    pub fn is_raw(&self) -> bool {
+        self.raw
+    }
+
+    fn update_raw(&mut self, now: Duration, fix: Fix) -> [bool; 3] {
+        let parts = [
+            (0usize, fix.xy_m.map(|p| p[0])),
+            (1, fix.xy_m.map(|p| p[1])),
+            (2, fix.height_m.map(|h| -h)),
+            (3, fix.yaw_rad),
+        ];
+        for (i, z) in parts {
+            let Some(z) = z.filter(|z| z.is_finite()) else {
+                continue;
+            };
+            let axis = &mut self.axes[i];
+            let dt = self.last_seen[i].map_or(0.0, |t| now.saturating_sub(t).as_secs_f64());
+            if axis.initialised && dt > 0.0 {
+                let dz = if axis.angular {
+                    wrap_pi(z - axis.x[0])
+                } else {
+                    z - axis.x[0]
+                };
+                axis.x[1] = dz / dt;
+            }
+            axis.x[0] = z;
+            axis.initialised = true;
+            self.last_seen[i] = Some(now);
+            self.stats.accepted += 1;
+        }
+        self.time = Some(now);
+        [
+            fix.xy_m.is_some(),
+            fix.yaw_rad.is_some(),
+            fix.height_m.is_some(),
+        ]
     }
 
     /// Every axis has had at least one measurement.
@@ -207,6 +260,9 @@ impl Estimator {
     /// Fuses one measurement set taken at `now`. Returns which parts were accepted, in the
     /// order (xy, yaw, height); a missing part counts as not accepted.
     pub fn update(&mut self, now: Duration, fix: Fix) -> [bool; 3] {
+        if self.raw {
+            return self.update_raw(now, fix);
+        }
         self.predict_to(now);
         let c = self.config;
         let mut accepted = [false; 3];
@@ -272,9 +328,12 @@ impl Estimator {
 
     /// The estimate predicted to `now` (no state change).
     pub fn estimate(&self, now: Duration) -> PoseEstimate {
-        let dt = self
-            .time
-            .map_or(0.0, |t| now.saturating_sub(t).as_secs_f64());
+        let dt = if self.raw {
+            0.0
+        } else {
+            self.time
+                .map_or(0.0, |t| now.saturating_sub(t).as_secs_f64())
+        };
         let a = &self.axes;
         PoseEstimate {
             position_ned_m: [
@@ -373,6 +432,33 @@ mod tests {
         );
         assert!((e.yaw_rate_radps - 0.5).abs() < 0.05);
         assert!(e.yaw_rad > -PI && e.yaw_rad <= PI);
+    }
+
+    #[test]
+    fn raw_mode_passes_everything_through() {
+        let mut est = Estimator::raw();
+        est.update(
+            t(0),
+            Fix {
+                xy_m: Some([1.0, 1.0]),
+                yaw_rad: Some(3.1),
+                height_m: Some(1.5),
+            },
+        );
+        let acc = est.update(
+            t(100),
+            Fix {
+                xy_m: Some([3.0, -2.0]),
+                yaw_rad: Some(-3.1),
+                height_m: Some(1.5),
+            },
+        );
+        assert_eq!(acc, [true, true, true]);
+        let e = est.estimate(t(150));
+        assert_eq!(e.position_ned_m[0], 3.0, "no gating, no prediction");
+        assert!((e.velocity_ned_mps[0] - 20.0).abs() < 1e-9);
+        // Heading difference wraps: 3.1 -> -3.1 is +0.083 rad in 0.1 s.
+        assert!((e.yaw_rate_radps - (2.0 * std::f64::consts::PI - 6.2) / 0.1).abs() < 1e-6);
     }
 
     #[test]
