@@ -8,8 +8,11 @@ cd "$(dirname "$0")/.."
 echo "== cargo test --release --workspace"
 cargo test --release --workspace
 
-echo "== cargo build --release (the binary the Python tests drive)"
-cargo build --release --bin blimp
+# `cargo test` built target/release/blimp for the CLI tests; build it only if it is missing.
+if [ ! -x target/release/blimp ]; then
+  echo "== cargo build --release --bin blimp"
+  cargo build --release --bin blimp
+fi
 
 echo "== Python real-client tests"
 if [ ! -x .venv/bin/python ]; then
