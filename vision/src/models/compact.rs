@@ -1,0 +1,191 @@
+//! `compact`: the real-time localization network (the default architecture).
+//!
+//! Six 3x3 convolutions with stride 2 and padding 1, each followed by ReLU, then one fully
+//! connected layer from the flattened last feature map (NCHW order, as PyTorch's `flatten`) to
+//! the 4 outputs `(x, y, cos psi, sin psi)`. No pooling and no batch norm: the stride does the
+//! down-sampling, and keeping the 4x4 spatial map (rather than global pooling) keeps the
+//! *where* information that position regression needs. An optional hidden FC layer (with ReLU)
+//! can be put before the output.
+//!
+//! Default (`widths = [16, 32, 64, 64, 128, 128]`, 224x224 input, no hidden layer):
+//!
+//! | layer | in -> out ch | output | params | MACs |
+//! |---|---|---|---|---|
+//! | convs.0 | 3 -> 16 | 112x112 | 448 | 5.42 M |
+//! | convs.1 | 16 -> 32 | 56x56 | 4,640 | 14.45 M |
+//! | convs.2 | 32 -> 64 | 28x28 | 18,496 | 14.45 M |
+//! | convs.3 | 64 -> 64 | 14x14 | 36,928 | 7.23 M |
+//! | convs.4 | 64 -> 128 | 7x7 | 73,856 | 3.61 M |
+//! | convs.5 | 128 -> 128 | 4x4 | 147,584 | 2.36 M |
+//! | head | 2048 -> 4 | 4 | 8,196 | 0.01 M |
+//! | **total** | | | **290,148** | **47.53 M (95.1 MFLOP)** |
+//!
+//! (VGG-16 is 15.35 G MACs, 323x more.) The numbers are checked by a unit test against
+//! [`Compact::macs`] and [`Compact::params`]. Tensor names: `convs.{i}.weight`
+//! `[Cout, Cin, 3, 3]`, `convs.{i}.bias`, optional `hidden.{weight,bias}`, `head.{weight,bias}`;
+//! `vision/bench/pytorch_compact.py` builds the same module with the same names.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use super::conv::{Conv, ConvBackend};
+use crate::kernels::conv_out_size;
+
+/// Configuration of [`Compact`].
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CompactConfig {
+    /// Output channels of each stride-2 convolution. Default `[16, 32, 64, 64, 128, 128]`.
+    pub widths: Vec<usize>,
+    /// Width of an optional hidden fully connected layer before the output; 0 = none (default).
+    #[serde(default)]
+    pub hidden: usize,
+    /// Input `[height, width]` in pixels. Default `[224, 224]`.
+    pub input_hw: [usize; 2],
+    /// Convolution implementation (a runtime choice, not stored in model files).
+    #[serde(skip)]
+    pub backend: ConvBackend,
+}
+
+impl Default for CompactConfig {
+    fn default() -> Self {
+        Self {
+            widths: vec![16, 32, 64, 64, 128, 128],
+            hidden: 0,
+            input_hw: [224, 224],
+            backend: ConvBackend::Fast,
+        }
+    }
+}
+
+impl CompactConfig {
+    /// Spatial size after each convolution.
+    pub fn feature_sizes(&self) -> Vec<(usize, usize)> {
+        let (mut h, mut w) = (self.input_hw[0], self.input_hw[1]);
+        self.widths
+            .iter()
+            .map(|_| {
+                h = conv_out_size(h, 3, 2, 1);
+                w = conv_out_size(w, 3, 2, 1);
+                (h, w)
+            })
+            .collect()
+    }
+
+    /// Length of the flattened feature vector fed to the fully connected part.
+    pub fn flat_features(&self) -> usize {
+        let (h, w) = self
+            .feature_sizes()
+            .last()
+            .copied()
+            .unwrap_or((self.input_hw[0], self.input_hw[1]));
+        h * w * self.widths.last().copied().unwrap_or(3)
+    }
+}
+
+/// The compact network. See the module docs for its layout and cost.
+#[derive(Debug, Clone)]
+pub struct Compact {
+    convs: Vec<Conv>,
+    hidden: Option<Linear>,
+    head: Linear,
+    config: CompactConfig,
+}
+
+impl Compact {
+    /// Builds the network, creating or loading its tensors through `vb`.
+    pub fn new(vb: VarBuilder, config: CompactConfig) -> Result<Self> {
+        if config.widths.is_empty() {
+            candle_core::bail!("compact: `widths` must not be empty");
+        }
+        let mut convs = Vec::with_capacity(config.widths.len());
+        let mut cin = 3;
+        for (i, &cout) in config.widths.iter().enumerate() {
+            convs.push(Conv::new(vb.pp(format!("convs.{i}")), cin, cout, 3, 2, 1)?);
+            cin = cout;
+        }
+        let flat = config.flat_features();
+        let (hidden, head_in) = if config.hidden > 0 {
+            (
+                Some(candle_nn::linear(flat, config.hidden, vb.pp("hidden"))?),
+                config.hidden,
+            )
+        } else {
+            (None, flat)
+        };
+        let head = candle_nn::linear(head_in, 4, vb.pp("head"))?;
+        Ok(Self {
+            convs,
+            hidden,
+            head,
+            config,
+        })
+    }
+
+    /// `[B, 3, H, W]` (normalised) -> `[B, 4]` = `(x, y, cos psi, sin psi)`.
+    pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let feats = match self.config.backend {
+            ConvBackend::Fast => {
+                // NHWC view, no copy. Each ReLU is fused into the next convolution's input;
+                // the last one runs on the small final map.
+                let mut x = xs.permute((0, 2, 3, 1))?;
+                for (i, c) in self.convs.iter().enumerate() {
+                    x = c.forward_nhwc(&x, i > 0)?;
+                }
+                x.relu()?.permute((0, 3, 1, 2))?
+            }
+            ConvBackend::Candle => {
+                let mut x = xs.clone();
+                for c in &self.convs {
+                    x = c.forward_nchw(&x, true)?;
+                }
+                x
+            }
+        };
+        let mut x = feats.flatten_from(1)?;
+        if let Some(h) = &self.hidden {
+            x = h.forward(&x)?.relu()?;
+        }
+        self.head.forward(&x)
+    }
+
+    /// The configuration it was built with.
+    pub fn config(&self) -> &CompactConfig {
+        &self.config
+    }
+
+    /// Switches the convolution implementation.
+    pub fn set_backend(&mut self, backend: ConvBackend) {
+        self.config.backend = backend;
+    }
+
+    /// Multiply-accumulates of one forward pass of one image.
+    pub fn macs(&self) -> usize {
+        let conv: usize = self
+            .convs
+            .iter()
+            .zip(self.config.feature_sizes())
+            .map(|(c, (h, w))| c.macs(h, w))
+            .sum();
+        let fc = self
+            .hidden
+            .iter()
+            .chain([&self.head])
+            .map(|l| l.weight().elem_count())
+            .sum::<usize>();
+        conv + fc
+    }
+
+    /// Number of trainable parameters.
+    pub fn params(&self) -> usize {
+        let conv: usize = self.convs.iter().map(Conv::params).sum();
+        let fc: usize = self
+            .hidden
+            .iter()
+            .chain([&self.head])
+            .map(|l| l.weight().elem_count() + l.bias().map_or(0, Tensor::elem_count))
+            .sum();
+        conv + fc
+    }
+}

@@ -1,0 +1,95 @@
+//! A 2-D convolution layer with PyTorch's weight layout and two interchangeable backends.
+
+use candle_core::{Result, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::kernels::{ConvSpec, conv2d_nhwc};
+
+/// Which convolution implementation a model uses. Both give the same numbers (tested); they
+/// differ in speed and in activation layout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ConvBackend {
+    /// This crate's NHWC im2col + `gemm` custom ops ([`crate::kernels`]); on a non-CPU device
+    /// they fall back to Candle's convolution.
+    #[default]
+    Fast,
+    /// Candle's stock NCHW `conv2d` (and its backward). Kept for comparison and benchmarks.
+    Candle,
+}
+
+/// `weight` `[Cout, Cin, K, K]`, `bias` `[Cout]`, square kernel, zero padding.
+#[derive(Debug, Clone)]
+pub(crate) struct Conv {
+    weight: Tensor,
+    bias: Tensor,
+    stride: usize,
+    pad: usize,
+}
+
+impl Conv {
+    pub(crate) fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> Result<Self> {
+        let weight = vb.get_with_hints(
+            (cout, cin, k, k),
+            "weight",
+            candle_nn::init::DEFAULT_KAIMING_NORMAL,
+        )?;
+        let bound = 1.0 / ((cin * k * k) as f64).sqrt();
+        let bias = vb.get_with_hints(
+            cout,
+            "bias",
+            candle_nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
+        Ok(Self {
+            weight,
+            bias,
+            stride,
+            pad,
+        })
+    }
+
+    /// NHWC in, NHWC out (contiguous), via the custom ops: `conv(relu(x))` if `relu_input`,
+    /// else `conv(x)`.
+    pub(crate) fn forward_nhwc(&self, x: &Tensor, relu_input: bool) -> Result<Tensor> {
+        let w = self.weight.permute((2, 3, 1, 0))?.contiguous()?;
+        conv2d_nhwc(
+            x,
+            &w,
+            &self.bias,
+            ConvSpec {
+                stride: self.stride,
+                pad: self.pad,
+                relu_input,
+            },
+        )
+    }
+
+    /// NCHW in, NCHW out, via Candle's `conv2d`.
+    pub(crate) fn forward_nchw(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        let cout = self.bias.dim(0)?;
+        let y = x
+            .conv2d(&self.weight, self.pad, self.stride, 1, 1)?
+            .broadcast_add(&self.bias.reshape((1, cout, 1, 1))?)?;
+        if relu { y.relu() } else { Ok(y) }
+    }
+
+    /// Multiply-accumulates for one image producing an `ho x wo` output.
+    pub(crate) fn macs(&self, ho: usize, wo: usize) -> usize {
+        self.weight.elem_count() * ho * wo
+    }
+
+    pub(crate) fn params(&self) -> usize {
+        self.weight.elem_count() + self.bias.elem_count()
+    }
+}

@@ -1,0 +1,423 @@
+//! The training loop: the paper's recipe (L1 loss on `(x, y, cos psi, sin psi)`, SGD momentum
+//! 0.9, batch 16, 25 epochs, learning rate stepped every epoch) with seeded shuffling,
+//! optional augmentation, validation and a checkpoint every epoch, and resume.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use image::RgbImage;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::data::{AugmentFn, ColourJitter, Samples};
+use crate::error::{Result, VisionError};
+use crate::eval::{predict_all, summarise_errors};
+use crate::modelfile::{self, OPTIM_PREFIX};
+use crate::models::{Architecture, LocNet, ModelSpec, Normalisation, Provenance};
+use crate::optim::{SgdMomentum, SgdParams, StepLr};
+use crate::plot;
+
+/// Training settings. Defaults are the paper's recipe where it gives one; the learning rate and
+/// `lr_gamma` (which the paper does not state) are chosen for training `compact` from scratch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Network to train (default: `compact` at 224x224).
+    pub architecture: Architecture,
+    /// Input normalisation stored with the model (default: ImageNet's).
+    pub normalisation: Normalisation,
+    /// Epochs (default 25).
+    pub epochs: usize,
+    /// Batch size (default 16).
+    pub batch_size: usize,
+    /// SGD settings (default lr 0.01, momentum 0.9, no weight decay, no Nesterov).
+    pub sgd: SgdParams,
+    /// Learning-rate multiplier per step (default 0.9).
+    pub lr_gamma: f64,
+    /// Epochs between learning-rate steps (default 1: every epoch, as in the paper).
+    pub lr_step_epochs: usize,
+    /// Seed for initialisation, shuffling and augmentation (default 0).
+    pub seed: u64,
+    /// Colour jitter on training images (default off).
+    pub colour_jitter: Option<ColourJitter>,
+    /// Continue from this checkpoint (written by an earlier run with the same settings).
+    pub resume: Option<PathBuf>,
+    /// Name of the training data set, stored with the model.
+    pub dataset: String,
+    /// Room (scene) of the training data, stored with the model.
+    pub room: String,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            architecture: Architecture::default(),
+            normalisation: Normalisation::default(),
+            epochs: 25,
+            batch_size: 16,
+            sgd: SgdParams::default(),
+            lr_gamma: 0.9,
+            lr_step_epochs: 1,
+            seed: 0,
+            colour_jitter: None,
+            resume: None,
+            dataset: String::new(),
+            room: String::new(),
+        }
+    }
+}
+
+/// Run-time options of [`train`] that are not training settings.
+pub struct TrainHooks<'a> {
+    /// Show an indicatif progress bar (loss, images/s) on stderr.
+    pub progress: bool,
+    /// Extra augmentation after colour jitter (e.g. camera glitches).
+    pub augment: Option<&'a AugmentFn>,
+    /// Called after every epoch.
+    pub on_epoch: Option<&'a mut dyn FnMut(&EpochStats)>,
+    /// Where to train (default: CPU).
+    pub device: Device,
+}
+
+impl Default for TrainHooks<'_> {
+    fn default() -> Self {
+        Self {
+            progress: false,
+            augment: None,
+            on_epoch: None,
+            device: Device::Cpu,
+        }
+    }
+}
+
+/// Figures of one epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochStats {
+    /// Epoch, 0-based.
+    pub epoch: usize,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Mean L1 training loss.
+    pub train_loss: f32,
+    /// Mean L1 validation loss (`None` without a validation set).
+    pub val_loss: Option<f32>,
+    /// Mean validation 2-D position error, metres.
+    pub val_pos_err_m: Option<f32>,
+    /// Mean validation heading error, degrees.
+    pub val_heading_err_deg: Option<f32>,
+    /// Training throughput, images per second (forward + backward + update + loading).
+    pub images_per_s: f32,
+    /// Wall time of the epoch including validation, seconds.
+    pub seconds: f32,
+}
+
+/// What [`train`] produced.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainReport {
+    /// Every epoch, including those of a resumed run.
+    pub epochs: Vec<EpochStats>,
+    /// Epoch whose weights were saved as the model (lowest validation loss, or the last epoch
+    /// without a validation set).
+    pub best_epoch: usize,
+    /// The model file.
+    pub model: PathBuf,
+    /// The latest checkpoint (for `resume`).
+    pub checkpoint: PathBuf,
+    /// Training-curve plot.
+    pub curve_png: PathBuf,
+    /// Epoch figures as JSON.
+    pub history_json: PathBuf,
+}
+
+/// L1 loss, mean over all elements (PyTorch's `nn.L1Loss()`).
+pub fn l1_loss(pred: &Tensor, target: &Tensor) -> candle_core::Result<Tensor> {
+    (pred - target)?.abs()?.mean_all()
+}
+
+/// Path of the checkpoint that belongs to model file `out`.
+pub fn checkpoint_path(out: &Path) -> PathBuf {
+    out.with_extension("ckpt.safetensors")
+}
+
+/// Trains a network on `train`, validating on `val` after every epoch (an empty `val` skips
+/// validation). Writes the model to `out` (the best epoch by validation loss), a checkpoint
+/// beside it every epoch (`<out>.ckpt.safetensors`), and at the end `<out>.curve.png` and
+/// `<out>.history.json`.
+pub fn train(
+    config: TrainConfig,
+    train: &dyn Samples,
+    val: &dyn Samples,
+    out: &Path,
+    mut hooks: TrainHooks,
+) -> Result<TrainReport> {
+    if train.is_empty() {
+        return Err(VisionError::EmptySet("training"));
+    }
+    if config.batch_size == 0 || config.epochs == 0 {
+        return Err(VisionError::Config(
+            "batch_size and epochs must be at least 1".into(),
+        ));
+    }
+    let device = hooks.device.clone();
+    let settings = serde_json::to_string(&TrainConfig {
+        resume: None,
+        ..config.clone()
+    })?;
+    let spec = ModelSpec {
+        architecture: config.architecture.clone(),
+        normalisation: config.normalisation,
+        provenance: Provenance {
+            dataset: config.dataset.clone(),
+            room: config.room.clone(),
+            training: settings,
+        },
+    };
+    let sched = StepLr {
+        lr0: config.sgd.lr,
+        gamma: config.lr_gamma,
+        step_size: config.lr_step_epochs,
+    };
+    let ckpt = checkpoint_path(out);
+
+    let (net, mut opt, mut history, mut best) = match &config.resume {
+        None => {
+            let net = LocNet::new(spec, &device, config.seed)?;
+            let opt = SgdMomentum::new(net.named_vars(), config.sgd)?;
+            (net, opt, Vec::new(), None)
+        }
+        Some(path) => resume(path, spec, &config, &device)?,
+    };
+    let start_epoch = history.len();
+
+    for epoch in start_epoch..config.epochs {
+        let t0 = Instant::now();
+        let lr = sched.lr(epoch);
+        opt.set_learning_rate(lr);
+        let mut order: Vec<usize> = (0..train.len()).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(
+            config.seed,
+            epoch as u64,
+            u64::MAX,
+        )));
+        let batches: Vec<&[usize]> = order.chunks(config.batch_size).collect();
+        let bar = progress_bar(
+            hooks.progress,
+            batches.len() as u64,
+            format!("epoch {}/{}", epoch + 1, config.epochs),
+        );
+        let (mut loss_sum, mut seen) = (0f64, 0usize);
+        for (bi, idx) in batches.iter().enumerate() {
+            let (images, targets) = load_batch(train, idx, &config, epoch, hooks.augment)?;
+            let xs = net.preprocess(&images)?;
+            let ys = Tensor::from_vec(targets, (idx.len(), 4), &device)?;
+            let loss = l1_loss(&net.forward_t(&xs, true)?, &ys)?;
+            let l = loss.to_scalar::<f32>()?;
+            if !l.is_finite() {
+                bar.abandon();
+                return Err(VisionError::Diverged {
+                    epoch,
+                    batch: bi,
+                    loss: l,
+                });
+            }
+            opt.backward_step(&loss)?;
+            loss_sum += l as f64 * idx.len() as f64;
+            seen += idx.len();
+            let rate = seen as f32 / t0.elapsed().as_secs_f32().max(1e-6);
+            bar.set_message(format!(
+                "loss {:.4} | {:.1} img/s | lr {:.2e}",
+                loss_sum / seen as f64,
+                rate,
+                lr
+            ));
+            bar.inc(1);
+        }
+        let train_secs = t0.elapsed().as_secs_f32();
+        bar.finish_and_clear();
+        let (val_loss, val_pos, val_head) = if val.is_empty() {
+            (None, None, None)
+        } else {
+            let preds = predict_all(&net, val, config.batch_size.max(16), false)?;
+            let vl = preds
+                .iter()
+                .map(|p| {
+                    let t = p.truth.to_target();
+                    (0..4).map(|i| (p.raw[i] - t[i]).abs()).sum::<f32>() / 4.0
+                })
+                .sum::<f32>()
+                / preds.len() as f32;
+            let (pos, head) = summarise_errors(&preds);
+            (Some(vl), Some(pos.mean), Some(head.mean))
+        };
+        let stats = EpochStats {
+            epoch,
+            lr,
+            train_loss: (loss_sum / seen.max(1) as f64) as f32,
+            val_loss,
+            val_pos_err_m: val_pos,
+            val_heading_err_deg: val_head,
+            images_per_s: seen as f32 / train_secs.max(1e-6),
+            seconds: t0.elapsed().as_secs_f32(),
+        };
+        if hooks.progress {
+            eprintln!("{}", describe(&stats, config.epochs));
+        }
+        tracing::info!(target: "vision::train", "{}", describe(&stats, config.epochs));
+        let score = stats.val_loss.unwrap_or(-(epoch as f32)); // no validation: keep the last
+        if best.is_none_or(|(_, b)| score < b) {
+            best = Some((epoch, score));
+            modelfile::save(&net, out)?;
+        }
+        history.push(stats.clone());
+        save_checkpoint(&net, &opt, &history, best, &ckpt)?;
+        if let Some(cb) = hooks.on_epoch.as_mut() {
+            cb(&stats);
+        }
+    }
+
+    let curve_png = out.with_extension("curve.png");
+    let history_json = out.with_extension("history.json");
+    plot::training_curve(&curve_png, &history)?;
+    std::fs::write(&history_json, serde_json::to_string_pretty(&history)?)
+        .map_err(|e| VisionError::io(&history_json, e))?;
+    Ok(TrainReport {
+        best_epoch: best.map_or(0, |b| b.0),
+        epochs: history,
+        model: out.to_path_buf(),
+        checkpoint: ckpt,
+        curve_png,
+        history_json,
+    })
+}
+
+fn describe(s: &EpochStats, epochs: usize) -> String {
+    let mut line = format!(
+        "epoch {}/{}: lr {:.2e}, train L1 {:.4}, {:.1} img/s",
+        s.epoch + 1,
+        epochs,
+        s.lr,
+        s.train_loss,
+        s.images_per_s
+    );
+    if let (Some(l), Some(p), Some(h)) = (s.val_loss, s.val_pos_err_m, s.val_heading_err_deg) {
+        line += &format!(
+            ", val L1 {l:.4}, 2D {:.1} cm, heading {h:.2} deg",
+            p * 100.0
+        );
+    }
+    line
+}
+
+fn progress_bar(show: bool, len: u64, prefix: String) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len);
+    let style = ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ({eta})")
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    bar.set_style(style);
+    bar.set_prefix(prefix);
+    bar
+}
+
+/// SplitMix-style mixing of (seed, epoch, index) into one seed.
+fn mix(seed: u64, a: u64, b: u64) -> u64 {
+    let mut z =
+        seed ^ a.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ b.wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn load_batch(
+    samples: &dyn Samples,
+    idx: &[usize],
+    config: &TrainConfig,
+    epoch: usize,
+    augment: Option<&AugmentFn>,
+) -> Result<(Vec<RgbImage>, Vec<f32>)> {
+    let loaded: Vec<(RgbImage, [f32; 4])> = idx
+        .par_iter()
+        .map(|&i| {
+            let s = samples.get(i)?;
+            let mut img = s.image;
+            if config.colour_jitter.is_some() || augment.is_some() {
+                let mut rng = ChaCha8Rng::seed_from_u64(mix(config.seed, epoch as u64, i as u64));
+                if let Some(j) = &config.colour_jitter {
+                    j.apply(&mut img, &mut rng);
+                }
+                if let Some(f) = augment {
+                    f(&mut img, &mut rng);
+                }
+            }
+            Ok((img, s.pose.to_target()))
+        })
+        .collect::<Result<_>>()?;
+    let targets = loaded.iter().flat_map(|(_, t)| *t).collect();
+    Ok((loaded.into_iter().map(|(i, _)| i).collect(), targets))
+}
+
+fn save_checkpoint(
+    net: &LocNet,
+    opt: &SgdMomentum,
+    history: &[EpochStats],
+    best: Option<(usize, f32)>,
+    path: &Path,
+) -> Result<()> {
+    let mut meta = HashMap::new();
+    meta.insert(
+        "checkpoint.history".to_string(),
+        serde_json::to_string(history)?,
+    );
+    meta.insert("checkpoint.best".to_string(), serde_json::to_string(&best)?);
+    let bufs = opt
+        .buffers()
+        .into_iter()
+        .map(|(n, t)| (format!("{OPTIM_PREFIX}momentum.{n}"), t))
+        .collect();
+    modelfile::save_with(net, path, meta, bufs)
+}
+
+type Resumed = (LocNet, SgdMomentum, Vec<EpochStats>, Option<(usize, f32)>);
+
+fn resume(path: &Path, spec: ModelSpec, config: &TrainConfig, device: &Device) -> Result<Resumed> {
+    let raw = modelfile::read(path)?;
+    if raw.spec.architecture != spec.architecture {
+        return Err(VisionError::Config(format!(
+            "cannot resume from {}: it is a {:?}, the configuration asks for {:?}",
+            path.display(),
+            raw.spec.architecture,
+            spec.architecture
+        )));
+    }
+    let history: Vec<EpochStats> = match raw.meta.get("checkpoint.history") {
+        Some(h) => serde_json::from_str(h)?,
+        None => {
+            return Err(VisionError::Config(format!(
+                "{} is a model, not a checkpoint",
+                path.display()
+            )));
+        }
+    };
+    let best: Option<(usize, f32)> = match raw.meta.get("checkpoint.best") {
+        Some(b) => serde_json::from_str(b)?,
+        None => None,
+    };
+    let mut net = modelfile::from_tensors(path, raw.spec, &raw.tensors, device, false)?;
+    net.set_provenance(spec.provenance);
+    let mut opt = SgdMomentum::new(net.named_vars(), config.sgd)?;
+    let prefix = format!("{OPTIM_PREFIX}momentum.");
+    for (name, t) in &raw.tensors {
+        if let Some(var) = name.strip_prefix(&prefix) {
+            opt.set_buffer(var, t.clone())?;
+        }
+    }
+    Ok((net, opt, history, best))
+}

@@ -1,0 +1,461 @@
+//! The custom NHWC convolution / pooling ops against Candle's own ops and finite differences.
+
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure report
+
+use candle_core::{Device, Tensor, Var};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use vision::kernels::{ConvSpec, conv2d_nhwc, max_pool2x2_nhwc};
+
+fn rand_vec(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+/// Candle reference: (ReLU +) NCHW conv2d + bias, returned as NHWC.
+fn reference(x_nchw: &Tensor, w_oikk: &Tensor, b: &Tensor, spec: ConvSpec) -> Tensor {
+    let cout = b.dim(0).unwrap();
+    let x = if spec.relu_input {
+        x_nchw.relu().unwrap()
+    } else {
+        x_nchw.clone()
+    };
+    let y = x
+        .conv2d(w_oikk, spec.pad, spec.stride, 1, 1)
+        .unwrap()
+        .broadcast_add(&b.reshape((1, cout, 1, 1)).unwrap())
+        .unwrap();
+    y.permute((0, 2, 3, 1)).unwrap()
+}
+
+struct Case {
+    b: usize,
+    cin: usize,
+    cout: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    spec: ConvSpec,
+}
+
+const CASES: [Case; 7] = [
+    Case {
+        b: 2,
+        cin: 3,
+        cout: 4,
+        h: 9,
+        w: 11,
+        k: 3,
+        spec: ConvSpec {
+            stride: 2,
+            pad: 1,
+            relu_input: false,
+        },
+    },
+    Case {
+        b: 1,
+        cin: 5,
+        cout: 7,
+        h: 8,
+        w: 8,
+        k: 3,
+        spec: ConvSpec {
+            stride: 1,
+            pad: 1,
+            relu_input: true,
+        },
+    },
+    Case {
+        b: 3,
+        cin: 4,
+        cout: 2,
+        h: 7,
+        w: 6,
+        k: 3,
+        spec: ConvSpec {
+            stride: 1,
+            pad: 0,
+            relu_input: false,
+        },
+    },
+    Case {
+        b: 2,
+        cin: 6,
+        cout: 5,
+        h: 10,
+        w: 9,
+        k: 1,
+        spec: ConvSpec {
+            stride: 1,
+            pad: 0,
+            relu_input: true,
+        },
+    },
+    Case {
+        b: 2,
+        cin: 2,
+        cout: 3,
+        h: 12,
+        w: 12,
+        k: 5,
+        spec: ConvSpec {
+            stride: 3,
+            pad: 2,
+            relu_input: false,
+        },
+    },
+    // Fewer output pixels (2x2) than the minimum tile.
+    Case {
+        b: 2,
+        cin: 3,
+        cout: 2,
+        h: 3,
+        w: 4,
+        k: 3,
+        spec: ConvSpec {
+            stride: 2,
+            pad: 1,
+            relu_input: true,
+        },
+    },
+    // A tall-thin image with more output pixels than one tile (tile = 2^18 / kkc rows).
+    Case {
+        b: 2,
+        cin: 1,
+        cout: 3,
+        h: 200,
+        w: 190,
+        k: 3,
+        spec: ConvSpec {
+            stride: 1,
+            pad: 1,
+            relu_input: true,
+        },
+    },
+];
+
+struct Inputs {
+    x_nchw: Tensor,
+    w_oikk: Var,
+    b: Var,
+    x_var: Var, // NHWC contiguous, as a Var so that its gradient is computed
+}
+
+fn inputs(c: &Case, seed: u64) -> Inputs {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let dev = Device::Cpu;
+    let x_nchw = Tensor::from_vec(
+        rand_vec(&mut rng, c.b * c.cin * c.h * c.w),
+        (c.b, c.cin, c.h, c.w),
+        &dev,
+    )
+    .unwrap();
+    let w = Tensor::from_vec(
+        rand_vec(&mut rng, c.cout * c.cin * c.k * c.k),
+        (c.cout, c.cin, c.k, c.k),
+        &dev,
+    )
+    .unwrap();
+    let b = Tensor::from_vec(rand_vec(&mut rng, c.cout), c.cout, &dev).unwrap();
+    let x_var =
+        Var::from_tensor(&x_nchw.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap()).unwrap();
+    Inputs {
+        x_nchw,
+        w_oikk: Var::from_tensor(&w).unwrap(),
+        b: Var::from_tensor(&b).unwrap(),
+        x_var,
+    }
+}
+
+fn ours(x_nhwc: &Tensor, w_oikk: &Tensor, b: &Tensor, spec: ConvSpec) -> Tensor {
+    let w = w_oikk.permute((2, 3, 1, 0)).unwrap();
+    conv2d_nhwc(x_nhwc, &w, b, spec).unwrap()
+}
+
+#[test]
+fn forward_matches_candle_conv2d_for_contiguous_and_strided_inputs() {
+    for (i, c) in CASES.iter().enumerate() {
+        let inp = inputs(c, i as u64);
+        let want = reference(&inp.x_nchw, &inp.w_oikk, &inp.b, c.spec);
+        // contiguous NHWC input
+        let got = ours(&inp.x_var, &inp.w_oikk, &inp.b, c.spec);
+        assert_eq!(got.dims(), want.dims(), "case {i}");
+        let d = max_abs_diff(&got, &want);
+        assert!(d < 1e-4, "case {i}: contiguous input differs by {d}");
+        // NCHW tensor viewed as NHWC (strided; the first layer of every model)
+        let got = ours(
+            &inp.x_nchw.permute((0, 2, 3, 1)).unwrap(),
+            &inp.w_oikk,
+            &inp.b,
+            c.spec,
+        );
+        let d = max_abs_diff(&got, &want);
+        assert!(d < 1e-4, "case {i}: strided input differs by {d}");
+    }
+}
+
+#[test]
+fn gradients_match_candle_backprop() {
+    for (i, c) in CASES.iter().enumerate() {
+        if c.spec.stride > 1 && c.h % c.spec.stride != c.w % c.spec.stride {
+            // Candle 0.11.1's conv2d backward derives conv_transpose2d's output padding from
+            // the height only and uses it for both axes, so it fails ("shape mismatch in add")
+            // when H and W differ in parity under a stride. Our op is checked against finite
+            // differences for this case instead.
+            continue;
+        }
+        let inp = inputs(c, 100 + i as u64);
+        let want = reference(&inp.x_nchw, &inp.w_oikk, &inp.b, c.spec);
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let r = Tensor::from_vec(
+            rand_vec(&mut rng, want.elem_count()),
+            want.dims(),
+            &Device::Cpu,
+        )
+        .unwrap();
+
+        // Candle: gradient w.r.t. an NCHW variable.
+        let x_nchw_var = Var::from_tensor(&inp.x_nchw).unwrap();
+        let loss_ref = (reference(&x_nchw_var, &inp.w_oikk, &inp.b, c.spec) * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let g_ref = loss_ref.backward().unwrap();
+        let loss = (ours(&inp.x_var, &inp.w_oikk, &inp.b, c.spec) * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let g = loss.backward().unwrap();
+
+        let gx_ref = g_ref
+            .get(&x_nchw_var)
+            .unwrap()
+            .permute((0, 2, 3, 1))
+            .unwrap();
+        let gx = g.get(&inp.x_var).expect("input gradient");
+        let d = max_abs_diff(gx, &gx_ref);
+        assert!(d < 1e-3, "case {i}: input gradient differs by {d}");
+        for (name, v) in [("weight", &inp.w_oikk), ("bias", &inp.b)] {
+            let want = g_ref.get(v).unwrap();
+            let got = g
+                .get(v)
+                .unwrap_or_else(|| panic!("case {i}: no {name} gradient"));
+            let scale = want
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                .max(1.0);
+            let d = max_abs_diff(got, want) / scale;
+            assert!(
+                d < 1e-4,
+                "case {i}: {name} gradient differs by {d} (relative)"
+            );
+        }
+    }
+}
+
+#[test]
+fn gradients_match_finite_differences() {
+    // Without ReLU the convolution is linear in each argument, so central differences are exact
+    // up to f32 rounding; with ReLU we stay away from kinks by using a small step.
+    for (i, c) in CASES.iter().take(6).enumerate() {
+        let inp = inputs(c, 200 + i as u64);
+        let out_dims = ours(&inp.x_var, &inp.w_oikk, &inp.b, c.spec)
+            .dims()
+            .to_vec();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let r = Tensor::from_vec(
+            rand_vec(&mut rng, out_dims.iter().product()),
+            out_dims,
+            &Device::Cpu,
+        )
+        .unwrap();
+        let loss_of = |x: &Tensor, w: &Tensor, b: &Tensor| -> f64 {
+            let y = ours(x, w, b, c.spec)
+                .to_dtype(candle_core::DType::F64)
+                .unwrap();
+            (y * r.to_dtype(candle_core::DType::F64).unwrap())
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
+        let loss = (ours(&inp.x_var, &inp.w_oikk, &inp.b, c.spec) * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        let eps = 1e-3f32;
+        for (which, var) in [(0, &inp.x_var), (1, &inp.w_oikk), (2, &inp.b)] {
+            let g = grads
+                .get(var)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let base = var.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for _ in 0..6 {
+                let j = rng.gen_range(0..base.len());
+                let bump = |delta: f32| {
+                    let mut v = base.clone();
+                    v[j] += delta;
+                    let t = Tensor::from_vec(v, var.dims(), &Device::Cpu).unwrap();
+                    match which {
+                        0 => loss_of(&t, &inp.w_oikk, &inp.b),
+                        1 => loss_of(&inp.x_var, &t, &inp.b),
+                        _ => loss_of(&inp.x_var, &inp.w_oikk, &t),
+                    }
+                };
+                let fd = (bump(eps) - bump(-eps)) / (2.0 * eps as f64);
+                let tol = 2e-2 * fd.abs().max(1.0);
+                assert!(
+                    (fd - g[j] as f64).abs() < tol,
+                    "case {i}, arg {which}, element {j}: analytic {} vs finite difference {fd}",
+                    g[j]
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn first_layer_input_gets_no_gradient() {
+    // An input that does not track gradients must not be given one (the op skips that work).
+    let c = &CASES[0];
+    let inp = inputs(c, 1);
+    let y = ours(
+        &inp.x_nchw.permute((0, 2, 3, 1)).unwrap(),
+        &inp.w_oikk,
+        &inp.b,
+        c.spec,
+    );
+    let g = y.sum_all().unwrap().backward().unwrap();
+    assert!(g.get(&inp.x_nchw).is_none());
+    assert!(g.get(&inp.w_oikk).is_some());
+}
+
+#[test]
+fn max_pool_matches_candle_forward_and_brute_force_backward() {
+    // The backward pass is checked against a brute-force loop, not against Candle: Candle
+    // 0.11.1's max_pool2d backward (backprop.rs, Op::MaxPool2D) multiplies the gradient by
+    // avg_pool(mask) = 1/4 where it should divide by the number of maxima, so its gradients
+    // are 4x too small (measured: [0, 0.25, ...] where PyTorch gives [0, 1, ...]).
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for (b, c, h, w) in [(2, 3, 8, 6), (1, 4, 7, 9)] {
+        let xs = rand_vec(&mut rng, b * c * h * w);
+        let x = Tensor::from_vec(xs.clone(), (b, c, h, w), &Device::Cpu).unwrap();
+        let want = x.max_pool2d(2).unwrap();
+        let xn = Var::from_tensor(&x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap()).unwrap();
+        let got = max_pool2x2_nhwc(&xn).unwrap();
+        assert_eq!(got.dims(), [b, h / 2, w / 2, c]);
+        assert!(max_abs_diff(&got.permute((0, 3, 1, 2)).unwrap(), &want) == 0.0);
+        let rv = rand_vec(&mut rng, want.elem_count());
+        let r = Tensor::from_vec(rv.clone(), want.dims(), &Device::Cpu).unwrap();
+        let g = (got * r.permute((0, 2, 3, 1)).unwrap())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g = g
+            .get(&xn)
+            .unwrap()
+            .permute((0, 3, 1, 2))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        // brute force, NCHW
+        let (ho, wo) = (h / 2, w / 2);
+        let mut gx = vec![0f32; xs.len()];
+        for bi in 0..b {
+            for ci in 0..c {
+                for oy in 0..ho {
+                    for ox in 0..wo {
+                        let at = |dy: usize, dx: usize| {
+                            ((bi * c + ci) * h + 2 * oy + dy) * w + 2 * ox + dx
+                        };
+                        let mut best = at(0, 0);
+                        for (dy, dx) in [(0, 1), (1, 0), (1, 1)] {
+                            if xs[at(dy, dx)] > xs[best] {
+                                best = at(dy, dx);
+                            }
+                        }
+                        gx[best] += rv[((bi * c + ci) * ho + oy) * wo + ox];
+                    }
+                }
+            }
+        }
+        let d = g
+            .iter()
+            .zip(&gx)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            d < 1e-6,
+            "max-pool gradient differs by {d} for {:?}",
+            (b, c, h, w)
+        );
+    }
+}
+
+#[test]
+fn max_pool_ties_go_to_the_first_element_like_pytorch() {
+    // x = ones: PyTorch's max_pool2d backward puts the whole gradient on the window's first
+    // element (row-major).
+    let x = Var::from_tensor(
+        &Tensor::ones((1, 2, 2, 1), candle_core::DType::F32, &Device::Cpu).unwrap(),
+    )
+    .unwrap();
+    let g = max_pool2x2_nhwc(&x)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let gx = g
+        .get(&x)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert_eq!(gx, [1.0, 0.0, 0.0, 0.0]);
+}
+
+#[test]
+fn rejects_mismatched_shapes() {
+    let dev = Device::Cpu;
+    let x = Tensor::zeros((1, 5, 5, 3), candle_core::DType::F32, &dev).unwrap();
+    let w = Tensor::zeros((3, 3, 4, 8), candle_core::DType::F32, &dev).unwrap(); // Cin 4 != 3
+    let b = Tensor::zeros(8, candle_core::DType::F32, &dev).unwrap();
+    let spec = ConvSpec {
+        stride: 1,
+        pad: 1,
+        relu_input: false,
+    };
+    assert!(conv2d_nhwc(&x, &w, &b, spec).is_err());
+    let x64 = x.to_dtype(candle_core::DType::F64).unwrap();
+    let w = Tensor::zeros((3, 3, 3, 8), candle_core::DType::F32, &dev).unwrap();
+    assert!(conv2d_nhwc(&x64, &w, &b, spec).is_err());
+}

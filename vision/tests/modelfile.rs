@@ -1,0 +1,204 @@
+//! Model files: round trip and every documented failure.
+
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure report
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use vision::{
+    Architecture, CompactConfig, LocNet, ModelFileProblem, ModelSpec, Normalisation, Provenance,
+    VisionError,
+};
+
+fn small_net() -> LocNet {
+    let arch = Architecture::Compact(CompactConfig {
+        widths: vec![4, 8],
+        hidden: 0,
+        input_hw: [32, 32],
+        ..Default::default()
+    });
+    let spec = ModelSpec {
+        architecture: arch,
+        normalisation: Normalisation {
+            mean: [0.5, 0.4, 0.3],
+            std: [0.2, 0.25, 0.3],
+        },
+        provenance: Provenance {
+            dataset: "data/test".into(),
+            room: "lab-3x3".into(),
+            training: "{\"epochs\":1}".into(),
+        },
+    };
+    LocNet::new(spec, &Device::Cpu, 3).unwrap()
+}
+
+/// Reads a model file's tensors and metadata, lets `edit` change them, writes `out`.
+fn rewrite(
+    src: &Path,
+    out: &Path,
+    edit: impl FnOnce(&mut HashMap<String, Tensor>, &mut HashMap<String, String>),
+) {
+    let bytes = std::fs::read(src).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut meta = header.metadata().clone().unwrap();
+    let mut tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
+    edit(&mut tensors, &mut meta);
+    safetensors::serialize_to_file(
+        tensors.iter().map(|(k, v)| (k.as_str(), v)),
+        Some(meta),
+        out,
+    )
+    .unwrap();
+}
+
+fn problem(path: &Path) -> ModelFileProblem {
+    match vision::load(path, &Device::Cpu) {
+        Err(VisionError::ModelFile { problem, .. }) => problem,
+        Err(other) => panic!("expected a model-file error, got {other}"),
+        Ok(_) => panic!("expected {} to be rejected", path.display()),
+    }
+}
+
+#[test]
+fn round_trip_keeps_weights_and_metadata() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    let net = small_net();
+    vision::save(&net, &path).unwrap();
+    let back = vision::load(&path, &Device::Cpu).unwrap();
+    assert_eq!(back.spec(), net.spec());
+    let img = image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([x as u8 * 8, y as u8 * 8, 100]));
+    let a = net.predict(std::slice::from_ref(&img)).unwrap();
+    let b = back.predict(&[img]).unwrap();
+    assert_eq!(a, b);
+    let bytes = std::fs::read(&path).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let meta = header.metadata().clone().unwrap();
+    assert_eq!(meta["architecture"], "compact");
+    assert_eq!(meta["input_size"], "32x32");
+    assert_eq!(meta["room"], "lab-3x3");
+    assert_eq!(meta["format"], vision::FORMAT);
+}
+
+#[test]
+fn missing_tensor_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (
+        dir.path().join("a.safetensors"),
+        dir.path().join("b.safetensors"),
+    );
+    vision::save(&small_net(), &a).unwrap();
+    rewrite(&a, &b, |t, _| {
+        t.remove("convs.1.bias");
+    });
+    let p = problem(&b);
+    assert!(
+        matches!(&p, ModelFileProblem::MissingTensor(n) if n == "convs.1.bias"),
+        "{p}"
+    );
+    assert!(p.to_string().contains("convs.1.bias"));
+}
+
+#[test]
+fn wrong_shape_is_reported_with_both_shapes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (
+        dir.path().join("a.safetensors"),
+        dir.path().join("b.safetensors"),
+    );
+    vision::save(&small_net(), &a).unwrap();
+    rewrite(&a, &b, |t, _| {
+        t.insert(
+            "convs.1.weight".into(),
+            Tensor::zeros((8, 4, 5, 5), candle_core::DType::F32, &Device::Cpu).unwrap(),
+        );
+    });
+    match problem(&b) {
+        ModelFileProblem::WrongShape {
+            name,
+            expected,
+            found,
+        } => {
+            assert_eq!(name, "convs.1.weight");
+            assert_eq!(expected, [8, 4, 3, 3]);
+            assert_eq!(found, [8, 4, 5, 5]);
+        }
+        p => panic!("unexpected {p}"),
+    }
+}
+
+#[test]
+fn unknown_architecture_and_missing_metadata() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (
+        dir.path().join("a.safetensors"),
+        dir.path().join("b.safetensors"),
+        dir.path().join("c.safetensors"),
+    );
+    vision::save(&small_net(), &a).unwrap();
+    rewrite(&a, &b, |_, m| {
+        m.insert("architecture".into(), "resnet50".into());
+    });
+    assert!(matches!(problem(&b), ModelFileProblem::UnknownArchitecture(n) if n == "resnet50"));
+    rewrite(&a, &c, |_, m| {
+        m.remove("normalisation");
+    });
+    assert!(matches!(
+        problem(&c),
+        ModelFileProblem::MissingMetadata("normalisation")
+    ));
+}
+
+#[test]
+fn wrong_input_size_in_metadata_or_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (
+        dir.path().join("a.safetensors"),
+        dir.path().join("b.safetensors"),
+        dir.path().join("c.safetensors"),
+    );
+    vision::save(&small_net(), &a).unwrap();
+    // metadata disagrees with the config
+    rewrite(&a, &b, |_, m| {
+        m.insert("input_size".into(), "64x64".into());
+    });
+    assert!(matches!(
+        problem(&b),
+        ModelFileProblem::WrongInputSize { h: 64, w: 64, .. }
+    ));
+    // config and size say 64x64 but the head was trained for 32x32 inputs
+    rewrite(&a, &c, |_, m| {
+        m.insert("input_size".into(), "64x64".into());
+        let cfg = m["config"].replace("[32,32]", "[64,64]");
+        m.insert("config".into(), cfg);
+    });
+    let p = problem(&c);
+    assert!(
+        matches!(p, ModelFileProblem::WrongInputSize { h: 64, w: 64, .. }),
+        "{p}"
+    );
+    assert!(p.to_string().contains("head.weight"), "{p}");
+}
+
+#[test]
+fn unexpected_tensor_and_garbage_files_are_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (
+        dir.path().join("a.safetensors"),
+        dir.path().join("b.safetensors"),
+        dir.path().join("c.safetensors"),
+    );
+    vision::save(&small_net(), &a).unwrap();
+    rewrite(&a, &b, |t, _| {
+        t.insert(
+            "convs.7.weight".into(),
+            Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap(),
+        );
+    });
+    assert!(matches!(problem(&b), ModelFileProblem::UnexpectedTensor(n) if n == "convs.7.weight"));
+    std::fs::write(&c, b"definitely not safetensors").unwrap();
+    assert!(matches!(problem(&c), ModelFileProblem::NotSafetensors(_)));
+    let missing = vision::load(&dir.path().join("nope.safetensors"), &Device::Cpu).unwrap_err();
+    assert!(matches!(missing, VisionError::Io { .. }), "{missing}");
+}

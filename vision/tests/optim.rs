@@ -1,0 +1,146 @@
+//! SGD with momentum and StepLR against torch.optim.SGD / StepLR.
+//!
+//! Reference numbers from torch 2.15.0 (CPU, float32), script:
+//!
+//! ```python
+//! import torch
+//! def run(**kw):
+//!     w = torch.tensor([1.0, -2.0, 3.0], requires_grad=True)
+//!     a = torch.tensor([0.5, 1.5, -0.25]); b = torch.tensor([0.1, -0.3, 0.2])
+//!     opt = torch.optim.SGD([w], lr=0.1, **kw)
+//!     for _ in range(3):
+//!         opt.zero_grad()
+//!         loss = (0.5 * a * w * w + b * w).sum()
+//!         loss.backward()
+//!         opt.step()
+//!     return [round(float(v), 7) for v in w.detach()]
+//! print(run(momentum=0.9))                                      # [0.67765, -0.378875, 3.3151844]
+//! print(run(momentum=0.9, dampening=0.1, weight_decay=0.01))    # [0.688511, -0.4396867, 3.2819433]
+//! print(run(momentum=0.9, nesterov=True, weight_decay=0.1))     # [0.4932551, 0.0997586, 3.2064788]
+//! print(run())                                                  # [0.82885, -1.151075, 3.1691594]
+//! ```
+
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure report
+
+use candle_core::{Device, Tensor, Var};
+use vision::{SgdMomentum, SgdParams, StepLr};
+
+fn run(params: SgdParams) -> Vec<f32> {
+    let dev = Device::Cpu;
+    let w = Var::new(&[1.0f32, -2.0, 3.0], &dev).unwrap();
+    let a = Tensor::new(&[0.5f32, 1.5, -0.25], &dev).unwrap();
+    let b = Tensor::new(&[0.1f32, -0.3, 0.2], &dev).unwrap();
+    let mut opt = SgdMomentum::new(vec![("w".into(), w.clone())], params).unwrap();
+    for _ in 0..3 {
+        let loss = ((w.sqr().unwrap() * &a).unwrap() * 0.5)
+            .unwrap()
+            .add(&(w.as_tensor() * &b).unwrap())
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        opt.backward_step(&loss).unwrap();
+    }
+    w.to_vec1::<f32>().unwrap()
+}
+
+fn assert_close(got: &[f32], want: &[f32]) {
+    for (g, w) in got.iter().zip(want) {
+        assert!((g - w).abs() < 2e-6, "got {got:?}, torch gives {want:?}");
+    }
+}
+
+const BASE: SgdParams = SgdParams {
+    lr: 0.1,
+    momentum: 0.9,
+    dampening: 0.0,
+    weight_decay: 0.0,
+    nesterov: false,
+};
+
+#[test]
+fn momentum_matches_torch() {
+    assert_close(&run(BASE), &[0.67765, -0.378875, 3.3151844]);
+}
+
+#[test]
+fn dampening_and_weight_decay_match_torch() {
+    assert_close(
+        &run(SgdParams {
+            dampening: 0.1,
+            weight_decay: 0.01,
+            ..BASE
+        }),
+        &[0.688511, -0.4396867, 3.2819433],
+    );
+}
+
+#[test]
+fn nesterov_matches_torch() {
+    assert_close(
+        &run(SgdParams {
+            nesterov: true,
+            weight_decay: 0.1,
+            ..BASE
+        }),
+        &[0.4932551, 0.0997586, 3.2064788],
+    );
+}
+
+#[test]
+fn plain_sgd_matches_torch() {
+    assert_close(
+        &run(SgdParams {
+            momentum: 0.0,
+            ..BASE
+        }),
+        &[0.82885, -1.151075, 3.1691594],
+    );
+}
+
+#[test]
+fn nesterov_needs_momentum_and_no_dampening() {
+    let w = Var::new(&[1.0f32], &Device::Cpu).unwrap();
+    assert!(
+        SgdMomentum::new(
+            vec![("w".into(), w.clone())],
+            SgdParams {
+                nesterov: true,
+                momentum: 0.0,
+                ..BASE
+            }
+        )
+        .is_err()
+    );
+    assert!(
+        SgdMomentum::new(
+            vec![("w".into(), w)],
+            SgdParams {
+                nesterov: true,
+                dampening: 0.5,
+                ..BASE
+            }
+        )
+        .is_err()
+    );
+}
+
+#[test]
+fn step_lr_matches_torch_step_lr() {
+    // torch.optim.lr_scheduler.StepLR(opt, step_size=2, gamma=0.5) with lr 0.1 gives, for
+    // epochs 0..5: 0.1, 0.1, 0.05, 0.05, 0.025
+    let s = StepLr {
+        lr0: 0.1,
+        gamma: 0.5,
+        step_size: 2,
+    };
+    let got: Vec<f64> = (0..5).map(|e| s.lr(e)).collect();
+    for (g, w) in got.iter().zip([0.1, 0.1, 0.05, 0.05, 0.025]) {
+        assert!((g - w).abs() < 1e-12, "{got:?}");
+    }
+    let every = StepLr {
+        lr0: 0.01,
+        gamma: 0.9,
+        step_size: 1,
+    };
+    assert!((every.lr(3) - 0.01 * 0.729).abs() < 1e-12);
+}

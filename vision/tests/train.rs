@@ -1,0 +1,261 @@
+//! Training loop, resume, evaluation reports and ablation on a tiny synthetic task.
+
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure report
+
+use candle_core::Device;
+use image::{Rgb, RgbImage};
+use vision::{
+    AblationConfig, Architecture, CompactConfig, EpochStats, InMemorySamples, Pose2, Sample,
+    SgdParams, TrainConfig, TrainHooks,
+};
+
+/// A white square whose position encodes (x, y) on a background whose colour encodes the heading.
+fn synthetic(n: usize, seed: u64, session: &str) -> InMemorySamples {
+    let mut s = Vec::new();
+    for i in 0..n {
+        let k = (i as u64 * 7919 + seed * 104729) % 10007;
+        let x = (k % 97) as f32 / 96.0 * 2.0 - 1.0;
+        let y = (k % 89) as f32 / 88.0 * 2.0 - 1.0;
+        let yaw = (k % 83) as f32 / 82.0 * 6.0 - 3.0;
+        let bg = Rgb([
+            ((yaw.cos() + 1.0) * 100.0) as u8,
+            ((yaw.sin() + 1.0) * 100.0) as u8,
+            60,
+        ]);
+        let mut img = RgbImage::from_pixel(32, 32, bg);
+        let (px, py) = (((x + 1.0) * 12.0) as u32, ((y + 1.0) * 12.0) as u32);
+        for yy in py..py + 8 {
+            for xx in px..px + 8 {
+                img.put_pixel(xx, yy, Rgb([255, 255, 255]));
+            }
+        }
+        s.push(Sample {
+            image: img,
+            pose: Pose2 {
+                x_m: x,
+                y_m: y,
+                yaw_rad: yaw,
+            },
+            session: session.to_string(),
+        });
+    }
+    InMemorySamples(s)
+}
+
+fn config(epochs: usize) -> TrainConfig {
+    TrainConfig {
+        architecture: Architecture::Compact(CompactConfig {
+            widths: vec![8, 16, 16],
+            hidden: 0,
+            input_hw: [32, 32],
+            ..Default::default()
+        }),
+        epochs,
+        batch_size: 8,
+        sgd: SgdParams {
+            lr: 0.02,
+            ..Default::default()
+        },
+        lr_gamma: 0.9,
+        seed: 11,
+        colour_jitter: Some(vision::ColourJitter {
+            brightness: 0.1,
+            contrast: 0.1,
+            saturation: 0.1,
+        }),
+        dataset: "synthetic".into(),
+        room: "none".into(),
+        ..Default::default()
+    }
+}
+
+fn weights(path: &std::path::Path) -> Vec<f32> {
+    let net = vision::load(path, &Device::Cpu).unwrap();
+    net.named_vars()
+        .into_iter()
+        .flat_map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+        .collect()
+}
+
+#[test]
+fn training_learns_writes_its_files_and_resumes_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, val) = (synthetic(64, 1, "a"), synthetic(16, 2, "b"));
+
+    // GIVEN four uninterrupted epochs
+    let straight = dir.path().join("straight.safetensors");
+    let mut seen = Vec::new();
+    let mut on_epoch = |s: &EpochStats| seen.push(s.epoch);
+    let glitch = |img: &mut RgbImage, _: &mut rand_chacha::ChaCha8Rng| {
+        img.put_pixel(0, 0, Rgb([255, 0, 255]))
+    };
+    let hooks = TrainHooks {
+        augment: Some(&glitch),
+        on_epoch: Some(&mut on_epoch),
+        ..Default::default()
+    };
+    let report = vision::train(config(4), &train, &val, &straight, hooks).unwrap();
+    assert_eq!(seen, [0, 1, 2, 3]);
+    assert_eq!(report.epochs.len(), 4);
+    let first = &report.epochs[0];
+    let last = &report.epochs[3];
+    assert!(
+        last.train_loss < 0.8 * first.train_loss,
+        "loss did not fall: {first:?} -> {last:?}"
+    );
+    assert!(
+        (report.epochs[1].lr - 0.02 * 0.9).abs() < 1e-12,
+        "lr not stepped per epoch"
+    );
+    for p in [
+        &report.model,
+        &report.checkpoint,
+        &report.curve_png,
+        &report.history_json,
+    ] {
+        assert!(p.exists(), "{} missing", p.display());
+    }
+    let model = vision::load(&report.model, &Device::Cpu).unwrap();
+    assert_eq!(model.spec().provenance.dataset, "synthetic");
+    assert!(model.spec().provenance.training.contains("\"epochs\":4"));
+
+    // WHEN the same run is split in two: 2 epochs, then resume from the checkpoint to 4
+    let split = dir.path().join("split.safetensors");
+    let glitch2 = |img: &mut RgbImage, _: &mut rand_chacha::ChaCha8Rng| {
+        img.put_pixel(0, 0, Rgb([255, 0, 255]))
+    };
+    let hooks = TrainHooks {
+        augment: Some(&glitch2),
+        ..Default::default()
+    };
+    vision::train(config(2), &train, &val, &split, hooks).unwrap();
+    let resumed_cfg = TrainConfig {
+        resume: Some(vision::checkpoint_path(&split)),
+        ..config(4)
+    };
+    let hooks = TrainHooks {
+        augment: Some(&glitch2),
+        ..Default::default()
+    };
+    let resumed = vision::train(resumed_cfg, &train, &val, &split, hooks).unwrap();
+
+    // THEN the history and final weights are identical (seeded shuffling, augmentation and
+    // restored momentum buffers)
+    assert_eq!(resumed.epochs.len(), 4);
+    for (a, b) in report.epochs.iter().zip(&resumed.epochs) {
+        assert_eq!(a.train_loss, b.train_loss, "epoch {}", a.epoch);
+        assert_eq!(a.val_loss, b.val_loss, "epoch {}", a.epoch);
+    }
+    assert_eq!(
+        weights(&vision::checkpoint_path(&straight)),
+        weights(&vision::checkpoint_path(&split))
+    );
+}
+
+#[test]
+fn resume_refuses_a_different_architecture() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = synthetic(16, 1, "a");
+    let out = dir.path().join("m.safetensors");
+    vision::train(
+        config(1),
+        &train,
+        &InMemorySamples::default(),
+        &out,
+        TrainHooks::default(),
+    )
+    .unwrap();
+    let mut other = config(2);
+    other.architecture = Architecture::Compact(CompactConfig {
+        widths: vec![8, 8],
+        input_hw: [32, 32],
+        ..Default::default()
+    });
+    other.resume = Some(vision::checkpoint_path(&out));
+    let err = vision::train(
+        other,
+        &train,
+        &InMemorySamples::default(),
+        &out,
+        TrainHooks::default(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("cannot resume"), "{err}");
+    let err = vision::train(
+        config(1),
+        &InMemorySamples::default(),
+        &train,
+        &out,
+        TrainHooks::default(),
+    )
+    .unwrap_err();
+    assert!(matches!(err, vision::VisionError::EmptySet("training")));
+}
+
+#[test]
+fn evaluation_reports_and_ablation_maps_are_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = synthetic(32, 1, "a");
+    let mut test = synthetic(12, 3, "s1");
+    test.0.extend(synthetic(8, 4, "s2").0);
+    let out = dir.path().join("m.safetensors");
+    vision::train(
+        config(1),
+        &train,
+        &InMemorySamples::default(),
+        &out,
+        TrainHooks::default(),
+    )
+    .unwrap();
+    let net = vision::load(&out, &Device::Cpu).unwrap();
+
+    let report = vision::evaluate(&net, &test, 8, false).unwrap();
+    assert_eq!(report.n, 20);
+    assert_eq!(
+        report
+            .sessions
+            .iter()
+            .map(|s| (s.session.as_str(), s.n))
+            .collect::<Vec<_>>(),
+        [("s1", 12), ("s2", 8)]
+    );
+    // 2-D error is at least each axis error, and at most their sum
+    assert!(report.pos_cm.mean >= report.x_cm.mean.max(report.y_cm.mean) - 1e-3);
+    assert!(report.pos_cm.mean <= report.x_cm.mean + report.y_cm.mean + 1e-3);
+    assert!(report.heading_deg.max <= 180.0);
+    let paths = vision::write_eval_report(&report, &dir.path().join("eval")).unwrap();
+    for p in &paths {
+        assert!(
+            std::fs::metadata(p).unwrap().len() > 0,
+            "{} empty",
+            p.display()
+        );
+    }
+    let md = std::fs::read_to_string(dir.path().join("eval/eval.md")).unwrap();
+    assert!(
+        md.contains("| 2D position (cm) |") && md.contains("| s2 | 8 |"),
+        "{md}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("eval/eval.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["n"], 20);
+
+    let sample = vision::Samples::get(&test, 0).unwrap();
+    let cfg = AblationConfig {
+        patch: 10,
+        stride: 11,
+        batch: 4,
+    };
+    let map = vision::ablate(&net, &sample, cfg).unwrap();
+    assert_eq!((map.rows, map.cols), (3, 3)); // (32 - 10) / 11 + 1
+    assert_eq!(map.pos_delta_m.len(), 9);
+    assert!(
+        map.pos_delta_m.iter().any(|d| *d != 0.0),
+        "occlusion changed nothing"
+    );
+    let files =
+        vision::write_ablation(&sample.image, &map, &dir.path().join("ablate"), "img0").unwrap();
+    let png = image::open(&files[0]).unwrap();
+    assert_eq!((png.width(), png.height()), (2 * 32 * 14, 32 * 14)); // two panels, zoomed to >= 448 px
+}
