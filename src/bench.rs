@@ -365,10 +365,10 @@ impl Gcs {
             self.frames.clear();
             self.end.poll_recv(&mut self.frames)?;
             for f in std::mem::take(&mut self.frames) {
-                if let Ok((_, m)) = f.decode() {
-                    if let Some(v) = pick(&m) {
-                        return Ok(v);
-                    }
+                if let Ok((_, m)) = f.decode()
+                    && let Some(v) = pick(&m)
+                {
+                    return Ok(v);
                 }
             }
             anyhow::ensure!(Instant::now() < deadline, "timed out");

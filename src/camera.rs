@@ -14,7 +14,10 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::Context;
-use sim::render::{CameraModel, Effects, Glitch, Pose, RgbImage, Room, SceneVariation, SplitMix, apply_glitch, draw_glitch, render_with_gain};
+use sim::render::{
+    CameraModel, Effects, Glitch, Pose, RgbImage, Room, SceneVariation, SplitMix, apply_glitch,
+    draw_glitch, render_with_gain,
+};
 
 /// Where frames come from, as written on the command line.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -36,7 +39,9 @@ impl FromStr for CameraSpec {
         match s.split_once(':') {
             Some(("dir", p)) if !p.is_empty() => Ok(CameraSpec::Dir(p.into())),
             Some(("v4l2", p)) if !p.is_empty() => Ok(CameraSpec::V4l2(p.into())),
-            _ => Err(format!("camera source `{s}`: expected sim, dir:PATH or v4l2:/dev/videoN")),
+            _ => Err(format!(
+                "camera source `{s}`: expected sim, dir:PATH or v4l2:/dev/videoN"
+            )),
         }
     }
 }
@@ -81,13 +86,26 @@ impl GlitchStats {
 
     /// Fraction of frames glitched.
     pub fn rate(&self) -> f64 {
-        if self.frames == 0 { 0.0 } else { self.glitched() as f64 / self.frames as f64 }
+        if self.frames == 0 {
+            0.0
+        } else {
+            self.glitched() as f64 / self.frames as f64
+        }
     }
 }
 
 impl std::fmt::Display for GlitchStats {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{} frames, {} glitched ({:.1}%): {} frozen, {} torn or rolled, {} colour bands", self.frames, self.glitched(), 100.0 * self.rate(), self.frozen, self.torn, self.banded)
+        write!(
+            f,
+            "{} frames, {} glitched ({:.1}%): {} frozen, {} torn or rolled, {} colour bands",
+            self.frames,
+            self.glitched(),
+            100.0 * self.rate(),
+            self.frozen,
+            self.torn,
+            self.banded
+        )
     }
 }
 
@@ -141,7 +159,11 @@ fn classify(img: &RgbImage, previous: Option<&RgbImage>) -> Option<DetectedGlitc
     let px: &[u8] = img;
     if let Some(prev) = previous.filter(|p| p.dimensions() == img.dimensions()) {
         let prev: &[u8] = prev;
-        let diff: u64 = px.iter().zip(prev).map(|(a, b)| u64::from(a.abs_diff(*b))).sum();
+        let diff: u64 = px
+            .iter()
+            .zip(prev)
+            .map(|(a, b)| u64::from(a.abs_diff(*b)))
+            .sum();
         if (diff as f64) / (px.len() as f64) < 0.25 {
             return Some(DetectedGlitch::Frozen);
         }
@@ -150,8 +172,15 @@ fn classify(img: &RgbImage, previous: Option<&RgbImage>) -> Option<DetectedGlitc
     // Row-to-row difference, normalised by the row's own horizontal variation.
     let mut jumps = Vec::with_capacity(h - 1);
     for y in 1..h {
-        let (a, b) = (&px[(y - 1) * stride..y * stride], &px[y * stride..(y + 1) * stride]);
-        let vert: u64 = a.iter().zip(b).map(|(p, q)| u64::from(p.abs_diff(*q))).sum();
+        let (a, b) = (
+            &px[(y - 1) * stride..y * stride],
+            &px[y * stride..(y + 1) * stride],
+        );
+        let vert: u64 = a
+            .iter()
+            .zip(b)
+            .map(|(p, q)| u64::from(p.abs_diff(*q)))
+            .sum();
         jumps.push(vert as f64 / stride as f64);
     }
     let mut sorted = jumps.clone();
@@ -162,7 +191,14 @@ fn classify(img: &RgbImage, previous: Option<&RgbImage>) -> Option<DetectedGlitc
     let sat: Vec<f64> = (0..h)
         .map(|y| {
             let row = &px[y * stride..(y + 1) * stride];
-            row.chunks_exact(3).map(|p| f64::from(p.iter().max().copied().unwrap_or(0) - p.iter().min().copied().unwrap_or(0))).sum::<f64>() / w as f64
+            row.chunks_exact(3)
+                .map(|p| {
+                    f64::from(
+                        p.iter().max().copied().unwrap_or(0) - p.iter().min().copied().unwrap_or(0),
+                    )
+                })
+                .sum::<f64>()
+                / w as f64
         })
         .collect();
     let mut s_sorted = sat.clone();
@@ -191,21 +227,36 @@ pub trait Camera: Send {
 /// Opens a source. `sim` renders the default room from the pose set through the returned
 /// [`PoseHandle`] (at `rate_hz`); `dir:` replays in real time at the recorded intervals (or
 /// `rate_hz` for a plain image folder).
-pub fn open(spec: &CameraSpec, rate_hz: f64) -> anyhow::Result<(Box<dyn Camera>, Option<PoseHandle>)> {
+pub fn open(
+    spec: &CameraSpec,
+    rate_hz: f64,
+) -> anyhow::Result<(Box<dyn Camera>, Option<PoseHandle>)> {
     match spec {
         CameraSpec::Sim => {
-            let cam = SimCamera::new(Room::default(), SceneVariation::default(), CameraModel::default(), Effects::wireless(), 1, rate_hz);
+            let cam = SimCamera::new(
+                Room::default(),
+                SceneVariation::default(),
+                CameraModel::default(),
+                Effects::wireless(),
+                1,
+                rate_hz,
+            );
             let handle = cam.pose_handle();
             Ok((Box::new(cam), Some(handle)))
         }
         CameraSpec::Dir(path) => Ok((Box::new(DirCamera::open(path, rate_hz, true)?), None)),
-        CameraSpec::V4l2(path) => anyhow::bail!("camera {}: V4L2 capture is not built into this binary (the `v4l2` feature is planned; replay a folder with dir:PATH meanwhile)", path.display()),
+        CameraSpec::V4l2(path) => anyhow::bail!(
+            "camera {}: V4L2 capture is not built into this binary (the `v4l2` feature is planned; replay a folder with dir:PATH meanwhile)",
+            path.display()
+        ),
     }
 }
 
 /// Unix time now, s.
 pub fn unix_now_s() -> f64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 /// The pose a [`SimCamera`] renders from, shared with whoever moves the blimp.
@@ -229,9 +280,32 @@ pub struct SimCamera {
 
 impl SimCamera {
     /// A camera at `rate_hz` (0: as fast as frames are asked for).
-    pub fn new(room: Room, scene: SceneVariation, camera: CameraModel, effects: Effects, seed: u64, rate_hz: f64) -> Self {
-        let period = if rate_hz > 0.0 { Duration::from_secs_f64(1.0 / rate_hz) } else { Duration::ZERO };
-        Self { room, scene, camera, effects, seed, pose: Arc::new(Mutex::new(Pose::level(0.0, 0.0, 1.0, 0.0))), index: 0, previous: None, period, start: None, detector: GlitchDetector::default() }
+    pub fn new(
+        room: Room,
+        scene: SceneVariation,
+        camera: CameraModel,
+        effects: Effects,
+        seed: u64,
+        rate_hz: f64,
+    ) -> Self {
+        let period = if rate_hz > 0.0 {
+            Duration::from_secs_f64(1.0 / rate_hz)
+        } else {
+            Duration::ZERO
+        };
+        Self {
+            room,
+            scene,
+            camera,
+            effects,
+            seed,
+            pose: Arc::new(Mutex::new(Pose::level(0.0, 0.0, 1.0, 0.0))),
+            index: 0,
+            previous: None,
+            period,
+            start: None,
+            detector: GlitchDetector::default(),
+        }
     }
 
     /// The handle that moves the camera.
@@ -245,12 +319,23 @@ impl SimCamera {
         let seed = self.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ self.index;
         self.index += 1;
         let mut rng = SplitMix::new(seed);
-        let glitch = draw_glitch(&self.effects, self.camera.width_px, self.camera.height_px, &mut rng);
+        let glitch = draw_glitch(
+            &self.effects,
+            self.camera.width_px,
+            self.camera.height_px,
+            &mut rng,
+        );
         let image = match (glitch, &self.previous) {
             (Some(Glitch::Frozen), Some(prev)) => prev.clone(),
             _ => {
                 let jitter = (rng.unit() * 2.0 - 1.0) as f32 * self.effects.exposure_jitter;
-                let mut img = render_with_gain(&self.room, &self.scene, pose, &self.camera, self.effects.exposure * (1.0 + jitter));
+                let mut img = render_with_gain(
+                    &self.room,
+                    &self.scene,
+                    pose,
+                    &self.camera,
+                    self.effects.exposure * (1.0 + jitter),
+                );
                 sim::render::box_blur(&mut img, self.effects.blur_px);
                 sim::render::add_noise(&mut img, self.effects.noise_std, &mut rng);
                 if let Some(g) = glitch.filter(|g| *g != Glitch::Frozen) {
@@ -272,7 +357,10 @@ impl Camera for SimCamera {
         if let Some(wait) = due.checked_duration_since(Instant::now()) {
             std::thread::sleep(wait);
         }
-        let pose = *self.pose.lock().map_err(|_| anyhow::anyhow!("sim camera pose lock poisoned"))?;
+        let pose = *self
+            .pose
+            .lock()
+            .map_err(|_| anyhow::anyhow!("sim camera pose lock poisoned"))?;
         Ok(Some(self.render_at(unix_now_s(), &pose)))
     }
 
@@ -303,18 +391,36 @@ impl DirCamera {
     pub fn open(dir: &Path, rate_hz: f64, realtime: bool) -> anyhow::Result<Self> {
         let csv = dir.join(dataset::POSES_FILE);
         let files = if csv.is_file() {
-            dataset::read_poses(&csv)?.into_iter().map(|s| (dir.join(&s.file), s.timestamp_s)).collect()
+            dataset::read_poses(&csv)?
+                .into_iter()
+                .map(|s| (dir.join(&s.file), s.timestamp_s))
+                .collect()
         } else {
             let mut names: Vec<PathBuf> = std::fs::read_dir(dir)
                 .with_context(|| format!("camera dir:{}", dir.display()))?
                 .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")))
+                .filter(|p| {
+                    p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
+                        matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")
+                    })
+                })
                 .collect();
             names.sort();
             let rate = if rate_hz > 0.0 { rate_hz } else { 30.0 };
-            names.into_iter().enumerate().map(|(i, p)| (p, i as f64 / rate)).collect()
+            names
+                .into_iter()
+                .enumerate()
+                .map(|(i, p)| (p, i as f64 / rate))
+                .collect()
         };
-        Ok(Self { dir: dir.to_path_buf(), files, next: 0, realtime, start: None, detector: GlitchDetector::default() })
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            files,
+            next: 0,
+            realtime,
+            start: None,
+            detector: GlitchDetector::default(),
+        })
     }
 
     /// Frames in the folder.
@@ -334,7 +440,9 @@ impl Camera for DirCamera {
             return Ok(None);
         };
         self.next += 1;
-        let image = image::open(&path).with_context(|| format!("reading frame {}", path.display()))?.to_rgb8();
+        let image = image::open(&path)
+            .with_context(|| format!("reading frame {}", path.display()))?
+            .to_rgb8();
         let timestamp_s = if self.realtime {
             let (start, t0) = *self.start.get_or_insert_with(|| (Instant::now(), t));
             let due = start + Duration::from_secs_f64((t - t0).max(0.0));
@@ -385,8 +493,19 @@ pub fn render_throughput(width: u32, height: u32, frames: usize, threads: usize)
             s.spawn(move || {
                 for i in 0..per {
                     let k = (t * per + i) as f64;
-                    let pose = Pose { position_ned_m: [1.4 * (k * 0.37).sin(), 1.4 * (k * 0.23).cos(), -1.0 - 1.5 * (0.5 + 0.5 * (k * 0.11).sin())], yaw_rad: (k * 0.7) % 6.2 - 3.1, roll_rad: 0.03 * (k * 1.3).sin(), pitch_rad: 0.03 * (k * 0.9).cos() };
-                    let f = sim::render::render_frame(room, scene, &pose, camera, effects, k as u64, None);
+                    let pose = Pose {
+                        position_ned_m: [
+                            1.4 * (k * 0.37).sin(),
+                            1.4 * (k * 0.23).cos(),
+                            -1.0 - 1.5 * (0.5 + 0.5 * (k * 0.11).sin()),
+                        ],
+                        yaw_rad: (k * 0.7) % 6.2 - 3.1,
+                        roll_rad: 0.03 * (k * 1.3).sin(),
+                        pitch_rad: 0.03 * (k * 0.9).cos(),
+                    };
+                    let f = sim::render::render_frame(
+                        room, scene, &pose, camera, effects, k as u64, None,
+                    );
                     std::hint::black_box(f);
                 }
             });
@@ -394,7 +513,11 @@ pub fn render_throughput(width: u32, height: u32, frames: usize, threads: usize)
     });
     let secs = start.elapsed().as_secs_f64();
     let total = (per * threads) as f64;
-    Throughput { images_per_s: total / secs, ms_per_image_per_thread: 1000.0 * secs / per as f64, threads }
+    Throughput {
+        images_per_s: total / secs,
+        ms_per_image_per_thread: 1000.0 * secs / per as f64,
+        threads,
+    }
 }
 
 #[cfg(test)]
@@ -404,8 +527,14 @@ mod tests {
     #[test]
     fn specs_parse_and_display() {
         assert_eq!("sim".parse::<CameraSpec>(), Ok(CameraSpec::Sim));
-        assert_eq!("dir:/tmp/x".parse::<CameraSpec>(), Ok(CameraSpec::Dir("/tmp/x".into())));
-        assert_eq!("v4l2:/dev/video0".parse::<CameraSpec>(), Ok(CameraSpec::V4l2("/dev/video0".into())));
+        assert_eq!(
+            "dir:/tmp/x".parse::<CameraSpec>(),
+            Ok(CameraSpec::Dir("/tmp/x".into()))
+        );
+        assert_eq!(
+            "v4l2:/dev/video0".parse::<CameraSpec>(),
+            Ok(CameraSpec::V4l2("/dev/video0".into()))
+        );
         for bad in ["", "dir:", "usb:/dev/video0", "simulator"] {
             assert!(bad.parse::<CameraSpec>().is_err(), "{bad}");
         }
@@ -422,17 +551,62 @@ mod tests {
         let mut caught = 0;
         let mut total = 0;
         for k in 0..40 {
-            let pose = Pose { position_ned_m: [1.2 * (k as f64 * 0.5).sin(), 1.2 * (k as f64 * 0.3).cos(), -1.6], yaw_rad: k as f64 * 0.4 - 3.0, roll_rad: 0.02, pitch_rad: 0.0 };
-            let prev_pose = Pose { yaw_rad: pose.yaw_rad - 0.3, ..pose };
-            let prev = sim::render::render_frame(&room, &scene, &prev_pose, &camera, &Effects { glitch_rate: 0.0, ..Effects::wireless() }, k, None).image;
-            let clean = sim::render::render_frame(&room, &scene, &pose, &camera, &Effects { glitch_rate: 0.0, ..Effects::wireless() }, k + 1000, None).image;
+            let pose = Pose {
+                position_ned_m: [
+                    1.2 * (k as f64 * 0.5).sin(),
+                    1.2 * (k as f64 * 0.3).cos(),
+                    -1.6,
+                ],
+                yaw_rad: k as f64 * 0.4 - 3.0,
+                roll_rad: 0.02,
+                pitch_rad: 0.0,
+            };
+            let prev_pose = Pose {
+                yaw_rad: pose.yaw_rad - 0.3,
+                ..pose
+            };
+            let prev = sim::render::render_frame(
+                &room,
+                &scene,
+                &prev_pose,
+                &camera,
+                &Effects {
+                    glitch_rate: 0.0,
+                    ..Effects::wireless()
+                },
+                k,
+                None,
+            )
+            .image;
+            let clean = sim::render::render_frame(
+                &room,
+                &scene,
+                &pose,
+                &camera,
+                &Effects {
+                    glitch_rate: 0.0,
+                    ..Effects::wireless()
+                },
+                k + 1000,
+                None,
+            )
+            .image;
             let mut d = GlitchDetector::default();
             d.observe(&prev);
             if d.observe(&clean).is_some() {
                 clean_alarms += 1;
             }
             let mut rng = SplitMix::new(k);
-            let g = draw_glitch(&Effects { glitch_rate: 1.0, ..Effects::default() }, 64, 64, &mut rng).expect("rate 1");
+            let g = draw_glitch(
+                &Effects {
+                    glitch_rate: 1.0,
+                    ..Effects::default()
+                },
+                64,
+                64,
+                &mut rng,
+            )
+            .expect("rate 1");
             let mut img = clean.clone();
             apply_glitch(&mut img, &g, Some(&prev), &mut rng);
             let mut d = GlitchDetector::default();
@@ -442,13 +616,23 @@ mod tests {
                 caught += 1;
             }
         }
-        assert!(clean_alarms <= 4, "{clean_alarms} false alarms in 40 clean frames");
+        assert!(
+            clean_alarms <= 4,
+            "{clean_alarms} false alarms in 40 clean frames"
+        );
         assert!(caught >= 28, "caught {caught} of {total} glitches");
     }
 
     #[test]
     fn sim_camera_renders_from_the_handle_pose() {
-        let mut cam = SimCamera::new(Room::default(), SceneVariation::default(), CameraModel::with_size(32, 32), Effects::default(), 1, 0.0);
+        let mut cam = SimCamera::new(
+            Room::default(),
+            SceneVariation::default(),
+            CameraModel::with_size(32, 32),
+            Effects::default(),
+            1,
+            0.0,
+        );
         let a = cam.next_frame().expect("frame").expect("some");
         *cam.pose_handle().lock().expect("lock") = Pose::level(0.0, 0.0, 1.0, 2.0);
         let b = cam.next_frame().expect("frame").expect("some");
@@ -460,7 +644,9 @@ mod tests {
     fn dir_camera_replays_a_folder_in_name_order() {
         let dir = tempfile::tempdir().expect("tempdir");
         for i in [2u8, 0, 1] {
-            RgbImage::from_pixel(8, 8, image::Rgb([i * 50, 0, 0])).save(dir.path().join(format!("f{i}.png"))).expect("save");
+            RgbImage::from_pixel(8, 8, image::Rgb([i * 50, 0, 0]))
+                .save(dir.path().join(format!("f{i}.png")))
+                .expect("save");
         }
         std::fs::write(dir.path().join("notes.txt"), "ignored").expect("write");
         let mut cam = DirCamera::open(dir.path(), 10.0, false).expect("open");
@@ -479,7 +665,10 @@ mod tests {
         let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
         for t in [1, threads] {
             let r = render_throughput(224, 224, 600, t);
-            println!("render 224x224 wireless effects, {t} thread(s): {:.0} images/s ({:.2} ms/image/thread)", r.images_per_s, r.ms_per_image_per_thread);
+            println!(
+                "render 224x224 wireless effects, {t} thread(s): {:.0} images/s ({:.2} ms/image/thread)",
+                r.images_per_s, r.ms_per_image_per_thread
+            );
         }
     }
 }

@@ -39,12 +39,16 @@ pub struct DatasetArgs {
     /// Test sessions.
     #[arg(long, default_value_t = 2)]
     pub test_sessions: usize,
-    /// Image width, px.
-    #[arg(long, default_value_t = 224)]
-    pub width: u32,
-    /// Image height, px.
-    #[arg(long, default_value_t = 224)]
-    pub height: u32,
+    /// Image width, px (default 224, or the camera file's).
+    #[arg(long)]
+    pub width: Option<u32>,
+    /// Image height, px (default 224, or the camera file's).
+    #[arg(long)]
+    pub height: Option<u32>,
+    /// Camera model file (TOML: width_px, height_px, hfov_deg, k1, offset_body_m, tilt_deg;
+    /// every field optional); default: 224x224, 100 deg horizontal, looking straight ahead.
+    #[arg(long)]
+    pub camera: Option<PathBuf>,
     /// Image format: jpeg or png.
     #[arg(long, default_value = "jpeg")]
     pub format: ImageFormat,
@@ -94,8 +98,11 @@ pub fn run(args: &DatasetArgs) -> anyhow::Result<()> {
 pub fn walk(seed: u64, n: usize, interval_s: f64, flight_area_m: f64) -> Vec<(f64, Pose)> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let half = flight_area_m / 2.0;
-    let mut gauss = move |rng: &mut ChaCha8Rng| -> f64 { StandardNormal.sample(rng) };
-    let (mut x, mut y) = (rng.gen_range(-half * 0.8..half * 0.8), rng.gen_range(-half * 0.8..half * 0.8));
+    let gauss = move |rng: &mut ChaCha8Rng| -> f64 { StandardNormal.sample(rng) };
+    let (mut x, mut y) = (
+        rng.gen_range(-half * 0.8..half * 0.8),
+        rng.gen_range(-half * 0.8..half * 0.8),
+    );
     let (mut vx, mut vy) = (0.0, 0.0);
     let mut yaw: f64 = rng.gen_range(-std::f64::consts::PI..std::f64::consts::PI);
     let mut yaw_rate = 0.0;
@@ -104,16 +111,27 @@ pub fn walk(seed: u64, n: usize, interval_s: f64, flight_area_m: f64) -> Vec<(f6
     let (mut roll, mut pitch, mut roll_rate, mut pitch_rate) = (0.0f64, 0.0f64, 0.0, 0.0);
     let dt = 1.0 / 30.0;
     let steps = ((interval_s / dt).round() as usize).max(1);
-    let ou = |v: f64, tau: f64, std: f64, g: f64| v - v / tau * dt + std * (2.0 * dt / tau).sqrt() * g;
+    let ou =
+        |v: f64, tau: f64, std: f64, g: f64| v - v / tau * dt + std * (2.0 * dt / tau).sqrt() * g;
     let mut out = Vec::with_capacity(n);
     let mut t = 0.0;
     for _ in 0..n {
-        out.push((t, Pose { position_ned_m: [x, y, -h], yaw_rad: wrap(yaw), roll_rad: roll, pitch_rad: pitch }));
+        out.push((
+            t,
+            Pose {
+                position_ned_m: [x, y, -h],
+                yaw_rad: wrap(yaw),
+                roll_rad: roll,
+                pitch_rad: pitch,
+            },
+        ));
         for _ in 0..steps {
             // Walking: velocity an Ornstein-Uhlenbeck process (0.35 m/s typical), pushed back
             // near the edges of the flight area.
-            vx = ou(vx, 2.0, 0.35, gauss(&mut rng)) - 1.5 * (x.abs() - (half - 0.25)).max(0.0) * x.signum() * dt;
-            vy = ou(vy, 2.0, 0.35, gauss(&mut rng)) - 1.5 * (y.abs() - (half - 0.25)).max(0.0) * y.signum() * dt;
+            vx = ou(vx, 2.0, 0.35, gauss(&mut rng))
+                - 1.5 * (x.abs() - (half - 0.25)).max(0.0) * x.signum() * dt;
+            vy = ou(vy, 2.0, 0.35, gauss(&mut rng))
+                - 1.5 * (y.abs() - (half - 0.25)).max(0.0) * y.signum() * dt;
             x = (x + vx * dt).clamp(-half, half);
             y = (y + vy * dt).clamp(-half, half);
             // Turning: yaw rate around 0.8 rad/s typical, so every heading comes round.
@@ -139,11 +157,16 @@ pub fn walk(seed: u64, n: usize, interval_s: f64, flight_area_m: f64) -> Vec<(f6
 
 fn wrap(a: f64) -> f64 {
     let r = a.rem_euclid(std::f64::consts::TAU);
-    if r > std::f64::consts::PI { r - std::f64::consts::TAU } else { r }
+    if r > std::f64::consts::PI {
+        r - std::f64::consts::TAU
+    } else {
+        r
+    }
 }
 
 fn mix(seed: u64, a: u64, b: u64) -> u64 {
-    let mut z = seed ^ a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b.wrapping_mul(0xc2b2_ae3d_27d4_eb4f);
+    let mut z =
+        seed ^ a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b.wrapping_mul(0xc2b2_ae3d_27d4_eb4f);
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
@@ -156,30 +179,72 @@ fn table<T: serde::Serialize>(v: &T) -> anyhow::Result<toml::Table> {
 /// One planned split: (name, sessions with their frame counts).
 fn plan(total: usize, sessions: usize, first: u32) -> Vec<(u32, usize)> {
     let k = sessions.max(1).min(total.max(1));
-    (0..k).map(|i| (first + i as u32, total / k + usize::from(i < total % k))).filter(|(_, n)| *n > 0).collect()
+    (0..k)
+        .map(|i| (first + i as u32, total / k + usize::from(i < total % k)))
+        .filter(|(_, n)| *n > 0)
+        .collect()
 }
 
 /// Renders the dataset into `out`.
 pub fn generate(args: &DatasetArgs, out: &Path) -> anyhow::Result<()> {
     let room = match &args.room {
-        Some(p) => Room::from_toml(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("room file {}", p.display()))?,
+        Some(p) => Room::from_toml(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("room file {}", p.display()))?,
         None => Room::default(),
     };
-    let camera = CameraModel::with_size(args.width, args.height);
+    let mut camera = match &args.camera {
+        Some(p) => toml::from_str::<CameraModel>(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("camera file {}", p.display()))?,
+        None => CameraModel::default(),
+    };
+    camera.width_px = args.width.unwrap_or(camera.width_px);
+    camera.height_px = args.height.unwrap_or(camera.height_px);
     camera.validate()?;
-    anyhow::ensure!(args.frame_interval > 0.0 && args.frame_interval.is_finite(), "--frame-interval must be > 0");
-    anyhow::ensure!((0.0..=1.0).contains(&args.glitch_rate), "--glitch-rate must be in [0, 1]");
-    let effects = if args.clean { Effects::default() } else { Effects { glitch_rate: args.glitch_rate, ..Effects::wireless() } };
-    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get())).max(1);
+    anyhow::ensure!(
+        args.frame_interval > 0.0 && args.frame_interval.is_finite(),
+        "--frame-interval must be > 0"
+    );
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.glitch_rate),
+        "--glitch-rate must be in [0, 1]"
+    );
+    let effects = if args.clean {
+        Effects::default()
+    } else {
+        Effects {
+            glitch_rate: args.glitch_rate,
+            ..Effects::wireless()
+        }
+    };
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()))
+        .max(1);
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let image = ImageInfo { width_px: args.width, height_px: args.height, format: args.format };
+    let image = ImageInfo {
+        width_px: camera.width_px,
+        height_px: camera.height_px,
+        format: args.format,
+    };
     let mut info = DatasetInfo::new(image, "rendered");
     info.camera = table(&camera)?;
     info.room = table(&room)?;
     let mut generator = toml::Table::new();
     generator.insert("seed".into(), toml::Value::Integer(args.seed as i64));
-    generator.insert("frame_interval_s".into(), toml::Value::Float(args.frame_interval));
-    generator.insert("trajectory".into(), toml::Value::String("a person walking the blimp around the flight area (blimp::dataset_cmd::walk)".into()));
+    generator.insert(
+        "frame_interval_s".into(),
+        toml::Value::Float(args.frame_interval),
+    );
+    generator.insert(
+        "trajectory".into(),
+        toml::Value::String(
+            "a person walking the blimp around the flight area (blimp::dataset_cmd::walk)".into(),
+        ),
+    );
     generator.insert("effects".into(), toml::Value::Table(table(&effects)?));
     let mut variations = toml::Table::new();
     let train_plan = plan(args.train, args.train_sessions, 0);
@@ -192,22 +257,41 @@ pub fn generate(args: &DatasetArgs, out: &Path) -> anyhow::Result<()> {
         let mut done = 0usize;
         let mut next_report = 0.1;
         for &(session, n) in plan {
-            let mut scene = SceneVariation::sample(&room, mix(args.seed, stream, u64::from(session)));
+            let mut scene =
+                SceneVariation::sample(&room, mix(args.seed, stream, u64::from(session)));
             let mut salt = 0;
             while stream == 2 && train_scenes.contains(&scene) {
                 salt += 1;
-                scene = SceneVariation::sample(&room, mix(args.seed, stream + 100 * salt, u64::from(session)));
+                scene = SceneVariation::sample(
+                    &room,
+                    mix(args.seed, stream + 100 * salt, u64::from(session)),
+                );
             }
             if stream == 1 {
                 train_scenes.push(scene.clone());
             }
             variations.insert(session.to_string(), toml::Value::Table(table(&scene)?));
-            let poses = walk(mix(args.seed, 10 + stream, u64::from(session)), n, args.frame_interval, room.flight_area_m);
+            let poses = walk(
+                mix(args.seed, 10 + stream, u64::from(session)),
+                n,
+                args.frame_interval,
+                room.flight_area_m,
+            );
             for block in (0..n).collect::<Vec<_>>().chunks(threads * 16) {
-                let encoded = render_block(block, &poses, &room, &scene, &camera, &effects, args, session, stream, threads)?;
+                let encoded = render_block(
+                    block, &poses, &room, &scene, &camera, &effects, args, session, stream, threads,
+                )?;
                 for (i, bytes) in block.iter().zip(encoded) {
                     let (t, pose) = poses[*i];
-                    let sample = Sample { file: writer.next_file_name(), timestamp_s: t, position_ned_m: pose.position_ned_m, yaw_rad: pose.yaw_rad, roll_rad: pose.roll_rad, pitch_rad: pose.pitch_rad, session };
+                    let sample = Sample {
+                        file: writer.next_file_name(),
+                        timestamp_s: t,
+                        position_ned_m: pose.position_ned_m,
+                        yaw_rad: pose.yaw_rad,
+                        roll_rad: pose.roll_rad,
+                        pitch_rad: pose.pitch_rad,
+                        session,
+                    };
                     writer.write_encoded(sample, &bytes)?;
                 }
                 done += block.len();
@@ -226,7 +310,18 @@ pub fn generate(args: &DatasetArgs, out: &Path) -> anyhow::Result<()> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn render_block(block: &[usize], poses: &[(f64, Pose)], room: &Room, scene: &SceneVariation, camera: &CameraModel, effects: &Effects, args: &DatasetArgs, session: u32, stream: u64, threads: usize) -> anyhow::Result<Vec<Vec<u8>>> {
+fn render_block(
+    block: &[usize],
+    poses: &[(f64, Pose)],
+    room: &Room,
+    scene: &SceneVariation,
+    camera: &CameraModel,
+    effects: &Effects,
+    args: &DatasetArgs,
+    session: u32,
+    stream: u64,
+    threads: usize,
+) -> anyhow::Result<Vec<Vec<u8>>> {
     let per = block.len().div_ceil(threads).max(1);
     let results: Vec<anyhow::Result<Vec<Vec<u8>>>> = std::thread::scope(|s| {
         let handles: Vec<_> = block
@@ -237,15 +332,26 @@ fn render_block(block: &[usize], poses: &[(f64, Pose)], room: &Room, scene: &Sce
                         .iter()
                         .map(|&i| {
                             let prev = i.checked_sub(1).map(|p| &poses[p].1);
-                            let seed = mix(args.seed, 1000 + stream, (u64::from(session) << 32) | i as u64);
-                            let frame = render_frame(room, scene, &poses[i].1, camera, effects, seed, prev);
+                            let seed = mix(
+                                args.seed,
+                                1000 + stream,
+                                (u64::from(session) << 32) | i as u64,
+                            );
+                            let frame =
+                                render_frame(room, scene, &poses[i].1, camera, effects, seed, prev);
                             dataset::encode(&frame.image, args.format).context("encoding a frame")
                         })
                         .collect()
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a rendering thread panicked")))).collect()
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("a rendering thread panicked")))
+            })
+            .collect()
     });
     let mut out = Vec::with_capacity(block.len());
     for r in results {
@@ -257,7 +363,12 @@ fn render_block(block: &[usize], poses: &[(f64, Pose)], room: &Room, scene: &Sce
 /// Loads and checks a dataset, writes its coverage plot, and returns the report text.
 pub fn inspect(dir: &Path, plot_path: Option<&Path>) -> anyhow::Result<String> {
     let ds = dataset::load(dir)?;
-    let area = ds.info.room.get("flight_area_m").and_then(|v| v.as_float()).unwrap_or(3.0);
+    let area = ds
+        .info
+        .room
+        .get("flight_area_m")
+        .and_then(|v| v.as_float())
+        .unwrap_or(3.0);
     let mut report = format!(
         "dataset {} ({}, {}x{} {:?}, flight area {area} m x {area} m)\n",
         dir.display(),
@@ -267,7 +378,10 @@ pub fn inspect(dir: &Path, plot_path: Option<&Path>) -> anyhow::Result<String> {
         ds.info.image.format
     );
     for (name, split) in &ds.splits {
-        report.push_str(&format!("  {name}: {}\n", dataset::coverage(&split.samples, area, 0.25)));
+        report.push_str(&format!(
+            "  {name}: {}\n",
+            dataset::coverage(&split.samples, area, 0.25)
+        ));
     }
     let plot = plot_path.map_or_else(|| dir.join("coverage.png"), Path::to_path_buf);
     coverage_plot(&plot, &ds, area)?;
@@ -280,45 +394,113 @@ fn coverage_plot(path: &Path, ds: &dataset::Dataset, area: f64) -> anyhow::Resul
     let root = BitMapBackend::new(path, (1400, 700)).into_drawing_area();
     root.fill(&WHITE).context("plot background")?;
     let (left, right) = root.split_horizontally(700);
-    let colours = [BLUE, RED, GREEN, MAGENTA];
+    // Train blue, test red, any other split green or magenta.
+    let colour_of = |k: usize, name: &str| match name {
+        "train" => BLUE,
+        "test" => RED,
+        _ => [GREEN, MAGENTA][k % 2],
+    };
     let h = area / 2.0 + 0.25;
     let mut chart = ChartBuilder::on(&left)
-        .caption("Positions (top-down: x north up, y east right)", ("sans-serif", 22))
+        .caption(
+            "Positions (top-down: x north up, y east right)",
+            ("sans-serif", 22),
+        )
         .margin(15)
         .x_label_area_size(40)
         .y_label_area_size(50)
         .build_cartesian_2d(-h..h, -h..h)
         .context("plot axes")?;
-    chart.configure_mesh().x_desc("y east (m)").y_desc("x north (m)").draw().context("plot mesh")?;
+    chart
+        .configure_mesh()
+        .x_desc("y east (m)")
+        .y_desc("x north (m)")
+        .draw()
+        .context("plot mesh")?;
     for (k, (name, split)) in ds.splits.iter().enumerate() {
-        let c = colours[k % colours.len()];
+        let c = colour_of(k, name);
         let step = (split.samples.len() / 4000).max(1);
         chart
-            .draw_series(split.samples.iter().step_by(step).map(|s| Circle::new((s.position_ned_m[1], s.position_ned_m[0]), 2, c.mix(0.5).filled())))
+            .draw_series(split.samples.iter().step_by(step).map(|s| {
+                Circle::new(
+                    (s.position_ned_m[1], s.position_ned_m[0]),
+                    2,
+                    c.mix(0.5).filled(),
+                )
+            }))
             .context("plot positions")?
             .label(format!("{name} ({})", split.samples.len()))
             .legend(move |(x, y)| Circle::new((x + 10, y), 4, c.filled()));
     }
-    let square = [(-area / 2.0, -area / 2.0), (-area / 2.0, area / 2.0), (area / 2.0, area / 2.0), (area / 2.0, -area / 2.0), (-area / 2.0, -area / 2.0)];
-    chart.draw_series(std::iter::once(PathElement::new(square.to_vec(), BLACK.stroke_width(2)))).context("plot flight area")?;
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().context("plot legend")?;
+    let square = [
+        (-area / 2.0, -area / 2.0),
+        (-area / 2.0, area / 2.0),
+        (area / 2.0, area / 2.0),
+        (area / 2.0, -area / 2.0),
+        (-area / 2.0, -area / 2.0),
+    ];
+    chart
+        .draw_series(std::iter::once(PathElement::new(
+            square.to_vec(),
+            BLACK.stroke_width(2),
+        )))
+        .context("plot flight area")?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .context("plot legend")?;
+    let fractions: Vec<(String, Vec<(f64, f64)>)> = ds
+        .splits
+        .iter()
+        .map(|(name, split)| {
+            let cov = dataset::coverage(&split.samples, area, 0.25);
+            let n = cov.count.max(1) as f64;
+            (
+                name.clone(),
+                cov.heading_histogram
+                    .iter()
+                    .enumerate()
+                    .map(|(i, v)| (-175.0 + 10.0 * i as f64, *v as f64 / n))
+                    .collect(),
+            )
+        })
+        .collect();
+    let top = fractions
+        .iter()
+        .flat_map(|(_, f)| f.iter().map(|p| p.1))
+        .fold(0.05, f64::max)
+        * 1.1;
     let mut hist = ChartBuilder::on(&right)
-        .caption("Headings (fraction of frames per 10 deg)", ("sans-serif", 22))
+        .caption(
+            "Headings (fraction of frames per 10 deg)",
+            ("sans-serif", 22),
+        )
         .margin(15)
         .x_label_area_size(40)
         .y_label_area_size(60)
-        .build_cartesian_2d(-180.0..180.0, 0.0..0.1)
+        .build_cartesian_2d(-180.0..180.0, 0.0..top)
         .context("plot axes")?;
-    hist.configure_mesh().x_desc("heading (deg, 0 = north, 90 = east)").y_desc("fraction").draw().context("plot mesh")?;
-    for (k, (name, split)) in ds.splits.iter().enumerate() {
-        let c = colours[k % colours.len()];
-        let cov = dataset::coverage(&split.samples, area, 0.25);
-        let n = cov.count.max(1) as f64;
-        let pts: Vec<(f64, f64)> = cov.heading_histogram.iter().enumerate().map(|(i, v)| (-175.0 + 10.0 * i as f64, (*v as f64 / n).min(0.1))).collect();
-        hist.draw_series(LineSeries::new(pts, c.stroke_width(2))).context("plot headings")?.label(name.clone()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    hist.configure_mesh()
+        .x_desc("heading (deg, 0 = north, 90 = east)")
+        .y_desc("fraction")
+        .draw()
+        .context("plot mesh")?;
+    for (k, (name, pts)) in fractions.into_iter().enumerate() {
+        let c = colour_of(k, &name);
+        hist.draw_series(LineSeries::new(pts, c.stroke_width(2)))
+            .context("plot headings")?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
-    hist.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().context("plot legend")?;
-    root.present().with_context(|| format!("writing {}", path.display()))?;
+    hist.configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .context("plot legend")?;
+    root.present()
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 
@@ -333,8 +515,13 @@ mod tests {
         let mut bins = [false; 36];
         for w in poses.windows(2) {
             let (a, b) = (w[0].1, w[1].1);
-            let step = ((a.position_ned_m[0] - b.position_ned_m[0]).powi(2) + (a.position_ned_m[1] - b.position_ned_m[1]).powi(2)).sqrt();
-            assert!(step < 0.5, "a smooth walk moves < 0.5 m in 0.2 s, moved {step}");
+            let step = ((a.position_ned_m[0] - b.position_ned_m[0]).powi(2)
+                + (a.position_ned_m[1] - b.position_ned_m[1]).powi(2))
+            .sqrt();
+            assert!(
+                step < 0.5,
+                "a smooth walk moves < 0.5 m in 0.2 s, moved {step}"
+            );
         }
         for (_, p) in &poses {
             assert!(p.position_ned_m[0].abs() <= 1.5 && p.position_ned_m[1].abs() <= 1.5);
@@ -343,8 +530,26 @@ mod tests {
             bins[(((p.yaw_rad.to_degrees() + 180.0) / 10.0) as usize).min(35)] = true;
         }
         assert!(bins.iter().all(|b| *b), "every heading");
-        let cov = dataset::coverage(&poses.iter().map(|(t, p)| Sample { file: String::new(), timestamp_s: *t, position_ned_m: p.position_ned_m, yaw_rad: p.yaw_rad, roll_rad: p.roll_rad, pitch_rad: p.pitch_rad, session: 0 }).collect::<Vec<_>>(), 3.0, 0.25);
-        assert!(cov.cells_covered as f64 >= 0.8 * cov.cells_total as f64, "{cov}");
+        let cov = dataset::coverage(
+            &poses
+                .iter()
+                .map(|(t, p)| Sample {
+                    file: String::new(),
+                    timestamp_s: *t,
+                    position_ned_m: p.position_ned_m,
+                    yaw_rad: p.yaw_rad,
+                    roll_rad: p.roll_rad,
+                    pitch_rad: p.pitch_rad,
+                    session: 0,
+                })
+                .collect::<Vec<_>>(),
+            3.0,
+            0.25,
+        );
+        assert!(
+            cov.cells_covered as f64 >= 0.8 * cov.cells_total as f64,
+            "{cov}"
+        );
     }
 
     #[test]

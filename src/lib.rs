@@ -3,11 +3,14 @@
 //! thin CLI over this library.
 
 pub mod bench;
+pub mod camera;
 pub mod config;
+pub mod dataset_cmd;
 pub mod emulator;
 pub mod experiment;
 pub mod localization;
 pub mod mission_cmd;
 pub mod plot;
+pub mod record;
 pub mod report;
 pub mod sitl;

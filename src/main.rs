@@ -40,6 +40,10 @@ enum Command {
     Gondola(GondolaArgs),
     /// Benchmarks (see BENCHMARKS.md).
     Bench(blimp::bench::BenchArgs),
+    /// Render a dataset of camera images and poses (or inspect one with --inspect DIR).
+    Dataset(blimp::dataset_cmd::DatasetArgs),
+    /// Record a dataset from a camera and motion-capture poses on a MAVLink endpoint.
+    Record(blimp::record::RecordArgs),
     /// Show or convert mission files (QGroundControl .plan, QGC WPL 110).
     Mission(blimp::mission_cmd::MissionArgs),
 }
@@ -217,6 +221,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Bench(args) => {
             blimp::bench::run(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Dataset(args) => {
+            blimp::dataset_cmd::run(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Record(args) => {
+            blimp::record::run(&args)?;
             Ok(ExitCode::SUCCESS)
         }
     }

@@ -142,10 +142,10 @@ impl Sitl {
                     .map_err(|(seq, e)| {
                         anyhow::anyhow!("{t:?} item {seq} of the plan file rejected: {e:?}")
                     })?;
-                if let Some(store) = &store {
-                    if let Err(e) = store.save_plan(t, vehicle.missions().plan(t)) {
-                        tracing::error!("state directory: {e}");
-                    }
+                if let Some(store) = &store
+                    && let Err(e) = store.save_plan(t, vehicle.missions().plan(t))
+                {
+                    tracing::error!("state directory: {e}");
                 }
             }
         }

@@ -50,6 +50,7 @@ mod config;
 mod gondola;
 mod laser;
 mod plant;
+pub mod render;
 
 pub use battery::{Battery, BatteryConfig};
 pub use config::{ConfigError, SimConfig};

@@ -21,13 +21,23 @@ pub struct Pose {
 impl Pose {
     /// Level pose at `(x, y)`, `height_m` above the floor, facing `yaw_rad`.
     pub fn level(x_m: f64, y_m: f64, height_m: f64, yaw_rad: f64) -> Self {
-        Self { position_ned_m: [x_m, y_m, -height_m], yaw_rad, roll_rad: 0.0, pitch_rad: 0.0 }
+        Self {
+            position_ned_m: [x_m, y_m, -height_m],
+            yaw_rad,
+            roll_rad: 0.0,
+            pitch_rad: 0.0,
+        }
     }
 }
 
 impl From<&BlimpState> for Pose {
     fn from(s: &BlimpState) -> Self {
-        Self { position_ned_m: s.position_ned_m, yaw_rad: s.yaw_rad, roll_rad: s.roll_rad, pitch_rad: s.pitch_rad }
+        Self {
+            position_ned_m: s.position_ned_m,
+            yaw_rad: s.yaw_rad,
+            roll_rad: s.roll_rad,
+            pitch_rad: s.pitch_rad,
+        }
     }
 }
 
@@ -58,7 +68,14 @@ pub struct CameraModel {
 
 impl Default for CameraModel {
     fn default() -> Self {
-        Self { width_px: 224, height_px: 224, hfov_deg: 100.0, k1: 0.0, offset_body_m: [0.0; 3], tilt_deg: 0.0 }
+        Self {
+            width_px: 224,
+            height_px: 224,
+            hfov_deg: 100.0,
+            k1: 0.0,
+            offset_body_m: [0.0; 3],
+            tilt_deg: 0.0,
+        }
     }
 }
 
@@ -110,12 +127,22 @@ fn mul(r: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
 impl CameraModel {
     /// A model of the given size with the other defaults.
     pub fn with_size(width_px: u32, height_px: u32) -> Self {
-        Self { width_px, height_px, ..Self::default() }
+        Self {
+            width_px,
+            height_px,
+            ..Self::default()
+        }
     }
 
     /// Checks the values.
     pub fn validate(&self) -> Result<(), CameraError> {
-        let err = |field, value: f64, expected| Err(CameraError { field, value, expected });
+        let err = |field, value: f64, expected| {
+            Err(CameraError {
+                field,
+                value,
+                expected,
+            })
+        };
         if self.width_px == 0 || self.width_px > 8192 {
             return err("width_px", f64::from(self.width_px), "1 to 8192");
         }
@@ -128,10 +155,14 @@ impl CameraModel {
         if !(self.k1.is_finite() && self.k1 > -0.3 && self.k1 < 2.0) {
             return err("k1", self.k1, "in (-0.3, 2)");
         }
-        if !(self.tilt_deg.abs() < 80.0) {
+        if !self.tilt_deg.is_finite() || self.tilt_deg.abs() >= 80.0 {
             return err("tilt_deg", self.tilt_deg, "in (-80, 80)");
         }
-        if !self.offset_body_m.iter().all(|v| v.is_finite() && v.abs() < 2.0) {
+        if !self
+            .offset_body_m
+            .iter()
+            .all(|v| v.is_finite() && v.abs() < 2.0)
+        {
             return err("offset_body_m", self.offset_body_m[0], "finite, |v| < 2 m");
         }
         Ok(())
@@ -151,7 +182,12 @@ impl CameraModel {
         let right = mul(&r, [0.0, 1.0, 0.0]);
         let off = mul(&r, self.offset_body_m);
         let p = pose.position_ned_m;
-        CameraFrame { origin: [p[0] + off[0], p[1] + off[1], p[2] + off[2]], right, down, forward }
+        CameraFrame {
+            origin: [p[0] + off[0], p[1] + off[1], p[2] + off[2]],
+            right,
+            down,
+            forward,
+        }
     }
 
     /// The ray of continuous pixel `(u, v)` in the camera frame (x right, y down, z = 1).
@@ -168,7 +204,11 @@ impl CameraModel {
     /// may lie outside the image.
     pub fn project(&self, pose: &Pose, point_ned_m: [f64; 3]) -> Option<[f64; 2]> {
         let fr = self.frame(pose);
-        let v = [point_ned_m[0] - fr.origin[0], point_ned_m[1] - fr.origin[1], point_ned_m[2] - fr.origin[2]];
+        let v = [
+            point_ned_m[0] - fr.origin[0],
+            point_ned_m[1] - fr.origin[1],
+            point_ned_m[2] - fr.origin[2],
+        ];
         let z = dot(v, fr.forward);
         if z <= 1e-9 {
             return None;
@@ -183,7 +223,10 @@ impl CameraModel {
             }
         }
         let f = self.focal_px();
-        Some([f64::from(self.width_px) / 2.0 + xd * f, f64::from(self.height_px) / 2.0 + yd * f])
+        Some([
+            f64::from(self.width_px) / 2.0 + xd * f,
+            f64::from(self.height_px) / 2.0 + yd * f,
+        ])
     }
 }
 
@@ -203,14 +246,32 @@ mod tests {
 
     #[test]
     fn project_inverts_the_ray_model() {
-        let cam = CameraModel { k1: 0.2, tilt_deg: 10.0, offset_body_m: [0.1, 0.0, 0.05], ..CameraModel::default() };
-        let pose = Pose { position_ned_m: [0.3, -0.2, -1.4], yaw_rad: 0.7, roll_rad: 0.05, pitch_rad: -0.04 };
+        let cam = CameraModel {
+            k1: 0.2,
+            tilt_deg: 10.0,
+            offset_body_m: [0.1, 0.0, 0.05],
+            ..CameraModel::default()
+        };
+        let pose = Pose {
+            position_ned_m: [0.3, -0.2, -1.4],
+            yaw_rad: 0.7,
+            roll_rad: 0.05,
+            pitch_rad: -0.04,
+        };
         let fr = cam.frame(&pose);
         for (u, v) in [(10.5, 20.5), (112.0, 112.0), (200.0, 5.0)] {
             let r = cam.ray_camera(u, v);
-            let p: Vec<f64> = (0..3).map(|i| fr.origin[i] + 2.0 * (r[0] * fr.right[i] + r[1] * fr.down[i] + r[2] * fr.forward[i])).collect();
+            let p: Vec<f64> = (0..3)
+                .map(|i| {
+                    fr.origin[i]
+                        + 2.0 * (r[0] * fr.right[i] + r[1] * fr.down[i] + r[2] * fr.forward[i])
+                })
+                .collect();
             let px = cam.project(&pose, [p[0], p[1], p[2]]).expect("in front");
-            assert!((px[0] - u).abs() < 1e-6 && (px[1] - v).abs() < 1e-6, "{px:?} vs ({u}, {v})");
+            assert!(
+                (px[0] - u).abs() < 1e-6 && (px[1] - v).abs() < 1e-6,
+                "{px:?} vs ({u}, {v})"
+            );
         }
     }
 }

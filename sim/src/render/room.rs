@@ -274,7 +274,12 @@ impl Room {
     /// Checks sizes and placements.
     pub fn validate(&self) -> Result<(), RoomError> {
         let bad = |what: String, why| Err(RoomError::Invalid { what, why });
-        for (what, v) in [("length_m", self.length_m), ("width_m", self.width_m), ("height_m", self.height_m), ("flight_area_m", self.flight_area_m)] {
+        for (what, v) in [
+            ("length_m", self.length_m),
+            ("width_m", self.width_m),
+            ("height_m", self.height_m),
+            ("flight_area_m", self.flight_area_m),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 return bad(what.into(), "must be a finite number > 0");
             }
@@ -287,12 +292,18 @@ impl Room {
         }
         for (i, p) in self.panels.iter().enumerate() {
             if !(p.width_m > 0.0 && p.height_m > 0.0 && p.bottom_m >= 0.0) {
-                return bad(format!("panels[{i}] ({})", p.name), "needs width_m > 0, height_m > 0, bottom_m >= 0");
+                return bad(
+                    format!("panels[{i}] ({})", p.name),
+                    "needs width_m > 0, height_m > 0, bottom_m >= 0",
+                );
             }
         }
         for (i, b) in self.boxes.iter().enumerate() {
             if !b.size_m.iter().all(|s| s.is_finite() && *s > 0.0) || b.bottom_m < 0.0 {
-                return bad(format!("boxes[{i}] ({})", b.group), "needs sizes > 0 and bottom_m >= 0");
+                return bad(
+                    format!("boxes[{i}] ({})", b.group),
+                    "needs sizes > 0 and bottom_m >= 0",
+                );
             }
         }
         for (i, l) in self.lights.iter().enumerate() {
@@ -334,7 +345,15 @@ mod tests {
     #[test]
     fn default_room_parses_and_round_trips() {
         let room = Room::default();
-        assert_eq!((room.length_m, room.width_m, room.height_m, room.flight_area_m), (6.0, 5.0, 3.0, 3.0));
+        assert_eq!(
+            (
+                room.length_m,
+                room.width_m,
+                room.height_m,
+                room.flight_area_m
+            ),
+            (6.0, 5.0, 3.0, 3.0)
+        );
         assert!(!room.panels.is_empty() && !room.lights.is_empty() && !room.boxes.is_empty());
         let again = Room::from_toml(&room.to_toml()).expect("round trip");
         assert_eq!(again, room);
@@ -343,7 +362,10 @@ mod tests {
     #[test]
     fn bad_rooms_are_rejected() {
         let text = DEFAULT_ROOM_TOML.replace("flight_area_m = 3.0", "flight_area_m = 9.0");
-        assert!(matches!(Room::from_toml(&text), Err(RoomError::Invalid { .. })));
+        assert!(matches!(
+            Room::from_toml(&text),
+            Err(RoomError::Invalid { .. })
+        ));
         let text = format!("{DEFAULT_ROOM_TOML}\nbogus = 1\n");
         assert!(matches!(Room::from_toml(&text), Err(RoomError::Toml(_))));
     }

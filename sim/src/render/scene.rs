@@ -40,7 +40,14 @@ pub struct Moved {
 
 impl Default for SceneVariation {
     fn default() -> Self {
-        Self { light_level: 1.0, light_colour: [1.0; 3], lights_off: Vec::new(), absent: Vec::new(), moved: Vec::new(), people: Vec::new() }
+        Self {
+            light_level: 1.0,
+            light_colour: [1.0; 3],
+            lights_off: Vec::new(),
+            absent: Vec::new(),
+            moved: Vec::new(),
+            people: Vec::new(),
+        }
     }
 }
 
@@ -55,7 +62,9 @@ impl SceneVariation {
         let light_level = rng.gen_range(0.55..1.35f32);
         let t = rng.gen_range(-1.0..1.0f32);
         let light_colour = [1.0 + 0.12 * t, 1.0 - 0.02 * t.abs(), 1.0 - 0.18 * t];
-        let lights_off = (0..room.lights.len()).filter(|_| rng.gen_bool(0.1)).collect();
+        let lights_off = (0..room.lights.len())
+            .filter(|_| rng.gen_bool(0.1))
+            .collect();
         let mut groups: Vec<(String, bool, bool)> = Vec::new();
         for (i, b) in room.boxes.iter().enumerate() {
             let g = room.group_of(i);
@@ -77,7 +86,11 @@ impl SceneVariation {
             if optional && gone {
                 absent.push(g);
             } else if movable && shift && group_fits(room, &g, dx_m, dy_m) {
-                moved.push(Moved { group: g, dx_m, dy_m });
+                moved.push(Moved {
+                    group: g,
+                    dx_m,
+                    dy_m,
+                });
             }
         }
         let n = [0, 1, 1, 2, 2, 3][rng.gen_range(0..6usize)];
@@ -87,20 +100,43 @@ impl SceneVariation {
         let mut tries = 0;
         while people.len() < n && tries < 100 {
             tries += 1;
-            let (x_m, y_m) = (rng.gen_range(-hx + 0.3..hx - 0.3), rng.gen_range(-hy + 0.3..hy - 0.3));
+            let (x_m, y_m) = (
+                rng.gen_range(-hx + 0.3..hx - 0.3),
+                rng.gen_range(-hy + 0.3..hy - 0.3),
+            );
             let height_m = rng.gen_range(1.55..1.92);
-            let colour = [rng.gen_range(0.05..0.9f32), rng.gen_range(0.05..0.9f32), rng.gen_range(0.05..0.9f32)];
+            let colour = [
+                rng.gen_range(0.05..0.9f32),
+                rng.gen_range(0.05..0.9f32),
+                rng.gen_range(0.05..0.9f32),
+            ];
             if x_m.abs() < fa && y_m.abs() < fa {
                 continue;
             }
-            people.push(Person { x_m, y_m, height_m, radius_m: rng.gen_range(0.16..0.23), colour });
+            people.push(Person {
+                x_m,
+                y_m,
+                height_m,
+                radius_m: rng.gen_range(0.16..0.23),
+                colour,
+            });
         }
-        Self { light_level, light_colour, lights_off, absent, moved, people }
+        Self {
+            light_level,
+            light_colour,
+            lights_off,
+            absent,
+            moved,
+            people,
+        }
     }
 
     /// The shift of box group `group`, m (zero when it is not moved).
     pub fn shift_of(&self, group: &str) -> (f64, f64) {
-        self.moved.iter().find(|m| m.group == group).map_or((0.0, 0.0), |m| (m.dx_m, m.dy_m))
+        self.moved
+            .iter()
+            .find(|m| m.group == group)
+            .map_or((0.0, 0.0), |m| (m.dx_m, m.dy_m))
     }
 }
 
@@ -108,13 +144,23 @@ impl SceneVariation {
 fn group_fits(room: &Room, group: &str, dx: f64, dy: f64) -> bool {
     let [hx, hy] = room.half_extent_m();
     let fa = room.flight_area_m / 2.0;
-    room.boxes.iter().enumerate().filter(|(i, _)| room.group_of(*i) == group).all(|(_, b)| {
-        let (x0, x1) = (b.centre_m[0] + dx - b.size_m[0] / 2.0, b.centre_m[0] + dx + b.size_m[0] / 2.0);
-        let (y0, y1) = (b.centre_m[1] + dy - b.size_m[1] / 2.0, b.centre_m[1] + dy + b.size_m[1] / 2.0);
-        let inside = x0 >= -hx && x1 <= hx && y0 >= -hy && y1 <= hy;
-        let off_area = x1 <= -fa || x0 >= fa || y1 <= -fa || y0 >= fa;
-        inside && off_area
-    })
+    room.boxes
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| room.group_of(*i) == group)
+        .all(|(_, b)| {
+            let (x0, x1) = (
+                b.centre_m[0] + dx - b.size_m[0] / 2.0,
+                b.centre_m[0] + dx + b.size_m[0] / 2.0,
+            );
+            let (y0, y1) = (
+                b.centre_m[1] + dy - b.size_m[1] / 2.0,
+                b.centre_m[1] + dy + b.size_m[1] / 2.0,
+            );
+            let inside = x0 >= -hx && x1 <= hx && y0 >= -hy && y1 <= hy;
+            let off_area = x1 <= -fa || x0 >= fa || y1 <= -fa || y0 >= fa;
+            inside && off_area
+        })
 }
 
 #[cfg(test)]
@@ -124,14 +170,20 @@ mod tests {
     #[test]
     fn sampling_is_seeded_and_varies() {
         let room = Room::default();
-        assert_eq!(SceneVariation::sample(&room, 7), SceneVariation::sample(&room, 7));
+        assert_eq!(
+            SceneVariation::sample(&room, 7),
+            SceneVariation::sample(&room, 7)
+        );
         let all: Vec<_> = (0..20).map(|s| SceneVariation::sample(&room, s)).collect();
         assert!(all.iter().any(|v| !v.absent.is_empty()));
         assert!(all.iter().any(|v| !v.moved.is_empty()));
         assert!(all.iter().any(|v| !v.people.is_empty()));
         for v in &all {
             for p in &v.people {
-                assert!(p.x_m.abs() > 1.5 || p.y_m.abs() > 1.5, "nobody stands in the flight area");
+                assert!(
+                    p.x_m.abs() > 1.5 || p.y_m.abs() > 1.5,
+                    "nobody stands in the flight area"
+                );
             }
             for m in &v.moved {
                 assert!(group_fits(&room, &m.group, m.dx_m, m.dy_m));
