@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod camera;
+pub mod cnn;
 pub mod config;
 pub mod dataset_cmd;
 pub mod emulator;
@@ -14,3 +15,4 @@ pub mod plot;
 pub mod record;
 pub mod report;
 pub mod sitl;
+pub mod train_cmd;

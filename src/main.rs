@@ -44,6 +44,12 @@ enum Command {
     Dataset(blimp::dataset_cmd::DatasetArgs),
     /// Record a dataset from a camera and motion-capture poses on a MAVLink endpoint.
     Record(blimp::record::RecordArgs),
+    /// Train the localization CNN on a dataset (the paper's recipe by default).
+    Train(blimp::train_cmd::TrainArgs),
+    /// Evaluate a model on a dataset's test split (the paper's Table I).
+    Eval(blimp::train_cmd::EvalArgs),
+    /// Occlusion sensitivity: slide a black patch over test images (the paper's Fig. 5).
+    Ablate(blimp::train_cmd::AblateArgs),
     /// Show or convert mission files (QGroundControl .plan, QGC WPL 110).
     Mission(blimp::mission_cmd::MissionArgs),
 }
@@ -229,6 +235,18 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Record(args) => {
             blimp::record::run(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Train(args) => {
+            blimp::train_cmd::train(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Eval(args) => {
+            blimp::train_cmd::eval(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Ablate(args) => {
+            blimp::train_cmd::ablate(&args)?;
             Ok(ExitCode::SUCCESS)
         }
     }

@@ -1,0 +1,190 @@
+//! `blimp train`, `blimp eval` and `blimp ablate`: the CNN on datasets in the `dataset`
+//! format (rendered by `blimp dataset` or recorded by `blimp record`).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use vision::{Architecture, CompactConfig, Pose2, Sample, Samples, TrainConfig, TrainHooks};
+
+/// A dataset split as training samples, decoded into memory once (a 15,000-image split at
+/// 128x128 is about 0.7 GB).
+pub struct SplitSamples {
+    samples: Vec<Sample>,
+}
+
+impl SplitSamples {
+    /// Loads every image of `split` (checking the dataset as `dataset::load` does).
+    pub fn load(root: &Path, split: &str) -> anyhow::Result<Self> {
+        let ds = dataset::load(root).with_context(|| format!("loading dataset {}", root.display()))?;
+        let sp = ds.split(split).with_context(|| format!("dataset {} has no `{split}` split", root.display()))?;
+        eprintln!("loading {} {split} images from {}", sp.samples.len(), sp.dir.display());
+        let samples = (0..sp.samples.len())
+            .map(|i| {
+                let s = &sp.samples[i];
+                let image = sp.load_image(i)?;
+                Ok(Sample {
+                    image,
+                    pose: Pose2 { x_m: s.position_ned_m[0] as f32, y_m: s.position_ned_m[1] as f32, yaw_rad: s.yaw_rad as f32 },
+                    session: s.session.to_string(),
+                })
+            })
+            .collect::<Result<Vec<_>, dataset::DatasetError>>()?;
+        Ok(Self { samples })
+    }
+}
+
+impl Samples for SplitSamples {
+    fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    fn get(&self, i: usize) -> vision::Result<Sample> {
+        Ok(self.samples[i].clone())
+    }
+}
+
+/// `blimp train` arguments.
+#[derive(Clone, Debug, clap::Args)]
+pub struct TrainArgs {
+    /// Dataset folder (with `train` and `test` splits; `test` is the validation set).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Model file to write (safetensors with metadata).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Epochs (the paper: 25).
+    #[arg(long, default_value_t = 25)]
+    pub epochs: usize,
+    /// Batch size (the paper: 16).
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Initial learning rate.
+    #[arg(long, default_value_t = 0.01)]
+    pub lr: f64,
+    /// Learning-rate factor applied every epoch.
+    #[arg(long, default_value_t = 0.9)]
+    pub gamma: f64,
+    /// Network input size (square), pixels; images are resized to it.
+    #[arg(long, default_value_t = 128)]
+    pub input: usize,
+    /// Width of the hidden fully connected layer of `compact` (0: none).
+    #[arg(long, default_value_t = 256)]
+    pub hidden: usize,
+    /// Architecture: `compact` or `vgg16`.
+    #[arg(long, default_value = "compact")]
+    pub arch: String,
+    /// Seed (initialisation, shuffling, augmentation).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Colour jitter on training images.
+    #[arg(long)]
+    pub jitter: bool,
+    /// Continue from the checkpoint an earlier run wrote next to `--out`.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// Trains a model.
+pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
+    let train = SplitSamples::load(&args.data, "train")?;
+    let val = SplitSamples::load(&args.data, "test")?;
+    let architecture = match args.arch.as_str() {
+        "compact" => Architecture::Compact(CompactConfig { hidden: args.hidden, input_hw: [args.input, args.input], ..CompactConfig::default() }),
+        "vgg16" => Architecture::Vgg16(vision::Vgg16Config { input_hw: [args.input, args.input], ..vision::Vgg16Config::default() }),
+        other => anyhow::bail!("unknown architecture {other:?} (compact, vgg16)"),
+    };
+    let mut config = TrainConfig {
+        architecture,
+        epochs: args.epochs,
+        batch_size: args.batch,
+        lr_gamma: args.gamma,
+        seed: args.seed,
+        colour_jitter: args.jitter.then(|| vision::ColourJitter { brightness: 0.2, contrast: 0.2, saturation: 0.2 }),
+        resume: args.resume.then(|| vision::checkpoint_path(&args.out)),
+        dataset: args.data.display().to_string(),
+        room: "sim default room".into(),
+        ..TrainConfig::default()
+    };
+    config.sgd.lr = args.lr;
+    if let Some(parent) = args.out.parent() {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    let mut on_epoch = |e: &vision::EpochStats| eprintln!("{e:?}");
+    let hooks = TrainHooks { progress: true, on_epoch: Some(&mut on_epoch), ..TrainHooks::default() };
+    let report = vision::train(config, &train, &val, &args.out, hooks)?;
+    println!("best epoch {}: model written to {}", report.best_epoch, report.model.display());
+    println!("training curve: {}", report.curve_png.display());
+    Ok(())
+}
+
+/// `blimp eval` arguments.
+#[derive(Clone, Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Dataset folder; its `test` split is evaluated.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Model file (default: the shipped model).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Report folder.
+    #[arg(long, default_value = "blimp-eval")]
+    pub out: PathBuf,
+    /// Split to evaluate.
+    #[arg(long, default_value = "test")]
+    pub split: String,
+}
+
+/// Evaluates a model: the paper's Table I plus medians, p95, per-session rows, throughput.
+pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
+    let model = args.model.clone().unwrap_or_else(crate::cnn::default_model_path);
+    let net = crate::cnn::load_model(&model)?;
+    let samples = SplitSamples::load(&args.data, &args.split)?;
+    let report = vision::evaluate(&net, &samples, 16, true)?;
+    let files = vision::write_eval_report(&report, &args.out)?;
+    println!(
+        "{} images: x {:.2} cm, y {:.2} cm, 2D {:.2} cm (std {:.2}), heading {:.2} deg (std {:.2}); paper: 4.47, 4.56, 7.32 (6.49), 1.53 (3.72)",
+        report.n, report.x_cm.mean, report.y_cm.mean, report.pos_cm.mean, report.pos_cm.std, report.heading_deg.mean, report.heading_deg.std
+    );
+    for f in files {
+        println!("wrote {}", f.display());
+    }
+    Ok(())
+}
+
+/// `blimp ablate` arguments.
+#[derive(Clone, Debug, clap::Args)]
+pub struct AblateArgs {
+    /// Dataset folder.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Model file (default: the shipped model).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Output folder.
+    #[arg(long, default_value = "blimp-ablation")]
+    pub out: PathBuf,
+    /// Indices of the test images to analyse.
+    #[arg(long, value_delimiter = ',', default_value = "0,100,200,300")]
+    pub images: Vec<usize>,
+    /// Patch size, pixels (the paper: 10).
+    #[arg(long, default_value_t = 10)]
+    pub patch: usize,
+}
+
+/// The paper's Fig. 5: slide a black patch, map the change in position and heading error.
+pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
+    let model = args.model.clone().unwrap_or_else(crate::cnn::default_model_path);
+    let net = crate::cnn::load_model(&model)?;
+    let ds = dataset::load(&args.data).with_context(|| format!("loading dataset {}", args.data.display()))?;
+    let sp = ds.split("test").context("dataset has no test split")?;
+    for &i in &args.images {
+        let s = sp.samples.get(i).with_context(|| format!("test split has {} images, no index {i}", sp.samples.len()))?;
+        let image = sp.load_image(i)?;
+        let sample = Sample { image: image.clone(), pose: Pose2 { x_m: s.position_ned_m[0] as f32, y_m: s.position_ned_m[1] as f32, yaw_rad: s.yaw_rad as f32 }, session: s.session.to_string() };
+        let map = vision::ablate(&net, &sample, vision::AblationConfig { patch: args.patch, ..vision::AblationConfig::default() })?;
+        for f in vision::write_ablation(&image, &map, &args.out, &format!("image{i:05}"))? {
+            println!("wrote {}", f.display());
+        }
+    }
+    Ok(())
+}
