@@ -216,6 +216,8 @@ pub fn sim_speed(seed: u64) -> anyhow::Result<f64> {
             state_dir: None,
             start: (0.0, 0.0, 0.0),
             plan: None,
+            localization: crate::localization::LocalizationMode::Truth,
+            model: None,
         },
         laps: 1,
         out_dir: dir.clone(),
@@ -302,6 +304,8 @@ fn serve_in_thread() -> anyhow::Result<(
             state_dir: None,
             start: (0.0, 0.0, 0.0),
             plan: None,
+            localization: crate::localization::LocalizationMode::Truth,
+            model: None,
         };
         let mut sitl = crate::sitl::Sitl::new(&opts)?;
         let port = sitl.gcs().endpoints()[0]

@@ -194,4 +194,32 @@ impl Localizer for CnnLocalizer {
     fn locate(&mut self, truth: &sim::BlimpState) -> Option<LocalizationFix> {
         self.pipeline.exchange(truth).and_then(|r| r.fix)
     }
+
+    fn stats(&self) -> crate::localization::LocalizerStats {
+        let p = &self.pipeline;
+        let mut ms: Vec<f64> = p.latencies.iter().map(|d| d.as_secs_f64() * 1000.0).collect();
+        ms.sort_by(|a, b| a.total_cmp(b));
+        let pick = |q: f64| (!ms.is_empty()).then(|| ms[((ms.len() - 1) as f64 * q).round() as usize]);
+        crate::localization::LocalizerStats {
+            frames: ms.len() as u64,
+            latency_median_ms: pick(0.5),
+            latency_p99_ms: pick(0.99),
+            glitched_frames: p.glitched,
+            unusable_frames: p.unusable,
+        }
+    }
+}
+
+impl CnnLocalizer {
+    /// The CNN looking through the simulated wireless camera at the default room, with a scene
+    /// variation and frame effects drawn from `seed` (a session the network has not seen).
+    pub fn simulated(model: &Path, seed: u64) -> anyhow::Result<Self> {
+        let net = load_model(model)?;
+        let [h, w] = net.input_hw();
+        let room = Room::default();
+        let scene = SceneVariation::sample(&room, seed ^ 0x5e55_1011);
+        let camera = CameraModel::with_size(w as u32, h as u32);
+        let effects = Effects::wireless();
+        Ok(Self { pipeline: Pipeline::start(net, SimCamera { room, scene, camera, effects, seed }) })
+    }
 }

@@ -241,7 +241,8 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
     sitl.finish();
     let success = completed && failure.is_none();
     let report = FlightReport {
-        localization: "truth".into(),
+        localization: opts.sitl.localization.name().into(),
+        localizer: sitl.localizer_stats(),
         seed: opts.sitl.seed,
         laps: opts.laps,
         success,

@@ -28,6 +28,48 @@ pub trait Localizer {
     /// is the simulator's true pose where the source needs it (the rendered camera is a
     /// function of it); real sources ignore it.
     fn locate(&mut self, truth: &sim::BlimpState) -> Option<LocalizationFix>;
+    /// Pipeline statistics for the report (latency, glitched and unusable frames).
+    fn stats(&self) -> LocalizerStats {
+        LocalizerStats::default()
+    }
+}
+
+/// What a localization source reports about itself.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct LocalizerStats {
+    /// Frames processed.
+    pub frames: u64,
+    /// Frame-to-fix latency, median, ms.
+    pub latency_median_ms: Option<f64>,
+    /// Frame-to-fix latency, 99th percentile, ms.
+    pub latency_p99_ms: Option<f64>,
+    /// Glitched camera frames.
+    pub glitched_frames: u64,
+    /// Frames whose network output was unusable (no fix).
+    pub unusable_frames: u64,
+}
+
+/// Which localization flies the blimp.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LocalizationMode {
+    /// The simulator's true pose plus realistic noise, through the Kalman filter.
+    Truth,
+    /// The CNN on rendered frames, unfiltered (the paper's behaviour).
+    Raw,
+    /// The CNN on rendered frames, through the Kalman filter with outlier gating.
+    Cnn,
+}
+
+impl LocalizationMode {
+    /// Its name in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            LocalizationMode::Truth => "truth",
+            LocalizationMode::Raw => "raw",
+            LocalizationMode::Cnn => "cnn",
+        }
+    }
 }
 
 /// Noise of the `truth` source, chosen to resemble the paper's CNN (Table I: about 4.5 cm per

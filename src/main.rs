@@ -56,6 +56,13 @@ enum Command {
 
 #[derive(clap::Args)]
 struct SimArgs {
+    /// Localization: `cnn` (the shipped CNN on rendered camera frames, filtered), `raw` (the
+    /// same CNN unfiltered, as in the paper), `truth` (the true pose plus noise).
+    #[arg(long, value_enum, default_value = "cnn")]
+    localization: blimp::localization::LocalizationMode,
+    /// Model file for `cnn` and `raw` (default: models/compact.safetensors, shipped).
+    #[arg(long)]
+    model: Option<PathBuf>,
     /// Laps of the square.
     #[arg(long, default_value_t = 1)]
     laps: u32,
@@ -178,6 +185,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     .as_deref()
                     .map(blimp::mission_cmd::load)
                     .transpose()?,
+                localization: args.localization,
+                model: args.model.clone(),
             };
             if args.serve {
                 if !args.quiet {

@@ -139,8 +139,10 @@ pub struct TableII {
 /// The whole report.
 #[derive(Clone, Debug, Serialize)]
 pub struct FlightReport {
-    /// Localization source ("truth", "cnn").
+    /// Localization source ("truth", "raw", "cnn").
     pub localization: String,
+    /// The localization pipeline's own figures (latency, glitched frames).
+    pub localizer: crate::localization::LocalizerStats,
     /// Seed.
     pub seed: u64,
     /// Laps asked for.
@@ -304,6 +306,19 @@ impl FlightReport {
             h.mean, h.std, h.median, h.p95, p.heading_deg
         );
         let _ = writeln!(s, "\n{} samples in flight.\n", t.three_d_m.n);
+        let l = &self.localizer;
+        if l.frames > 0 {
+            let ms = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.1} ms"));
+            let _ = writeln!(
+                s,
+                "Camera pipeline: {} frames; render + CNN took median {} (p99 {}) of wall time per frame, and each fix is used one camera period (33 ms) after its frame; {} glitched frames, {} unusable outputs.\n",
+                l.frames,
+                ms(l.latency_median_ms),
+                ms(l.latency_p99_ms),
+                l.glitched_frames,
+                l.unusable_frames
+            );
+        }
         let _ = writeln!(s, "## Waypoint arrivals\n");
         let _ = writeln!(s, "| item | time (s) |\n|---|---|");
         for (seq, time) in &self.arrivals {

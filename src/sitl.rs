@@ -21,7 +21,7 @@ use mavlink::MavHeader;
 use missions::MissionType;
 
 use crate::config::Config;
-use crate::localization::{Localizer, TruthLocalizer};
+use crate::localization::{LocalizationMode, Localizer, TruthLocalizer};
 use crate::report::{FlightLog, Sample};
 
 /// Control and pose rate, Hz (the paper's camera rate).
@@ -70,6 +70,10 @@ pub struct SitlOptions {
     pub start: (f64, f64, f64),
     /// A plan file (QGroundControl .plan or WPL) to load instead of the stored plans.
     pub plan: Option<missions::plan::PlanFile>,
+    /// Which localization flies the blimp.
+    pub localization: LocalizationMode,
+    /// Model file for `raw` and `cnn` (default: the shipped model).
+    pub model: Option<PathBuf>,
 }
 
 /// The wired-up simulation. Drive it with [`Sitl::tick`].
@@ -174,8 +178,17 @@ impl Sitl {
             client: GondolaClient::new(GondolaLinkConfig::default()),
             vehicle,
             gcs,
-            localizer: Box::new(TruthLocalizer::new(cfg.localization, opts.seed)),
-            estimator: Estimator::new(cfg.estimator),
+            localizer: match opts.localization {
+                LocalizationMode::Truth => Box::new(TruthLocalizer::new(cfg.localization, opts.seed)),
+                LocalizationMode::Raw | LocalizationMode::Cnn => {
+                    let model = opts.model.clone().unwrap_or_else(crate::cnn::default_model_path);
+                    Box::new(crate::cnn::CnnLocalizer::simulated(&model, opts.seed)?)
+                }
+            },
+            estimator: match opts.localization {
+                LocalizationMode::Raw => Estimator::raw(),
+                _ => Estimator::new(cfg.estimator),
+            },
             last_fix_at: None,
             store,
             bridge_seq: 0,
@@ -204,6 +217,11 @@ impl Sitl {
     /// The true state of the simulated blimp.
     pub fn truth(&self) -> &sim::BlimpState {
         self.gondola.truth()
+    }
+
+    /// The localization source's statistics.
+    pub fn localizer_stats(&self) -> crate::localization::LocalizerStats {
+        self.localizer.stats()
     }
 
     /// The GCS endpoints.

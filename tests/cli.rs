@@ -14,7 +14,7 @@ fn fixture(name: &str) -> std::path::PathBuf {
 #[test]
 fn sim_flies_the_square_and_exits_zero_with_a_report() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let out = blimp().args(["sim", "--no-mavlink", "--seed", "2", "--out"]).arg(dir.path()).output().expect("run");
+    let out = blimp().args(["sim", "--no-mavlink", "--localization", "truth", "--seed", "2", "--out"]).arg(dir.path()).output().expect("run");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("mission complete"), "{stdout}");
@@ -26,7 +26,7 @@ fn sim_flies_the_square_and_exits_zero_with_a_report() {
 fn a_failing_mission_exits_nonzero_with_the_reason() {
     let dir = tempfile::tempdir().expect("tempdir");
     // 5 s of simulated time is not enough for a lap.
-    let out = blimp().args(["sim", "--no-mavlink", "--max-time", "5", "-q", "--out"]).arg(dir.path()).output().expect("run");
+    let out = blimp().args(["sim", "--no-mavlink", "--localization", "truth", "--max-time", "5", "-q", "--out"]).arg(dir.path()).output().expect("run");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("mission not finished after 5 s"));
 }
@@ -57,7 +57,7 @@ fn a_bad_mission_file_is_a_clear_error() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(needle), "{name}: {err}");
     }
-    let out = blimp().args(["sim", "--no-mavlink", "--mission", "/nonexistent/x.plan"]).output().expect("run");
+    let out = blimp().args(["sim", "--no-mavlink", "--localization", "truth", "--mission", "/nonexistent/x.plan"]).output().expect("run");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/x.plan"));
 }
@@ -76,7 +76,7 @@ fn sim_flies_a_plan_file() {
          4\t0\t1\t21\t0\t0\t0\t0\t1\t1\t0\t1\n",
     )
     .expect("write plan");
-    let out = blimp().args(["sim", "--no-mavlink", "--mission"]).arg(&plan).arg("--out").arg(dir.path().join("o")).output().expect("run");
+    let out = blimp().args(["sim", "--no-mavlink", "--localization", "truth", "--mission"]).arg(&plan).arg("--out").arg(dir.path().join("o")).output().expect("run");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("reached item 2") && stdout.contains("reached item 3") && stdout.contains("landed"), "{stdout}");

@@ -20,6 +20,8 @@ fn options(seed: u64, laps: u32, out: &std::path::Path) -> ExperimentOptions {
             state_dir: None,
             start: (0.0, 0.0, 0.0),
             plan: None,
+            localization: blimp::localization::LocalizationMode::Truth,
+            model: None,
         },
         laps,
         out_dir: out.to_path_buf(),

@@ -30,6 +30,10 @@ class Bridge:
     """A `blimp sim --serve` process; stops it (SIGTERM, then SIGKILL) on exit."""
 
     def __init__(self, args, log_path):
+        # The MAVLink service tests fly on the `truth` localization: they test the services,
+        # not the CNN (tests/closed_loop.rs flies the CNN).
+        if args and args[0] == "sim" and "--localization" not in args:
+            args = [args[0], "--localization", "truth", *args[1:]]
         self.log = open(log_path, "w")
         self.proc = subprocess.Popen([str(blimp_bin()), *args], stdout=self.log, stderr=subprocess.STDOUT)
 
