@@ -327,7 +327,8 @@ impl FlightReport {
         s
     }
 
-    /// Writes `report.md`, `report.json` and `trajectory.png` into `dir`.
+    /// Writes `report.md`, `report.json`, `flight.csv` and the figures (`trajectory.png` top-down,
+    /// `trajectory_3d.png`, `heading.png` over time) into `dir`.
     pub fn write(
         &self,
         dir: &Path,
@@ -339,6 +340,8 @@ impl FlightReport {
         let json = serde_json::to_string_pretty(self).context("serialising report")?;
         std::fs::write(dir.join("report.json"), json).context("writing report.json")?;
         crate::plot::trajectory(&dir.join("trajectory.png"), log, waypoints_ned_m)?;
+        crate::plot::trajectory_3d(&dir.join("trajectory_3d.png"), log, waypoints_ned_m)?;
+        crate::plot::heading(&dir.join("heading.png"), log)?;
         std::fs::write(dir.join("flight.csv"), log.csv()).context("writing flight.csv")?;
         Ok(())
     }
