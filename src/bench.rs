@@ -218,6 +218,7 @@ pub fn sim_speed(seed: u64) -> anyhow::Result<f64> {
             plan: None,
             localization: crate::localization::LocalizationMode::Truth,
             model: None,
+            zenoh: None,
         },
         laps: 1,
         out_dir: dir.clone(),
@@ -306,6 +307,7 @@ fn serve_in_thread() -> anyhow::Result<(
             plan: None,
             localization: crate::localization::LocalizationMode::Truth,
             model: None,
+            zenoh: None,
         };
         let mut sitl = crate::sitl::Sitl::new(&opts)?;
         let port = sitl.gcs().endpoints()[0]

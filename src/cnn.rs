@@ -8,7 +8,7 @@
 //! still fixes the whole flight; in real time ([`Pipeline::try_latest`]) it never waits.
 
 use std::path::Path;
-use std::sync::mpsc::{Receiver, SyncSender, TryRecvError, sync_channel};
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -19,12 +19,15 @@ use crate::localization::{LocalizationFix, Localizer};
 
 /// Where the default model lives: committed in the repository, produced by `blimp train`.
 pub fn default_model_path() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join("compact.safetensors")
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models")
+        .join("compact.safetensors")
 }
 
 /// Loads a model file for CPU inference.
 pub fn load_model(path: &Path) -> anyhow::Result<vision::LocNet> {
-    vision::LocNet::load(path, &candle_core::Device::Cpu).with_context(|| format!("loading model {}", path.display()))
+    vision::LocNet::load(path, &candle_core::Device::Cpu)
+        .with_context(|| format!("loading model {}", path.display()))
 }
 
 /// One result of the pipeline.
@@ -86,7 +89,15 @@ impl Pipeline {
         let worker = std::thread::spawn(move || {
             while let Ok(job) = job_rx.recv() {
                 let seed = cam.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ job.frame;
-                let frame = render_frame(&cam.room, &cam.scene, &job.pose, &cam.camera, &cam.effects, seed, job.previous.as_ref());
+                let frame = render_frame(
+                    &cam.room,
+                    &cam.scene,
+                    &job.pose,
+                    &cam.camera,
+                    &cam.effects,
+                    seed,
+                    job.previous.as_ref(),
+                );
                 let fix = match net.predict_with_norm(std::slice::from_ref(&frame.image)) {
                     Ok(out) => out.first().and_then(|(p, norm)| {
                         // A unit vector that is far from unit length means the network did not
@@ -102,19 +113,38 @@ impl Pipeline {
                         None
                     }
                 };
-                let out = PipelineFix { frame: job.frame, fix, latency: job.submitted.elapsed(), glitched: frame.glitch.is_some() };
+                let out = PipelineFix {
+                    frame: job.frame,
+                    fix,
+                    latency: job.submitted.elapsed(),
+                    glitched: frame.glitch.is_some(),
+                };
                 if res_tx.send(out).is_err() {
                     return;
                 }
             }
         });
-        Self { jobs: Some(job_tx), results: res_rx, worker: Some(worker), frame: 0, in_flight: 0, previous: None, latencies: Vec::new(), glitched: 0, unusable: 0 }
+        Self {
+            jobs: Some(job_tx),
+            results: res_rx,
+            worker: Some(worker),
+            frame: 0,
+            in_flight: 0,
+            previous: None,
+            latencies: Vec::new(),
+            glitched: 0,
+            unusable: 0,
+        }
     }
 
     /// Submits the frame seen from `truth`; returns the previous frame's result, waiting for it
     /// (lock-step simulation).
     pub fn exchange(&mut self, truth: &sim::BlimpState) -> Option<PipelineFix> {
-        let result = if self.in_flight > 0 { self.results.recv().ok() } else { None };
+        let result = if self.in_flight > 0 {
+            self.results.recv().ok()
+        } else {
+            None
+        };
         if result.is_some() {
             self.in_flight -= 1;
         }
@@ -126,15 +156,10 @@ impl Pipeline {
     /// waiting (real time).
     pub fn try_latest(&mut self, truth: &sim::BlimpState) -> Option<PipelineFix> {
         let mut latest = None;
-        loop {
-            match self.results.try_recv() {
-                Ok(r) => {
-                    self.in_flight -= 1;
-                    self.record(&r);
-                    latest = Some(r);
-                }
-                Err(TryRecvError::Empty | TryRecvError::Disconnected) => break,
-            }
+        while let Ok(r) = self.results.try_recv() {
+            self.in_flight -= 1;
+            self.record(&r);
+            latest = Some(r);
         }
         if self.in_flight < 2 {
             self.submit(truth);
@@ -153,14 +178,24 @@ impl Pipeline {
     }
 
     fn submit(&mut self, truth: &sim::BlimpState) {
-        let pose = Pose { position_ned_m: truth.position_ned_m, yaw_rad: truth.yaw_rad, roll_rad: truth.roll_rad, pitch_rad: truth.pitch_rad };
-        let job = Job { frame: self.frame, pose, previous: self.previous, submitted: Instant::now() };
+        let pose = Pose {
+            position_ned_m: truth.position_ned_m,
+            yaw_rad: truth.yaw_rad,
+            roll_rad: truth.roll_rad,
+            pitch_rad: truth.pitch_rad,
+        };
+        let job = Job {
+            frame: self.frame,
+            pose,
+            previous: self.previous,
+            submitted: Instant::now(),
+        };
         self.previous = Some(pose);
         self.frame += 1;
-        if let Some(tx) = &self.jobs {
-            if tx.send(job).is_ok() {
-                self.in_flight += 1;
-            }
+        if let Some(tx) = &self.jobs
+            && tx.send(job).is_ok()
+        {
+            self.in_flight += 1;
         }
     }
 }
@@ -197,9 +232,14 @@ impl Localizer for CnnLocalizer {
 
     fn stats(&self) -> crate::localization::LocalizerStats {
         let p = &self.pipeline;
-        let mut ms: Vec<f64> = p.latencies.iter().map(|d| d.as_secs_f64() * 1000.0).collect();
+        let mut ms: Vec<f64> = p
+            .latencies
+            .iter()
+            .map(|d| d.as_secs_f64() * 1000.0)
+            .collect();
         ms.sort_by(|a, b| a.total_cmp(b));
-        let pick = |q: f64| (!ms.is_empty()).then(|| ms[((ms.len() - 1) as f64 * q).round() as usize]);
+        let pick =
+            |q: f64| (!ms.is_empty()).then(|| ms[((ms.len() - 1) as f64 * q).round() as usize]);
         crate::localization::LocalizerStats {
             frames: ms.len() as u64,
             latency_median_ms: pick(0.5),
@@ -220,6 +260,17 @@ impl CnnLocalizer {
         let scene = SceneVariation::sample(&room, seed ^ 0x5e55_1011);
         let camera = CameraModel::with_size(w as u32, h as u32);
         let effects = Effects::wireless();
-        Ok(Self { pipeline: Pipeline::start(net, SimCamera { room, scene, camera, effects, seed }) })
+        Ok(Self {
+            pipeline: Pipeline::start(
+                net,
+                SimCamera {
+                    room,
+                    scene,
+                    camera,
+                    effects,
+                    seed,
+                },
+            ),
+        })
     }
 }

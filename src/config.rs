@@ -7,6 +7,7 @@
 //! [sim]            # sim::SimConfig: plant, laser, wind, gondola, battery
 //! [localization]   # truth-localization noise
 //! [estimator]      # autopilot::EstimatorConfig
+//! [zenoh]          # link::mirror::MirrorConfig: mode, listen, connect, namespace, ...
 //! ```
 
 use std::path::Path;
@@ -33,6 +34,8 @@ pub struct Config {
     pub localization: TruthNoise,
     /// The pose filter.
     pub estimator: EstimatorConfig,
+    /// The Zenoh telemetry mirror (`blimp sim`; CLI flags apply on top).
+    pub zenoh: link::mirror::MirrorConfig,
 }
 
 impl Config {

@@ -6,6 +6,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use anyhow::Context;
 use link::vehicle::VehicleEvent;
 use missions::{MissionType, RawItem, StoredPlan};
 
@@ -286,4 +287,57 @@ pub fn serve(opts: &SitlOptions, stop: &Arc<AtomicBool>, progress: bool) -> anyh
     }
     sitl.finish();
     Ok(())
+}
+
+/// `--compare`: the same seed flown with the raw (unfiltered) and the filtered CNN; the
+/// reports go to `out/raw` and `out/cnn`. Returns both and a side-by-side Markdown table.
+pub fn compare(
+    opts: &ExperimentOptions,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<(FlightReport, FlightReport, String)> {
+    use crate::localization::LocalizationMode;
+    let run_with = |mode: LocalizationMode| {
+        let mut o = opts.clone();
+        o.sitl.localization = mode;
+        o.out_dir = opts.out_dir.join(mode.name());
+        run(&o, stop)
+    };
+    let raw = run_with(LocalizationMode::Raw)?;
+    let cnn = run_with(LocalizationMode::Cnn)?;
+    let mut s = String::from(
+        "| error (mean ± std) | raw CNN (paper's pipeline) | CNN + filter | paper Table II |\n|---|---|---|---|\n",
+    );
+    let cm =
+        |st: &crate::report::Stat| format!("{:.1} ± {:.1} cm", st.mean * 100.0, st.std * 100.0);
+    let (a, b) = (&raw.table_ii, &cnn.table_ii);
+    for (name, x, y, paper) in [
+        ("x", &a.x_m, &b.x_m, "-"),
+        ("y", &a.y_m, &b.y_m, "-"),
+        ("2D", &a.horizontal_m, &b.horizontal_m, "17.8 cm"),
+        ("height", &a.height_m, &b.height_m, "3.8 cm"),
+        ("3D", &a.three_d_m, &b.three_d_m, "19.8 cm"),
+    ] {
+        s.push_str(&format!("| {name} | {} | {} | {paper} |\n", cm(x), cm(y)));
+    }
+    s.push_str(&format!(
+        "| heading | {:.2} ± {:.2} deg | {:.2} ± {:.2} deg | 2.55 deg |\n",
+        a.heading_deg.mean, a.heading_deg.std, b.heading_deg.mean, b.heading_deg.std
+    ));
+    let lap = |r: &FlightReport| {
+        r.lap_times_s
+            .first()
+            .map_or("-".into(), |l| format!("{l:.1} s"))
+    };
+    s.push_str(&format!(
+        "| lap time | {} | {} | 55 s |\n",
+        lap(&raw),
+        lap(&cnn)
+    ));
+    s.push_str(&format!(
+        "| mission | {} | {} | |\n",
+        if raw.success { "complete" } else { "FAILED" },
+        if cnn.success { "complete" } else { "FAILED" }
+    ));
+    std::fs::write(opts.out_dir.join("compare.md"), &s).context("writing compare.md")?;
+    Ok((raw, cnn, s))
 }

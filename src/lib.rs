@@ -11,6 +11,7 @@ pub mod emulator;
 pub mod experiment;
 pub mod localization;
 pub mod mission_cmd;
+pub mod observe;
 pub mod plot;
 pub mod record;
 pub mod report;

@@ -52,6 +52,9 @@ enum Command {
     Ablate(blimp::train_cmd::AblateArgs),
     /// Show or convert mission files (QGroundControl .plan, QGC WPL 110).
     Mission(blimp::mission_cmd::MissionArgs),
+    /// Watch every blimp on the Zenoh network (mode, pose, mission, rates), optionally
+    /// recording a tlog and plotting the tracks.
+    Observe(blimp::observe::ObserveArgs),
 }
 
 #[derive(clap::Args)]
@@ -66,6 +69,10 @@ struct SimArgs {
     /// Laps of the square.
     #[arg(long, default_value_t = 1)]
     laps: u32,
+    /// Fly the same seed with the raw and the filtered CNN and put the numbers side by side
+    /// (reports in OUT/raw, OUT/cnn, OUT/compare.md).
+    #[arg(long, conflicts_with_all = ["serve", "localization"])]
+    compare: bool,
     /// Time factor (simulated seconds per second), or `max`. Default: max for the built-in
     /// experiment, 1 with --serve.
     #[arg(long)]
@@ -104,6 +111,20 @@ struct SimArgs {
     /// the built-in experiment; with --serve, load it as the vehicle's plan.
     #[arg(long)]
     mission: Option<PathBuf>,
+    /// Zenoh mirror: endpoint to listen on (repeatable; replaces the default
+    /// tcp/127.0.0.1:7447; tcp/127.0.0.1:0 picks a free port).
+    #[arg(long)]
+    zenoh_listen: Vec<String>,
+    /// Zenoh mirror: endpoint to connect to (repeatable): a zenohd router, an observer.
+    #[arg(long)]
+    zenoh_connect: Vec<String>,
+    /// Zenoh mirror: a Zenoh JSON5 configuration file (mode, TLS, ACL, ...); --zenoh-listen
+    /// and --zenoh-connect apply on top.
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
+    /// No Zenoh mirror.
+    #[arg(long, conflicts_with_all = ["zenoh_listen", "zenoh_connect", "zenoh_config"])]
+    no_zenoh: bool,
 }
 
 #[derive(clap::Args)]
@@ -172,6 +193,16 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             } else {
                 Speed::Max
             });
+            // The Zenoh mirror: the [zenoh] section of the configuration, then the flags.
+            let mut zenoh = config.zenoh.clone();
+            zenoh.enabled &= !args.no_zenoh;
+            if args.zenoh_config.is_some() {
+                zenoh.config_file = args.zenoh_config.clone();
+            }
+            zenoh.connect.extend(args.zenoh_connect.iter().cloned());
+            if !args.zenoh_listen.is_empty() || args.zenoh_config.is_some() {
+                zenoh.listen = args.zenoh_listen.clone();
+            }
             let sitl = SitlOptions {
                 config,
                 seed: args.seed,
@@ -187,6 +218,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     .transpose()?,
                 localization: args.localization,
                 model: args.model.clone(),
+                zenoh: Some(zenoh),
             };
             if args.serve {
                 if !args.quiet {
@@ -205,6 +237,16 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 max_sim_time_s: args.max_time.unwrap_or(150.0 * f64::from(laps) + 60.0),
                 progress: !args.quiet,
             };
+            if args.compare {
+                let (raw, cnn, table) = experiment::compare(&opts, &stop)?;
+                println!("\n{table}");
+                println!("reports written to {}", args.out.display());
+                return Ok(if raw.success && cnn.success {
+                    ExitCode::SUCCESS
+                } else {
+                    ExitCode::from(2)
+                });
+            }
             let report = experiment::run(&opts, &stop)?;
             println!("\n{}", report.markdown());
             println!("report written to {}", args.out.display());
@@ -232,6 +274,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Mission(args) => {
             blimp::mission_cmd::run(&args, &config.vehicle.origin)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Observe(args) => {
+            blimp::observe::run(&args)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench(args) => {

@@ -82,34 +82,60 @@ pub fn heading(path: &Path, log: &FlightLog) -> anyhow::Result<()> {
         .y_label_area_size(50)
         .build_cartesian_2d(0.0..t_end, -180.0..180.0)
         .context("plot axes")?;
-    chart.configure_mesh().x_desc("time (s)").y_desc("heading (deg)").draw().context("plot mesh")?;
+    chart
+        .configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("heading (deg)")
+        .draw()
+        .context("plot mesh")?;
     let flying = || log.samples.iter().filter(|s| s.armed);
     chart
-        .draw_series(flying().filter_map(|s| s.fix_yaw_rad.map(|y| Circle::new((s.t_s, y.to_degrees()), 1, GREEN.mix(0.5).filled()))))
+        .draw_series(flying().filter_map(|s| {
+            s.fix_yaw_rad
+                .map(|y| Circle::new((s.t_s, y.to_degrees()), 1, GREEN.mix(0.5).filled()))
+        }))
         .context("plot fixes")?
         .label("raw fix")
         .legend(|(x, y)| Circle::new((x + 10, y), 3, GREEN.filled()));
     chart
-        .draw_series(flying().map(|s| Circle::new((s.t_s, s.estimate.yaw_rad.to_degrees()), 1, RED.filled())))
+        .draw_series(
+            flying()
+                .map(|s| Circle::new((s.t_s, s.estimate.yaw_rad.to_degrees()), 1, RED.filled())),
+        )
         .context("plot estimate")?
         .label("estimate")
         .legend(|(x, y)| Circle::new((x + 10, y), 3, RED.filled()));
     chart
-        .draw_series(flying().map(|s| Circle::new((s.t_s, s.truth_yaw_rad.to_degrees()), 1, BLUE.filled())))
+        .draw_series(
+            flying().map(|s| Circle::new((s.t_s, s.truth_yaw_rad.to_degrees()), 1, BLUE.filled())),
+        )
         .context("plot truth")?
         .label("true")
         .legend(|(x, y)| Circle::new((x + 10, y), 3, BLUE.filled()));
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().context("plot legend")?;
-    root.present().with_context(|| format!("writing {}", path.display()))?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .context("plot legend")?;
+    root.present()
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 
 /// The flight in 3D with the waypoints (the paper's Fig. 6).
-pub fn trajectory_3d(path: &Path, log: &FlightLog, waypoints_ned_m: &[[f64; 3]]) -> anyhow::Result<()> {
+pub fn trajectory_3d(
+    path: &Path,
+    log: &FlightLog,
+    waypoints_ned_m: &[[f64; 3]],
+) -> anyhow::Result<()> {
     let root = BitMapBackend::new(path, (900, 800)).into_drawing_area();
     root.fill(&WHITE).context("plot background")?;
     let mut chart = ChartBuilder::on(&root)
-        .caption("3D trajectory (x north, y east, height)", ("sans-serif", 24))
+        .caption(
+            "3D trajectory (x north, y east, height)",
+            ("sans-serif", 24),
+        )
         .margin(20)
         .build_cartesian_3d(-2.0..2.0, 0.0..2.5, -2.0..2.0)
         .context("plot axes")?;
@@ -123,21 +149,43 @@ pub fn trajectory_3d(path: &Path, log: &FlightLog, waypoints_ned_m: &[[f64; 3]])
     let flying = || log.samples.iter().filter(|s| s.armed);
     // Plotters' 3D axes are (x, y up, z): map east -> x, height -> y, north -> z.
     chart
-        .draw_series(LineSeries::new(flying().map(|s| (s.truth_ned_m[1], -s.truth_ned_m[2], s.truth_ned_m[0])), BLUE.stroke_width(2)))
+        .draw_series(LineSeries::new(
+            flying().map(|s| (s.truth_ned_m[1], -s.truth_ned_m[2], s.truth_ned_m[0])),
+            BLUE.stroke_width(2),
+        ))
         .context("plot truth")?
         .label("true path")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE.stroke_width(2)));
     chart
-        .draw_series(LineSeries::new(flying().map(|s| (s.estimate.position_ned_m[1], -s.estimate.position_ned_m[2], s.estimate.position_ned_m[0])), RED.mix(0.6)))
+        .draw_series(LineSeries::new(
+            flying().map(|s| {
+                (
+                    s.estimate.position_ned_m[1],
+                    -s.estimate.position_ned_m[2],
+                    s.estimate.position_ned_m[0],
+                )
+            }),
+            RED.mix(0.6),
+        ))
         .context("plot estimate")?
         .label("estimate")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
     chart
-        .draw_series(waypoints_ned_m.iter().map(|w| Circle::new((w[1], -w[2], w[0]), 6, BLACK.stroke_width(2))))
+        .draw_series(
+            waypoints_ned_m
+                .iter()
+                .map(|w| Circle::new((w[1], -w[2], w[0]), 6, BLACK.stroke_width(2))),
+        )
         .context("plot waypoints")?
         .label("waypoints")
         .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK));
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().context("plot legend")?;
-    root.present().with_context(|| format!("writing {}", path.display()))?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .context("plot legend")?;
+    root.present()
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }

@@ -74,6 +74,8 @@ pub struct SitlOptions {
     pub localization: LocalizationMode,
     /// Model file for `raw` and `cnn` (default: the shipped model).
     pub model: Option<PathBuf>,
+    /// Zenoh mirror of everything the vehicle sends; `None` for no mirror.
+    pub zenoh: Option<link::mirror::MirrorConfig>,
 }
 
 /// The wired-up simulation. Drive it with [`Sitl::tick`].
@@ -84,6 +86,8 @@ pub struct Sitl {
     client: GondolaClient,
     vehicle: Vehicle,
     gcs: GcsLinks,
+    /// Zenoh mirror; dropped with the simulation, withdrawing its liveliness token.
+    _mirror: Option<link::mirror::Mirror>,
     localizer: Box<dyn Localizer + Send>,
     estimator: Estimator,
     last_fix_at: Option<Duration>,
@@ -165,6 +169,32 @@ impl Sitl {
                     .with_context(|| format!("creating tlog {}", path.display()))?,
             );
         }
+        // The Zenoh mirror taps every message the vehicle sends.
+        let mirror = match &opts.zenoh {
+            Some(z) if z.enabled => {
+                match link::mirror::Mirror::start(
+                    z,
+                    cfg.vehicle.system_id,
+                    opts.localization.name(),
+                ) {
+                    Ok(m) => {
+                        gcs.add_tap(Box::new(m.tap()));
+                        Some(m)
+                    }
+                    // The default endpoint may be taken (another blimp on this machine): fly
+                    // without the mirror. An explicitly configured mirror must start.
+                    Err(e) if *z == link::mirror::MirrorConfig::default() => {
+                        tracing::warn!(
+                            "Zenoh mirror not started on {} ({e}); use --zenoh-listen tcp/127.0.0.1:0 or --no-zenoh",
+                            link::mirror::DEFAULT_ENDPOINT
+                        );
+                        None
+                    }
+                    Err(e) => return Err(e).context("starting the Zenoh mirror"),
+                }
+            }
+            _ => None,
+        };
         let (x, y, yaw) = opts.start;
         let gondola = sim::Gondola::new(
             cfg.sim.clone(),
@@ -178,10 +208,16 @@ impl Sitl {
             client: GondolaClient::new(GondolaLinkConfig::default()),
             vehicle,
             gcs,
+            _mirror: mirror,
             localizer: match opts.localization {
-                LocalizationMode::Truth => Box::new(TruthLocalizer::new(cfg.localization, opts.seed)),
+                LocalizationMode::Truth => {
+                    Box::new(TruthLocalizer::new(cfg.localization, opts.seed))
+                }
                 LocalizationMode::Raw | LocalizationMode::Cnn => {
-                    let model = opts.model.clone().unwrap_or_else(crate::cnn::default_model_path);
+                    let model = opts
+                        .model
+                        .clone()
+                        .unwrap_or_else(crate::cnn::default_model_path);
                     Box::new(crate::cnn::CnnLocalizer::simulated(&model, opts.seed)?)
                 }
             },

@@ -15,16 +15,27 @@ pub struct SplitSamples {
 impl SplitSamples {
     /// Loads every image of `split` (checking the dataset as `dataset::load` does).
     pub fn load(root: &Path, split: &str) -> anyhow::Result<Self> {
-        let ds = dataset::load(root).with_context(|| format!("loading dataset {}", root.display()))?;
-        let sp = ds.split(split).with_context(|| format!("dataset {} has no `{split}` split", root.display()))?;
-        eprintln!("loading {} {split} images from {}", sp.samples.len(), sp.dir.display());
+        let ds =
+            dataset::load(root).with_context(|| format!("loading dataset {}", root.display()))?;
+        let sp = ds
+            .split(split)
+            .with_context(|| format!("dataset {} has no `{split}` split", root.display()))?;
+        eprintln!(
+            "loading {} {split} images from {}",
+            sp.samples.len(),
+            sp.dir.display()
+        );
         let samples = (0..sp.samples.len())
             .map(|i| {
                 let s = &sp.samples[i];
                 let image = sp.load_image(i)?;
                 Ok(Sample {
                     image,
-                    pose: Pose2 { x_m: s.position_ned_m[0] as f32, y_m: s.position_ned_m[1] as f32, yaw_rad: s.yaw_rad as f32 },
+                    pose: Pose2 {
+                        x_m: s.position_ned_m[0] as f32,
+                        y_m: s.position_ned_m[1] as f32,
+                        yaw_rad: s.yaw_rad as f32,
+                    },
                     session: s.session.to_string(),
                 })
             })
@@ -89,8 +100,15 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let train = SplitSamples::load(&args.data, "train")?;
     let val = SplitSamples::load(&args.data, "test")?;
     let architecture = match args.arch.as_str() {
-        "compact" => Architecture::Compact(CompactConfig { hidden: args.hidden, input_hw: [args.input, args.input], ..CompactConfig::default() }),
-        "vgg16" => Architecture::Vgg16(vision::Vgg16Config { input_hw: [args.input, args.input], ..vision::Vgg16Config::default() }),
+        "compact" => Architecture::Compact(CompactConfig {
+            hidden: args.hidden,
+            input_hw: [args.input, args.input],
+            ..CompactConfig::default()
+        }),
+        "vgg16" => Architecture::Vgg16(vision::Vgg16Config {
+            input_hw: [args.input, args.input],
+            ..vision::Vgg16Config::default()
+        }),
         other => anyhow::bail!("unknown architecture {other:?} (compact, vgg16)"),
     };
     let mut config = TrainConfig {
@@ -99,7 +117,11 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         batch_size: args.batch,
         lr_gamma: args.gamma,
         seed: args.seed,
-        colour_jitter: args.jitter.then(|| vision::ColourJitter { brightness: 0.2, contrast: 0.2, saturation: 0.2 }),
+        colour_jitter: args.jitter.then_some(vision::ColourJitter {
+            brightness: 0.2,
+            contrast: 0.2,
+            saturation: 0.2,
+        }),
         resume: args.resume.then(|| vision::checkpoint_path(&args.out)),
         dataset: args.data.display().to_string(),
         room: "sim default room".into(),
@@ -107,12 +129,21 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     };
     config.sgd.lr = args.lr;
     if let Some(parent) = args.out.parent() {
-        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
     }
     let mut on_epoch = |e: &vision::EpochStats| eprintln!("{e:?}");
-    let hooks = TrainHooks { progress: true, on_epoch: Some(&mut on_epoch), ..TrainHooks::default() };
+    let hooks = TrainHooks {
+        progress: true,
+        on_epoch: Some(&mut on_epoch),
+        ..TrainHooks::default()
+    };
     let report = vision::train(config, &train, &val, &args.out, hooks)?;
-    println!("best epoch {}: model written to {}", report.best_epoch, report.model.display());
+    println!(
+        "best epoch {}: model written to {}",
+        report.best_epoch,
+        report.model.display()
+    );
     println!("training curve: {}", report.curve_png.display());
     Ok(())
 }
@@ -136,14 +167,23 @@ pub struct EvalArgs {
 
 /// Evaluates a model: the paper's Table I plus medians, p95, per-session rows, throughput.
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
-    let model = args.model.clone().unwrap_or_else(crate::cnn::default_model_path);
+    let model = args
+        .model
+        .clone()
+        .unwrap_or_else(crate::cnn::default_model_path);
     let net = crate::cnn::load_model(&model)?;
     let samples = SplitSamples::load(&args.data, &args.split)?;
     let report = vision::evaluate(&net, &samples, 16, true)?;
     let files = vision::write_eval_report(&report, &args.out)?;
     println!(
         "{} images: x {:.2} cm, y {:.2} cm, 2D {:.2} cm (std {:.2}), heading {:.2} deg (std {:.2}); paper: 4.47, 4.56, 7.32 (6.49), 1.53 (3.72)",
-        report.n, report.x_cm.mean, report.y_cm.mean, report.pos_cm.mean, report.pos_cm.std, report.heading_deg.mean, report.heading_deg.std
+        report.n,
+        report.x_cm.mean,
+        report.y_cm.mean,
+        report.pos_cm.mean,
+        report.pos_cm.std,
+        report.heading_deg.mean,
+        report.heading_deg.std
     );
     for f in files {
         println!("wrote {}", f.display());
@@ -173,15 +213,37 @@ pub struct AblateArgs {
 
 /// The paper's Fig. 5: slide a black patch, map the change in position and heading error.
 pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
-    let model = args.model.clone().unwrap_or_else(crate::cnn::default_model_path);
+    let model = args
+        .model
+        .clone()
+        .unwrap_or_else(crate::cnn::default_model_path);
     let net = crate::cnn::load_model(&model)?;
-    let ds = dataset::load(&args.data).with_context(|| format!("loading dataset {}", args.data.display()))?;
+    let ds = dataset::load(&args.data)
+        .with_context(|| format!("loading dataset {}", args.data.display()))?;
     let sp = ds.split("test").context("dataset has no test split")?;
     for &i in &args.images {
-        let s = sp.samples.get(i).with_context(|| format!("test split has {} images, no index {i}", sp.samples.len()))?;
+        let s = sp
+            .samples
+            .get(i)
+            .with_context(|| format!("test split has {} images, no index {i}", sp.samples.len()))?;
         let image = sp.load_image(i)?;
-        let sample = Sample { image: image.clone(), pose: Pose2 { x_m: s.position_ned_m[0] as f32, y_m: s.position_ned_m[1] as f32, yaw_rad: s.yaw_rad as f32 }, session: s.session.to_string() };
-        let map = vision::ablate(&net, &sample, vision::AblationConfig { patch: args.patch, ..vision::AblationConfig::default() })?;
+        let sample = Sample {
+            image: image.clone(),
+            pose: Pose2 {
+                x_m: s.position_ned_m[0] as f32,
+                y_m: s.position_ned_m[1] as f32,
+                yaw_rad: s.yaw_rad as f32,
+            },
+            session: s.session.to_string(),
+        };
+        let map = vision::ablate(
+            &net,
+            &sample,
+            vision::AblationConfig {
+                patch: args.patch,
+                ..vision::AblationConfig::default()
+            },
+        )?;
         for f in vision::write_ablation(&image, &map, &args.out, &format!("image{i:05}"))? {
             println!("wrote {}", f.display());
         }

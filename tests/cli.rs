@@ -8,15 +8,33 @@ fn blimp() -> Command {
 }
 
 fn fixture(name: &str) -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("missions/tests/data").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("missions/tests/data")
+        .join(name)
 }
 
 #[test]
 fn sim_flies_the_square_and_exits_zero_with_a_report() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let out = blimp().args(["sim", "--no-mavlink", "--localization", "truth", "--seed", "2", "--out"]).arg(dir.path()).output().expect("run");
+    let out = blimp()
+        .args([
+            "sim",
+            "--no-mavlink",
+            "--localization",
+            "truth",
+            "--seed",
+            "2",
+            "--out",
+        ])
+        .arg(dir.path())
+        .output()
+        .expect("run");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(stdout.contains("mission complete"), "{stdout}");
     assert!(stdout.contains("| 3D (cm) |"), "{stdout}");
     assert!(dir.path().join("report.json").exists());
@@ -26,7 +44,20 @@ fn sim_flies_the_square_and_exits_zero_with_a_report() {
 fn a_failing_mission_exits_nonzero_with_the_reason() {
     let dir = tempfile::tempdir().expect("tempdir");
     // 5 s of simulated time is not enough for a lap.
-    let out = blimp().args(["sim", "--no-mavlink", "--localization", "truth", "--max-time", "5", "-q", "--out"]).arg(dir.path()).output().expect("run");
+    let out = blimp()
+        .args([
+            "sim",
+            "--no-mavlink",
+            "--localization",
+            "truth",
+            "--max-time",
+            "5",
+            "-q",
+            "--out",
+        ])
+        .arg(dir.path())
+        .output()
+        .expect("run");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("mission not finished after 5 s"));
 }
@@ -34,30 +65,87 @@ fn a_failing_mission_exits_nonzero_with_the_reason() {
 #[test]
 fn mission_show_and_convert_round_trip() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let show = blimp().args(["mission", "show"]).arg(fixture("square.plan")).output().expect("show");
+    let show = blimp()
+        .args(["mission", "show"])
+        .arg(fixture("square.plan"))
+        .output()
+        .expect("show");
     let text = String::from_utf8_lossy(&show.stdout);
     assert!(show.status.success(), "{text}");
-    assert!(text.contains("take off to") && text.contains("jump to item 1"), "{text}");
+    assert!(
+        text.contains("take off to") && text.contains("jump to item 1"),
+        "{text}"
+    );
     let wpl = dir.path().join("square.waypoints");
     let back = dir.path().join("back.plan");
-    assert!(blimp().args(["mission", "convert"]).arg(fixture("square.plan")).arg(&wpl).status().expect("convert").success());
-    assert!(std::fs::read_to_string(&wpl).expect("wpl").starts_with("QGC WPL 110"));
-    assert!(blimp().args(["mission", "convert"]).arg(&wpl).arg(&back).status().expect("convert back").success());
-    let again = blimp().args(["mission", "show"]).arg(&back).output().expect("show back");
+    assert!(
+        blimp()
+            .args(["mission", "convert"])
+            .arg(fixture("square.plan"))
+            .arg(&wpl)
+            .status()
+            .expect("convert")
+            .success()
+    );
+    assert!(
+        std::fs::read_to_string(&wpl)
+            .expect("wpl")
+            .starts_with("QGC WPL 110")
+    );
+    assert!(
+        blimp()
+            .args(["mission", "convert"])
+            .arg(&wpl)
+            .arg(&back)
+            .status()
+            .expect("convert back")
+            .success()
+    );
+    let again = blimp()
+        .args(["mission", "show"])
+        .arg(&back)
+        .output()
+        .expect("show back");
     // WPL carries no fence: compare the mission part only.
-    let mission = |s: &str| s.lines().take_while(|l| !l.starts_with("fence")).collect::<Vec<_>>().join("\n");
-    assert_eq!(mission(&text), mission(&String::from_utf8_lossy(&again.stdout)));
+    let mission = |s: &str| {
+        s.lines()
+            .take_while(|l| !l.starts_with("fence"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    assert_eq!(
+        mission(&text),
+        mission(&String::from_utf8_lossy(&again.stdout))
+    );
 }
 
 #[test]
 fn a_bad_mission_file_is_a_clear_error() {
-    for (name, needle) in [("not_json.plan", "not_json.plan"), ("wrong_file_type.plan", "fileType"), ("wpl_field_count.waypoints", "line")] {
-        let out = blimp().args(["mission", "show"]).arg(fixture(name)).output().expect("run");
+    for (name, needle) in [
+        ("not_json.plan", "not_json.plan"),
+        ("wrong_file_type.plan", "fileType"),
+        ("wpl_field_count.waypoints", "line"),
+    ] {
+        let out = blimp()
+            .args(["mission", "show"])
+            .arg(fixture(name))
+            .output()
+            .expect("run");
         assert!(!out.status.success(), "{name} accepted");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(needle), "{name}: {err}");
     }
-    let out = blimp().args(["sim", "--no-mavlink", "--localization", "truth", "--mission", "/nonexistent/x.plan"]).output().expect("run");
+    let out = blimp()
+        .args([
+            "sim",
+            "--no-mavlink",
+            "--localization",
+            "truth",
+            "--mission",
+            "/nonexistent/x.plan",
+        ])
+        .output()
+        .expect("run");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/x.plan"));
 }
@@ -76,8 +164,29 @@ fn sim_flies_a_plan_file() {
          4\t0\t1\t21\t0\t0\t0\t0\t1\t1\t0\t1\n",
     )
     .expect("write plan");
-    let out = blimp().args(["sim", "--no-mavlink", "--localization", "truth", "--mission"]).arg(&plan).arg("--out").arg(dir.path().join("o")).output().expect("run");
+    let out = blimp()
+        .args([
+            "sim",
+            "--no-mavlink",
+            "--localization",
+            "truth",
+            "--mission",
+        ])
+        .arg(&plan)
+        .arg("--out")
+        .arg(dir.path().join("o"))
+        .output()
+        .expect("run");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.contains("reached item 2") && stdout.contains("reached item 3") && stdout.contains("landed"), "{stdout}");
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("reached item 2")
+            && stdout.contains("reached item 3")
+            && stdout.contains("landed"),
+        "{stdout}"
+    );
 }

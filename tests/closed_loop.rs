@@ -22,6 +22,7 @@ fn options(seed: u64, laps: u32, out: &std::path::Path) -> ExperimentOptions {
             plan: None,
             localization: blimp::localization::LocalizationMode::Truth,
             model: None,
+            zenoh: None,
         },
         laps,
         out_dir: out.to_path_buf(),
@@ -85,4 +86,30 @@ fn the_same_seed_flies_the_same_flight() {
     assert_eq!(c1, c2, "flight logs differ for the same seed");
     let (_, c3) = run(4);
     assert_ne!(c1, c3, "a different seed should give a different flight");
+}
+
+#[test]
+fn the_cnn_localized_blimp_completes_the_square() {
+    // The shipped model on rendered frames of an unseen scene variation, filtered; the fix of
+    // each frame comes from the render + CNN worker thread one camera period later.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut opts = options(11, 1, dir.path());
+    opts.sitl.localization = blimp::localization::LocalizationMode::Cnn;
+    let report = experiment::run(&opts, &stop).expect("run");
+    assert!(report.success, "{:?}", report.failure);
+    assert_eq!(report.localization, "cnn");
+    assert!(report.localizer.frames > 1000, "{:?}", report.localizer);
+    // Loose bounds: the claim here is that CNN localization closes the loop, not its accuracy
+    // (BENCHMARKS.md and the report carry the figures).
+    assert!(
+        report.table_ii.horizontal_m.mean < 0.6,
+        "{:?}",
+        report.table_ii
+    );
+    assert!(
+        report.table_ii.heading_deg.mean < 15.0,
+        "{:?}",
+        report.table_ii
+    );
 }

@@ -11,6 +11,7 @@
 pub mod endpoint;
 pub mod frame;
 pub mod gondola;
+pub mod mirror;
 pub mod router;
 pub mod store;
 pub mod tlog;
