@@ -349,6 +349,22 @@ impl Gcs {
         })
     }
 
+    /// Sends a GCS heartbeat and waits for the vehicle's: `udpin` answers peers it has heard.
+    fn hello(&mut self) -> anyhow::Result<()> {
+        use mavlink::dialects::common::*;
+        self.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: MavType::MAV_TYPE_GCS,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+            base_mode: MavModeFlag::empty(),
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        }))?;
+        self.wait(Duration::from_secs(5), |m| {
+            matches!(m, MavMessage::HEARTBEAT(_)).then_some(())
+        })
+    }
+
     fn send(&mut self, msg: &MavMessage) -> anyhow::Result<()> {
         let h = mavlink::MavHeader {
             system_id: 255,
@@ -388,18 +404,7 @@ pub fn mission_transfer_ms(n: u16) -> anyhow::Result<(f64, f64)> {
     use mavlink::dialects::common::*;
     let (port, stop, handle) = serve_in_thread()?;
     let mut gcs = Gcs::connect(port)?;
-    // Make the bridge hear us (udpin answers peers it has heard).
-    gcs.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: 0,
-        mavtype: MavType::MAV_TYPE_GCS,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
-        base_mode: MavModeFlag::empty(),
-        system_status: MavState::MAV_STATE_ACTIVE,
-        mavlink_version: 3,
-    }))?;
-    gcs.wait(Duration::from_secs(5), |m| {
-        matches!(m, MavMessage::HEARTBEAT(_)).then_some(())
-    })?;
+    gcs.hello()?;
     let item = |seq: u16| MISSION_ITEM_INT_DATA {
         param1: 0.0,
         param2: 0.25,
@@ -490,17 +495,7 @@ pub fn throughput(rate: u32, secs: f64) -> anyhow::Result<(f64, f64, f64)> {
     use mavlink::dialects::common::*;
     let (port, stop, handle) = serve_in_thread()?;
     let mut gcs = Gcs::connect(port)?;
-    gcs.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: 0,
-        mavtype: MavType::MAV_TYPE_GCS,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
-        base_mode: MavModeFlag::empty(),
-        system_status: MavState::MAV_STATE_ACTIVE,
-        mavlink_version: 3,
-    }))?;
-    gcs.wait(Duration::from_secs(5), |m| {
-        matches!(m, MavMessage::HEARTBEAT(_)).then_some(())
-    })?;
+    gcs.hello()?;
     let start = Instant::now();
     let (mut sent, mut answers, mut poses) = (0u64, 0u64, 0u64);
     let per_ms = f64::from(rate) / 1000.0;

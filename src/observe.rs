@@ -320,51 +320,27 @@ fn draw(views: &BTreeMap<u8, BlimpView>, elapsed: Duration, tty: bool) {
 
 /// Top-down tracks of every blimp seen (x north up, y east right), one colour each.
 pub fn plot_tracks(path: &Path, views: &BTreeMap<u8, BlimpView>) -> anyhow::Result<()> {
-    let root = BitMapBackend::new(path, (900, 900)).into_drawing_area();
-    root.fill(&WHITE).context("plot background")?;
     let extent = views
         .values()
         .flat_map(|v| v.track.iter())
         .fold(2.0_f64, |m, &(x, y)| m.max(x.abs()).max(y.abs()));
-    let (lo, hi) = (-extent * 1.05, extent * 1.05);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            "Observed tracks (x north up, y east right)",
-            ("sans-serif", 24),
-        )
-        .margin(20)
-        .x_label_area_size(40)
-        .y_label_area_size(50)
-        .build_cartesian_2d(lo..hi, lo..hi)
-        .context("plot axes")?;
-    chart
-        .configure_mesh()
-        .x_desc("y east (m)")
-        .y_desc("x north (m)")
-        .draw()
-        .context("plot mesh")?;
-    for (i, (id, v)) in views.iter().enumerate() {
-        let colour = Palette99::pick(i).to_rgba();
-        chart
-            .draw_series(LineSeries::new(
-                v.track.iter().map(|&(x, y)| (y, x)),
-                colour.stroke_width(2),
-            ))
-            .context("plot track")?
-            .label(format!("sysid {id}"))
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
-            });
-    }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .context("plot legend")?;
-    root.present()
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    let tracks = views
+        .iter()
+        .enumerate()
+        .map(|(i, (id, v))| crate::plot::Track {
+            label: format!("sysid {id}"),
+            colour: Palette99::pick(i).to_rgba(),
+            width: 2,
+            points: Box::new(v.track.iter().copied()),
+        })
+        .collect();
+    crate::plot::top_down(
+        path,
+        "Observed tracks (x north up, y east right)",
+        extent * 1.05,
+        tracks,
+        &[],
+    )
 }
 
 #[cfg(test)]

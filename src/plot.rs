@@ -7,20 +7,32 @@ use plotters::prelude::*;
 
 use crate::report::FlightLog;
 
-/// Top-down view of the flight: x (north) up, y (east) right, as on a map.
-pub fn trajectory(
+/// One line on a top-down plot.
+pub struct Track<'a> {
+    /// Legend text.
+    pub label: String,
+    /// Line colour.
+    pub colour: RGBAColor,
+    /// Line width, pixels.
+    pub width: u32,
+    /// `(north, east)` points, metres.
+    pub points: Box<dyn Iterator<Item = (f64, f64)> + 'a>,
+}
+
+/// A top-down plot, as on a map: x (north) up, y (east) right, square axes of
+/// `[-half_extent_m, half_extent_m]`, lines and waypoint circles.
+pub fn top_down(
     path: &Path,
-    log: &FlightLog,
+    title: &str,
+    half_extent_m: f64,
+    tracks: Vec<Track<'_>>,
     waypoints_ned_m: &[[f64; 3]],
 ) -> anyhow::Result<()> {
     let root = BitMapBackend::new(path, (900, 900)).into_drawing_area();
     root.fill(&WHITE).context("plot background")?;
-    let (lo, hi) = (-2.0, 2.0);
+    let (lo, hi) = (-half_extent_m, half_extent_m);
     let mut chart = ChartBuilder::on(&root)
-        .caption(
-            "Top-down trajectory (x north up, y east right)",
-            ("sans-serif", 24),
-        )
+        .caption(title, ("sans-serif", 24))
         .margin(20)
         .x_label_area_size(40)
         .y_label_area_size(50)
@@ -32,32 +44,30 @@ pub fn trajectory(
         .y_desc("x north (m)")
         .draw()
         .context("plot mesh")?;
-    let flying = || log.samples.iter().filter(|s| s.armed);
-    chart
-        .draw_series(LineSeries::new(
-            flying().map(|s| (s.truth_ned_m[1], s.truth_ned_m[0])),
-            BLUE.stroke_width(2),
-        ))
-        .context("plot truth")?
-        .label("true path")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE.stroke_width(2)));
-    chart
-        .draw_series(LineSeries::new(
-            flying().map(|s| (s.estimate.position_ned_m[1], s.estimate.position_ned_m[0])),
-            RED.mix(0.7),
-        ))
-        .context("plot estimate")?
-        .label("estimate")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
-    chart
-        .draw_series(
-            waypoints_ned_m
-                .iter()
-                .map(|w| Circle::new((w[1], w[0]), 8, BLACK.stroke_width(2))),
-        )
-        .context("plot waypoints")?
-        .label("waypoints")
-        .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK));
+    for t in tracks {
+        let (colour, width) = (t.colour, t.width);
+        chart
+            .draw_series(LineSeries::new(
+                t.points.map(|(n, e)| (e, n)),
+                colour.stroke_width(width),
+            ))
+            .context("plot track")?
+            .label(t.label)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(width))
+            });
+    }
+    if !waypoints_ned_m.is_empty() {
+        chart
+            .draw_series(
+                waypoints_ned_m
+                    .iter()
+                    .map(|w| Circle::new((w[1], w[0]), 8, BLACK.stroke_width(2))),
+            )
+            .context("plot waypoints")?
+            .label("waypoints")
+            .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK));
+    }
     chart
         .configure_series_labels()
         .background_style(WHITE.mix(0.8))
@@ -67,6 +77,38 @@ pub fn trajectory(
     root.present()
         .with_context(|| format!("writing {}", path.display()))?;
     Ok(())
+}
+
+/// Top-down view of the flight (the paper's Fig. 7): true path, estimate, waypoints.
+pub fn trajectory(
+    path: &Path,
+    log: &FlightLog,
+    waypoints_ned_m: &[[f64; 3]],
+) -> anyhow::Result<()> {
+    let flying = || log.samples.iter().filter(|s| s.armed);
+    let tracks = vec![
+        Track {
+            label: "true path".into(),
+            colour: BLUE.to_rgba(),
+            width: 2,
+            points: Box::new(flying().map(|s| (s.truth_ned_m[0], s.truth_ned_m[1]))),
+        },
+        Track {
+            label: "estimate".into(),
+            colour: RED.mix(0.7),
+            width: 1,
+            points: Box::new(
+                flying().map(|s| (s.estimate.position_ned_m[0], s.estimate.position_ned_m[1])),
+            ),
+        },
+    ];
+    top_down(
+        path,
+        "Top-down trajectory (x north up, y east right)",
+        2.0,
+        tracks,
+        waypoints_ned_m,
+    )
 }
 
 /// Heading over time: true, estimated and raw fixes, in degrees in (-180, 180] so the

@@ -10,6 +10,9 @@ use serde::{Deserialize, Serialize};
 use crate::angle::wrap_pi;
 use crate::controller::PoseEstimate;
 
+/// Time constant of the low-pass on the rates of the raw (unfiltered) mode, s.
+pub const RAW_RATE_TIME_CONSTANT_S: f64 = 0.3;
+
 /// Filter tuning.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -213,7 +216,12 @@ impl Estimator {
                 } else {
                     z - axis.x[0]
                 };
-                axis.x[1] = dz / dt;
+                // The rate is the difference of consecutive measurements through a first-order
+                // low-pass (RAW_RATE_TIME_CONSTANT_S): the PIDs' derivative terms and the speed
+                // governor need a rate, and a bare difference of 10 cm noise over 33 ms is metres
+                // per second. The pose itself stays the raw measurement.
+                let alpha = dt / (RAW_RATE_TIME_CONSTANT_S + dt);
+                axis.x[1] += alpha * (dz / dt - axis.x[1]);
             }
             axis.x[0] = z;
             axis.initialised = true;
@@ -456,9 +464,11 @@ mod tests {
         assert_eq!(acc, [true, true, true]);
         let e = est.estimate(t(150));
         assert_eq!(e.position_ned_m[0], 3.0, "no gating, no prediction");
-        assert!((e.velocity_ned_mps[0] - 20.0).abs() < 1e-9);
+        // Rates: the difference quotient (20 m/s) through the low-pass, alpha = 0.1 / 0.4.
+        assert!((e.velocity_ned_mps[0] - 20.0 * 0.25).abs() < 1e-9);
         // Heading difference wraps: 3.1 -> -3.1 is +0.083 rad in 0.1 s.
-        assert!((e.yaw_rate_radps - (2.0 * std::f64::consts::PI - 6.2) / 0.1).abs() < 1e-6);
+        let wrapped = (2.0 * std::f64::consts::PI - 6.2) / 0.1;
+        assert!((e.yaw_rate_radps - 0.25 * wrapped).abs() < 1e-6);
     }
 
     #[test]
