@@ -58,6 +58,20 @@ macro_rules! real {
     };
 }
 
+/// A failsafe action: an integer 0..=4 (none, hold, hold height, land, return).
+macro_rules! action {
+    ($name:literal, $field:ident) => {
+        ParamDef {
+            name: $name,
+            kind: ParamKind::Int,
+            min: 0.0,
+            max: 4.0,
+            get: |s| f64::from(s.failsafe.$field as i32),
+            set: |s, v| s.failsafe.$field = FailsafeAction::from_index(v as i32),
+        }
+    };
+}
+
 const TABLE: &[ParamDef] = &[
     real!("DIST_KP", 0.0, 10.0, autopilot.distance.kp),
     real!("DIST_KI", 0.0, 10.0, autopilot.distance.ki),
@@ -135,32 +149,11 @@ const TABLE: &[ParamDef] = &[
     real!("NAV_LAND_HGT", 0.0, 0.5, autopilot.guidance.landed_height_m),
     real!("MIX_LEVER_ARM", 0.005, 0.5, autopilot.mixer.lever_arm_m),
     real!("FS_GCS_TIMEOUT", 0.5, 120.0, failsafe.gcs_timeout_s),
-    ParamDef {
-        name: "FS_GCS_ACTION",
-        kind: ParamKind::Int,
-        min: 0.0,
-        max: 4.0,
-        get: |s| f64::from(s.failsafe.gcs_action as i32),
-        set: |s, v| s.failsafe.gcs_action = FailsafeAction::from_index(v as i32),
-    },
+    action!("FS_GCS_ACTION", gcs_action),
     real!("FS_LOC_TIMEOUT", 0.1, 60.0, failsafe.localization_timeout_s),
-    ParamDef {
-        name: "FS_LOC_ACTION",
-        kind: ParamKind::Int,
-        min: 0.0,
-        max: 4.0,
-        get: |s| f64::from(s.failsafe.localization_action as i32),
-        set: |s, v| s.failsafe.localization_action = FailsafeAction::from_index(v as i32),
-    },
+    action!("FS_LOC_ACTION", localization_action),
     real!("FS_SETPT_TIMEOUT", 0.1, 60.0, failsafe.setpoint_timeout_s),
-    ParamDef {
-        name: "FS_FENCE_ACTION",
-        kind: ParamKind::Int,
-        min: 0.0,
-        max: 4.0,
-        get: |s| f64::from(s.failsafe.fence_action as i32),
-        set: |s, v| s.failsafe.fence_action = FailsafeAction::from_index(v as i32),
-    },
+    action!("FS_FENCE_ACTION", fence_action),
     real!("TEL_POSE_HZ", 1.0, 100.0, pose_rate_hz),
 ];
 
