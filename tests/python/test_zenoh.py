@@ -80,6 +80,11 @@ def test_raw_frames_status_and_liveliness(bridge_factory, tmp_path):
             handler=lambda s: raw.append((time.monotonic(), s.payload.to_bytes(), str(s.encoding))))
         assert wait_for(lambda: ("blimp/1/online", zenoh.SampleKind.PUT) in liveliness, 10), liveliness
         time.sleep(0.5)  # declarations propagate asynchronously
+        # Discard the datagrams queued in our UDP socket since the bridge started: their receive
+        # time is when we read them, not when they were sent, so they would fall into the
+        # comparison window below although they went out before the Zenoh subscription existed.
+        while conn.recv_match(blocking=False) is not None:
+            pass
 
         got = udp_frames(conn, 4.0)
         assert len(got) > 50, "the bridge streams telemetry over UDP"

@@ -15,7 +15,10 @@
 //! The control thread never waits on Zenoh: [`MirrorTap`] (a [`crate::router::Tap`]) copies
 //! each message into a bounded queue (dropping the oldest when full, counted in
 //! [`MirrorStats::dropped`]) and wakes a task on the mirror's own multi-thread tokio runtime,
-//! which serialises and publishes.
+//! which serialises and publishes. That task publishes with `CongestionControl::Block` (as
+//! mavlink-server does): when Zenoh's transmit queue is full it waits, so messages are lost
+//! only in the bounded queue, where they are counted, never silently inside Zenoh. A subscriber
+//! that stops reading for Zenoh's `wait_before_close` (5 s) gets its link closed.
 //!
 //! - [`Mirror`]: the session, the runtime and the publishing task.
 //! - [`Observer`]: the other side, used by `blimp observe` and the tests.
@@ -350,7 +353,7 @@ async fn publish_loop(
     let raw = match session
         .declare_publisher(prefixed(&namespace, RAW_KEY))
         .encoding(Encoding::APPLICATION_OCTET_STREAM.with_schema("mavlink"))
-        .congestion_control(CongestionControl::Drop)
+        .congestion_control(CongestionControl::Block)
         .await
     {
         Ok(p) => p,
@@ -385,7 +388,7 @@ async fn publish_loop(
                 match session
                     .declare_publisher(key.clone())
                     .encoding(json_encoding.clone())
-                    .congestion_control(CongestionControl::Drop)
+                    .congestion_control(CongestionControl::Block)
                     .await
                 {
                     Ok(p) => {
