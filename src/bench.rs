@@ -41,6 +41,10 @@ pub enum Which {
     Mission,
     /// Sustained MAVLink messages in and out, with the pose stream.
     Throughput,
+    /// Camera renderer, 224x224 with the wireless-camera effects, 1 and 2 threads.
+    Render,
+    /// The shipped CNN: one-image inference.
+    Cnn,
 }
 
 /// `blimp bench` arguments.
@@ -115,6 +119,30 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             "pose-to-wire latency (vehicle step -> LOCAL_POSITION_NED received over UDP loopback): median {:.1} µs, p99 {:.1} µs (medians over {runs} runs of 2000)",
             median(&mut medians),
             median(&mut p99s)
+        );
+    }
+    if all || args.which == Which::Render {
+        for threads in [1, 2] {
+            let mut rates: Vec<f64> = (0..runs)
+                .map(|_| crate::camera::render_throughput(224, 224, 200, threads).images_per_s)
+                .collect();
+            println!(
+                "renderer 224x224 with wireless-camera effects, {threads} thread(s): median {:.0} images/s over {runs} runs of 200",
+                median(&mut rates)
+            );
+        }
+    }
+    if all || args.which == Which::Cnn {
+        let net = crate::cnn::load_model(&crate::cnn::default_model_path())?;
+        let [h, w] = net.input_hw();
+        let mut ms = Vec::new();
+        for _ in 0..runs {
+            ms.push(vision::bench_inference(&net, 1, 10, 100)?.median_ms);
+        }
+        println!(
+            "shipped CNN ({w}x{h}), one image: median {:.2} ms = {:.0} Hz (medians of {runs} runs of 100)",
+            median(&mut ms),
+            1000.0 / median(&mut ms)
         );
     }
     if all || args.which == Which::Mission {
