@@ -1,5 +1,5 @@
-//! Camera sources: the simulator's renderer, an image folder or dataset replay, and (planned) a
-//! live V4L2 device; plus glitch detection statistics for any source.
+//! Camera sources: the simulator's renderer, an image folder or dataset replay, and a live V4L2
+//! device (Linux; [`V4l2Camera`]); plus glitch detection statistics for any source.
 //!
 //! On the command line a source is written `sim`, `dir:PATH` or `v4l2:/dev/videoN`
 //! ([`CameraSpec`]).
@@ -12,6 +12,11 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+#[cfg(target_os = "linux")]
+mod v4l2;
+#[cfg(target_os = "linux")]
+pub use v4l2::{V4l2Camera, packed_rgb, yuyv_to_rgb};
 
 use anyhow::Context;
 use sim::render::{
@@ -76,6 +81,9 @@ pub struct GlitchStats {
     pub torn: u64,
     /// Frames with saturated colour bands.
     pub banded: u64,
+    /// Frames dropped before delivery: undecodable (a corrupt MJPEG) or flagged erroneous by
+    /// the driver (live devices only).
+    pub corrupt: u64,
 }
 
 impl GlitchStats {
@@ -105,7 +113,11 @@ impl std::fmt::Display for GlitchStats {
             self.frozen,
             self.torn,
             self.banded
-        )
+        )?;
+        if self.corrupt > 0 {
+            write!(f, "; {} corrupt frames dropped", self.corrupt)?;
+        }
+        Ok(())
     }
 }
 
@@ -245,8 +257,11 @@ pub fn open(
             Ok((Box::new(cam), Some(handle)))
         }
         CameraSpec::Dir(path) => Ok((Box::new(DirCamera::open(path, rate_hz, true)?), None)),
+        #[cfg(target_os = "linux")]
+        CameraSpec::V4l2(path) => Ok((Box::new(V4l2Camera::open(path, None)?), None)),
+        #[cfg(not(target_os = "linux"))]
         CameraSpec::V4l2(path) => anyhow::bail!(
-            "camera {}: V4L2 capture is not built into this binary (the `v4l2` feature is planned; replay a folder with dir:PATH meanwhile)",
+            "camera v4l2:{}: V4L2 capture exists on Linux only",
             path.display()
         ),
     }

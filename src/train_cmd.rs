@@ -81,6 +81,14 @@ pub struct TrainArgs {
     /// Width of the hidden fully connected layer of `compact` (0: none).
     #[arg(long, default_value_t = 256)]
     pub hidden: usize,
+    /// Output channels of each `compact` convolution, comma separated
+    /// (default 16,32,64,64,128,128).
+    #[arg(long, value_delimiter = ',')]
+    pub widths: Option<Vec<usize>>,
+    /// Stride (1 or 2) of each `compact` convolution, comma separated, as many as `--widths`
+    /// (default: all 2).
+    #[arg(long, value_delimiter = ',')]
+    pub strides: Option<Vec<usize>>,
     /// Architecture: `compact` or `vgg16`.
     #[arg(long, default_value = "compact")]
     pub arch: String,
@@ -101,6 +109,11 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let val = SplitSamples::load(&args.data, "test")?;
     let architecture = match args.arch.as_str() {
         "compact" => Architecture::Compact(CompactConfig {
+            widths: args
+                .widths
+                .clone()
+                .unwrap_or_else(|| CompactConfig::default().widths),
+            strides: args.strides.clone(),
             hidden: args.hidden,
             input_hw: [args.input, args.input],
             ..CompactConfig::default()

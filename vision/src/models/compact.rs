@@ -1,6 +1,7 @@
 //! `compact`: the real-time localization network (the default architecture).
 //!
-//! Six 3x3 convolutions with stride 2 and padding 1, each followed by ReLU, then one fully
+//! 3x3 convolutions with padding 1 (by default six, all stride 2; `strides` can make some
+//! stride 1 for depth), each followed by ReLU, then one fully
 //! connected layer from the flattened last feature map (NCHW order, as PyTorch's `flatten`) to
 //! the 4 outputs `(x, y, cos psi, sin psi)`. No pooling and no batch norm: the stride does the
 //! down-sampling, and keeping the 4x4 spatial map (rather than global pooling) keeps the
@@ -38,6 +39,11 @@ use crate::kernels::conv_out_size;
 pub struct CompactConfig {
     /// Output channels of each stride-2 convolution. Default `[16, 32, 64, 64, 128, 128]`.
     pub widths: Vec<usize>,
+    /// Stride of each convolution (1 or 2), as many as `widths`; `None` (the default, and
+    /// what model files written before this field load as): every convolution has stride 2.
+    /// Stride-1 layers add depth at a resolution without shrinking the map.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub strides: Option<Vec<usize>>,
     /// Width of an optional hidden fully connected layer before the output; 0 = none (default).
     #[serde(default)]
     pub hidden: usize,
@@ -52,6 +58,7 @@ impl Default for CompactConfig {
     fn default() -> Self {
         Self {
             widths: vec![16, 32, 64, 64, 128, 128],
+            strides: None,
             hidden: 0,
             input_hw: [224, 224],
             backend: ConvBackend::Fast,
@@ -60,14 +67,21 @@ impl Default for CompactConfig {
 }
 
 impl CompactConfig {
+    /// Stride of convolution `i` (2 unless `strides` says otherwise).
+    pub fn stride(&self, i: usize) -> usize {
+        self.strides
+            .as_ref()
+            .and_then(|s| s.get(i).copied())
+            .unwrap_or(2)
+    }
+
     /// Spatial size after each convolution.
     pub fn feature_sizes(&self) -> Vec<(usize, usize)> {
         let (mut h, mut w) = (self.input_hw[0], self.input_hw[1]);
-        self.widths
-            .iter()
-            .map(|_| {
-                h = conv_out_size(h, 3, 2, 1);
-                w = conv_out_size(w, 3, 2, 1);
+        (0..self.widths.len())
+            .map(|i| {
+                h = conv_out_size(h, 3, self.stride(i), 1);
+                w = conv_out_size(w, 3, self.stride(i), 1);
                 (h, w)
             })
             .collect()
@@ -99,10 +113,30 @@ impl Compact {
         if config.widths.is_empty() {
             candle_core::bail!("compact: `widths` must not be empty");
         }
+        if let Some(s) = &config.strides {
+            if s.len() != config.widths.len() {
+                candle_core::bail!(
+                    "compact: {} strides for {} convolutions",
+                    s.len(),
+                    config.widths.len()
+                );
+            }
+            if let Some(bad) = s.iter().find(|&&s| !(1..=2).contains(&s)) {
+                candle_core::bail!("compact: stride {bad} (must be 1 or 2)");
+            }
+        }
         let mut convs = Vec::with_capacity(config.widths.len());
         let mut cin = 3;
         for (i, &cout) in config.widths.iter().enumerate() {
-            convs.push(Conv::new(vb.pp(format!("convs.{i}")), cin, cout, 3, 2, 1)?);
+            let stride = config.stride(i);
+            convs.push(Conv::new(
+                vb.pp(format!("convs.{i}")),
+                cin,
+                cout,
+                3,
+                stride,
+                1,
+            )?);
             cin = cout;
         }
         let flat = config.flat_features();
