@@ -30,6 +30,25 @@ pub fn load_model(path: &Path) -> anyhow::Result<vision::LocNet> {
         .with_context(|| format!("loading model {}", path.display()))
 }
 
+/// The network's fix for one camera image (resized to the model's input if need be); `None`
+/// if the output is unusable: a (cos, sin) pair far from unit length means the network did not
+/// recognise the image, and no fix is better than a wild one.
+pub fn locate_in(net: &vision::LocNet, image: &sim::render::RgbImage) -> Option<LocalizationFix> {
+    match net.predict_with_norm(std::slice::from_ref(image)) {
+        Ok(out) => out.first().and_then(|(p, norm)| {
+            (0.5..=1.5).contains(norm).then_some(LocalizationFix {
+                x_m: f64::from(p.x_m),
+                y_m: f64::from(p.y_m),
+                yaw_rad: f64::from(p.yaw_rad),
+            })
+        }),
+        Err(e) => {
+            tracing::error!("CNN inference failed: {e}");
+            None
+        }
+    }
+}
+
 /// One result of the pipeline.
 #[derive(Clone, Copy, Debug)]
 pub struct PipelineFix {
@@ -98,21 +117,7 @@ impl Pipeline {
                     seed,
                     job.previous.as_ref(),
                 );
-                let fix = match net.predict_with_norm(std::slice::from_ref(&frame.image)) {
-                    Ok(out) => out.first().and_then(|(p, norm)| {
-                        // A unit vector that is far from unit length means the network did not
-                        // recognise the image: no fix rather than a wild one.
-                        (0.5..=1.5).contains(norm).then_some(LocalizationFix {
-                            x_m: f64::from(p.x_m),
-                            y_m: f64::from(p.y_m),
-                            yaw_rad: f64::from(p.yaw_rad),
-                        })
-                    }),
-                    Err(e) => {
-                        tracing::error!("CNN inference failed: {e}");
-                        None
-                    }
-                };
+                let fix = locate_in(&net, &frame.image);
                 let out = PipelineFix {
                     frame: job.frame,
                     fix,
@@ -228,6 +233,13 @@ impl Localizer for CnnLocalizer {
 
     fn locate(&mut self, truth: &sim::BlimpState) -> Option<LocalizationFix> {
         self.pipeline.exchange(truth).and_then(|r| r.fix)
+    }
+
+    fn last_latency_ms(&self) -> Option<f64> {
+        self.pipeline
+            .latencies
+            .last()
+            .map(|d| d.as_secs_f64() * 1000.0)
     }
 
     fn stats(&self) -> crate::localization::LocalizerStats {

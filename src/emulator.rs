@@ -23,13 +23,75 @@ pub fn run(
     run_on(endpoint, config, seed, stop, tick)
 }
 
-/// As [`run`], on an endpoint that is already open (tests bind port 0 and read the address).
-pub fn run_on(
-    mut endpoint: Endpoint,
+/// As [`run`], on any byte stream (for example the master side of a pseudo-terminal whose
+/// slave the bridge opens as `serial:`). Reads must not block: set the stream non-blocking.
+pub fn run_stream<S: std::io::Read + std::io::Write>(
+    stream: S,
     config: sim::SimConfig,
     seed: u64,
     stop: &Arc<AtomicBool>,
     tick: Duration,
+) -> anyhow::Result<()> {
+    let stream = std::cell::RefCell::new(stream);
+    let mut decoder = link::frame::FrameDecoder::new();
+    let mut buf = [0u8; 4096];
+    let recv = |frames: &mut Vec<RawFrame>| {
+        loop {
+            match stream.borrow_mut().read(&mut buf) {
+                Ok(0) => break,
+                Ok(n) => decoder.push(&buf[..n]),
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                // WouldBlock: nothing more now; EIO on a pty master: the slave is not open.
+                Err(e) => {
+                    if e.kind() != std::io::ErrorKind::WouldBlock {
+                        tracing::debug!("gondola stream: {e}");
+                    }
+                    break;
+                }
+            }
+        }
+        while let Some(f) = decoder.next_frame() {
+            frames.push(f);
+        }
+    };
+    let send = |bytes: &[u8]| {
+        if let Err(e) = stream.borrow_mut().write_all(bytes) {
+            tracing::debug!("gondola stream: {e}");
+        }
+    };
+    run_loop(config, seed, stop, tick, recv, send)
+}
+
+/// As [`run`], on an endpoint that is already open (tests bind port 0 and read the address).
+pub fn run_on(
+    endpoint: Endpoint,
+    config: sim::SimConfig,
+    seed: u64,
+    stop: &Arc<AtomicBool>,
+    tick: Duration,
+) -> anyhow::Result<()> {
+    let endpoint = std::cell::RefCell::new(endpoint);
+    let recv = |frames: &mut Vec<RawFrame>| {
+        if let Err(e) = endpoint.borrow_mut().poll_recv(frames) {
+            tracing::warn!("gondola link: {e}");
+        }
+    };
+    let send = |bytes: &[u8]| {
+        if let Err(e) = endpoint.borrow_mut().send(bytes) {
+            tracing::warn!("gondola link: {e}");
+        }
+    };
+    run_loop(config, seed, stop, tick, recv, send)
+}
+
+/// The emulator loop in real time: frames in, physics to the wall clock, reports out.
+fn run_loop(
+    config: sim::SimConfig,
+    seed: u64,
+    stop: &Arc<AtomicBool>,
+    tick: Duration,
+    mut recv: impl FnMut(&mut Vec<RawFrame>),
+    mut send: impl FnMut(&[u8]),
 ) -> anyhow::Result<()> {
     config.validate().context("simulator configuration")?;
     let mut gondola = sim::Gondola::new(config, seed, sim::BlimpState::on_floor(0.0, 0.0, 0.0));
@@ -37,9 +99,7 @@ pub fn run_on(
     let mut frames: Vec<RawFrame> = Vec::new();
     while !stop.load(Ordering::Relaxed) {
         frames.clear();
-        if let Err(e) = endpoint.poll_recv(&mut frames) {
-            tracing::warn!("gondola link: {e}");
-        }
+        recv(&mut frames);
         for f in &frames {
             match f.decode() {
                 Ok((h, m)) => gondola.handle_message(&h, &m),
@@ -51,9 +111,7 @@ pub fn run_on(
             gondola.step(target - gondola.now());
         }
         while let Some((h, m)) = gondola.poll_transmit() {
-            if let Err(e) = endpoint.send(&encode(h, &m)) {
-                tracing::warn!("gondola link: {e}");
-            }
+            send(&encode(h, &m));
         }
         std::thread::sleep(tick);
     }

@@ -3,12 +3,14 @@
 //! thin CLI over this library.
 
 pub mod bench;
+pub mod bridge;
 pub mod camera;
 pub mod cnn;
 pub mod config;
 pub mod dataset_cmd;
 pub mod emulator;
 pub mod experiment;
+pub mod fly;
 pub mod localization;
 pub mod mission_cmd;
 pub mod observe;

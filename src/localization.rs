@@ -32,6 +32,10 @@ pub trait Localizer {
     fn stats(&self) -> LocalizerStats {
         LocalizerStats::default()
     }
+    /// Frame-to-fix latency of the newest fix, ms (`None` for sources without frames).
+    fn last_latency_ms(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// What a localization source reports about itself.

@@ -38,6 +38,9 @@ enum Command {
     Sim(SimArgs),
     /// Run the gondola microcontroller emulator on a serial device or UDP, in real time.
     Gondola(GondolaArgs),
+    /// Fly real hardware: the gondola on a serial device or UDP, a V4L2 camera (or a replayed
+    /// folder), the CNN, the three PIDs and the MAVLink ground stations, on the wall clock.
+    Fly(FlyArgs),
     /// Benchmarks (see BENCHMARKS.md).
     Bench(blimp::bench::BenchArgs),
     /// Render a dataset of camera images and poses (or inspect one with --inspect DIR).
@@ -111,6 +114,12 @@ struct SimArgs {
     /// the built-in experiment; with --serve, load it as the vehicle's plan.
     #[arg(long)]
     mission: Option<PathBuf>,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[derive(clap::Args)]
+struct ZenohArgs {
     /// Zenoh mirror: endpoint to listen on (repeatable; replaces the default
     /// tcp/127.0.0.1:7447; tcp/127.0.0.1:0 picks a free port).
     #[arg(long)]
@@ -127,6 +136,72 @@ struct SimArgs {
     no_zenoh: bool,
 }
 
+impl ZenohArgs {
+    /// The mirror's configuration: the [zenoh] section of the configuration, then the flags.
+    fn apply(&self, mut zenoh: link::mirror::MirrorConfig) -> link::mirror::MirrorConfig {
+        zenoh.enabled &= !self.no_zenoh;
+        if self.zenoh_config.is_some() {
+            zenoh.config_file = self.zenoh_config.clone();
+        }
+        zenoh.connect.extend(self.zenoh_connect.iter().cloned());
+        if !self.zenoh_listen.is_empty() || self.zenoh_config.is_some() {
+            zenoh.listen = self.zenoh_listen.clone();
+        }
+        zenoh
+    }
+}
+
+#[derive(clap::Args)]
+struct FlyArgs {
+    /// The gondola link: serial:DEVICE:BAUD (e.g. serial:/dev/ttyUSB0:115200), udpin:HOST:PORT
+    /// or udpout:HOST:PORT.
+    #[arg(long)]
+    gondola: EndpointSpec,
+    /// Camera: v4l2:/dev/videoN, dir:PATH (replay a folder in real time) or sim.
+    #[arg(long)]
+    camera: blimp::camera::CameraSpec,
+    /// Model file (default: models/compact.safetensors, shipped).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// `cnn` (Kalman filter with outlier gating) or `raw` (unfiltered, as in the paper).
+    #[arg(long, value_enum, default_value = "cnn")]
+    localization: blimp::localization::LocalizationMode,
+    /// GCS endpoint (repeatable; default udpout:127.0.0.1:14550 and udpout:127.0.0.1:14540).
+    #[arg(long = "mavlink")]
+    mavlink: Vec<EndpointSpec>,
+    /// Motion-capture poses (ATT_POS_MOCAP or VISION_POSITION_ESTIMATE) on this endpoint, e.g.
+    /// udpin:0.0.0.0:14560: live error against them, reported like the paper's Table II.
+    #[arg(long)]
+    truth: Option<EndpointSpec>,
+    /// A truth pose further than this from an estimate's time leaves it unpaired, s.
+    #[arg(long, default_value_t = 0.1)]
+    truth_tolerance: f64,
+    /// No camera frame for this long counts as "no camera frames", s.
+    #[arg(long, default_value_t = 1.0)]
+    camera_timeout: f64,
+    /// Stop after this long, s (default: until Ctrl-C).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Report folder.
+    #[arg(long, default_value = "blimp-fly")]
+    out: PathBuf,
+    /// State directory (mission, fence, rally, parameters). Default: the user's data
+    /// directory.
+    #[arg(long)]
+    state_dir: Option<PathBuf>,
+    /// Write every MAVLink frame sent and received to this .tlog.
+    #[arg(long)]
+    tlog: Option<PathBuf>,
+    /// Load this plan (QGroundControl .plan or QGC WPL 110) as the vehicle's plan.
+    #[arg(long)]
+    mission: Option<PathBuf>,
+    /// No status lines.
+    #[arg(long, short)]
+    quiet: bool,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
 #[derive(clap::Args)]
 struct GondolaArgs {
     /// The link: serial:DEVICE:BAUD, udpin:HOST:PORT or udpout:HOST:PORT.
@@ -135,6 +210,17 @@ struct GondolaArgs {
     /// Seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+}
+
+/// The GCS endpoints given, or the defaults (QGroundControl's 14550 and MAVSDK's 14540).
+fn gcs_endpoints(given: Vec<EndpointSpec>) -> anyhow::Result<Vec<EndpointSpec>> {
+    if !given.is_empty() {
+        return Ok(given);
+    }
+    ["udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540"]
+        .into_iter()
+        .map(|s| s.parse().map_err(anyhow::Error::msg))
+        .collect()
 }
 
 fn main() -> ExitCode {
@@ -171,17 +257,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let stop = stop_flag()?;
             let mavlink = if args.no_mavlink {
                 Vec::new()
-            } else if args.mavlink.is_empty() {
-                vec![
-                    "udpout:127.0.0.1:14550"
-                        .parse()
-                        .map_err(anyhow::Error::msg)?,
-                    "udpout:127.0.0.1:14540"
-                        .parse()
-                        .map_err(anyhow::Error::msg)?,
-                ]
             } else {
-                args.mavlink
+                gcs_endpoints(args.mavlink)?
             };
             let state_dir = match (args.state_dir, args.serve) {
                 (Some(d), _) => Some(d),
@@ -193,16 +270,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             } else {
                 Speed::Max
             });
-            // The Zenoh mirror: the [zenoh] section of the configuration, then the flags.
-            let mut zenoh = config.zenoh.clone();
-            zenoh.enabled &= !args.no_zenoh;
-            if args.zenoh_config.is_some() {
-                zenoh.config_file = args.zenoh_config.clone();
-            }
-            zenoh.connect.extend(args.zenoh_connect.iter().cloned());
-            if !args.zenoh_listen.is_empty() || args.zenoh_config.is_some() {
-                zenoh.listen = args.zenoh_listen.clone();
-            }
+            let zenoh = args.zenoh.apply(config.zenoh.clone());
             let sitl = SitlOptions {
                 config,
                 seed: args.seed,
@@ -259,6 +327,44 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 );
                 ExitCode::from(2)
             })
+        }
+        Command::Fly(args) => {
+            let stop = stop_flag()?;
+            let opts = blimp::fly::FlyOptions {
+                zenoh: Some(args.zenoh.apply(config.zenoh.clone())),
+                config,
+                gondola: args.gondola,
+                camera: args.camera,
+                model: args.model.unwrap_or_else(blimp::cnn::default_model_path),
+                localization: match args.localization {
+                    blimp::localization::LocalizationMode::Truth => anyhow::bail!(
+                        "--localization truth exists in simulation only; use cnn or raw"
+                    ),
+                    l => l,
+                },
+                mavlink: gcs_endpoints(args.mavlink)?,
+                truth: args.truth,
+                tlog: args.tlog,
+                state_dir: args
+                    .state_dir
+                    .or_else(|| dirs::data_dir().map(|d| d.join("blimp").join("state"))),
+                plan: args
+                    .mission
+                    .as_deref()
+                    .map(blimp::mission_cmd::load)
+                    .transpose()?,
+                camera_timeout_s: args.camera_timeout,
+                truth_tolerance_s: args.truth_tolerance,
+                duration_s: args.duration,
+                out_dir: args.out.clone(),
+                progress: !args.quiet,
+            };
+            let report = blimp::fly::run(&opts, &stop)?;
+            if !args.quiet {
+                println!("\n{}", report.markdown());
+                println!("report written to {}", args.out.display());
+            }
+            Ok(ExitCode::SUCCESS)
         }
         Command::Gondola(args) => {
             let stop = stop_flag()?;

@@ -92,6 +92,8 @@ pub struct Stat {
     pub median: f64,
     /// 95th percentile.
     pub p95: f64,
+    /// 99th percentile.
+    pub p99: f64,
     /// Number of samples.
     pub n: usize,
 }
@@ -113,6 +115,7 @@ impl Stat {
             std: var.sqrt(),
             median: pct(0.5),
             p95: pct(0.95),
+            p99: pct(0.99),
             n,
         }
     }

@@ -8,18 +8,13 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
-use autopilot::{Estimator, Fix, PoseEstimate, wrap_pi};
+use autopilot::{PoseEstimate, wrap_pi};
 use link::endpoint::EndpointSpec;
 use link::frame::{FrameDecoder, encode};
-use link::gondola::{GondolaClient, GondolaLinkConfig};
 use link::router::GcsLinks;
-use link::store::StateDir;
-use link::tlog::TlogWriter;
-use link::vehicle::{StepInput, Vehicle, VehicleEvent, params};
-use mavlink::MavHeader;
-use missions::MissionType;
+use link::vehicle::{CameraHealth, Vehicle, VehicleEvent};
 
+use crate::bridge::{Bridge, BridgeOptions, LocalizationInput};
 use crate::config::Config;
 use crate::localization::{LocalizationMode, Localizer, TruthLocalizer};
 use crate::report::{FlightLog, Sample};
@@ -83,21 +78,13 @@ pub struct Sitl {
     gondola: sim::Gondola,
     pipe_to_gondola: FrameDecoder,
     pipe_to_bridge: FrameDecoder,
-    client: GondolaClient,
-    vehicle: Vehicle,
-    gcs: GcsLinks,
-    /// Zenoh mirror; dropped with the simulation, withdrawing its liveliness token.
-    _mirror: Option<link::mirror::Mirror>,
+    bridge: Bridge,
     localizer: Box<dyn Localizer + Send>,
-    estimator: Estimator,
-    last_fix_at: Option<Duration>,
-    store: Option<StateDir>,
-    bridge_seq: u8,
     tick: u64,
     dt: Duration,
     /// Flight record for the report.
     pub log: FlightLog,
-    /// Events of the last tick.
+    /// Events since the caller last drained them.
     pub events: Vec<VehicleEvent>,
 }
 
@@ -106,95 +93,16 @@ impl Sitl {
     /// endpoints.
     pub fn new(opts: &SitlOptions) -> anyhow::Result<Self> {
         let cfg = &opts.config;
-        let mut settings = cfg.settings.clone();
-        let store = match &opts.state_dir {
-            Some(dir) => Some(
-                StateDir::open(dir)
-                    .with_context(|| format!("opening state directory {}", dir.display()))?,
-            ),
-            None => None,
-        };
-        if let Some(store) = &store {
-            match store.load_params() {
-                Ok(Some(saved)) => {
-                    for e in params::restore(&mut settings, &saved) {
-                        tracing::warn!("saved parameter skipped: {e}");
-                    }
-                }
-                Ok(None) => {}
-                Err(e) => tracing::error!("{e}"),
-            }
-        }
-        let mut vehicle = Vehicle::new(cfg.vehicle.clone(), settings);
-        if let Some(store) = &store {
-            for t in [MissionType::Mission, MissionType::Fence, MissionType::Rally] {
-                match store.load_plan(t) {
-                    Ok(Some(plan)) => {
-                        if let Err((seq, e)) = vehicle.load_plan(t, plan) {
-                            tracing::error!("stored {t:?} plan rejected at item {seq}: {e:?}");
-                        }
-                    }
-                    Ok(None) => {}
-                    Err(e) => tracing::error!("{e}"),
-                }
-            }
-        }
-        if let Some(file) = &opts.plan {
-            for (t, items) in [
-                (MissionType::Mission, &file.mission),
-                (MissionType::Fence, &file.fence),
-                (MissionType::Rally, &file.rally),
-            ] {
-                vehicle
-                    .load_plan(t, missions::StoredPlan::new(items.clone()))
-                    .map_err(|(seq, e)| {
-                        anyhow::anyhow!("{t:?} item {seq} of the plan file rejected: {e:?}")
-                    })?;
-                if let Some(store) = &store
-                    && let Err(e) = store.save_plan(t, vehicle.missions().plan(t))
-                {
-                    tracing::error!("state directory: {e}");
-                }
-            }
-        }
-        let mut gcs = GcsLinks::open(
-            &opts.mavlink,
-            cfg.vehicle.system_id,
-            cfg.vehicle.component_id,
-        )
-        .context("opening MAVLink endpoints")?;
-        if let Some(path) = &opts.tlog {
-            gcs.set_tlog(
-                TlogWriter::create(path)
-                    .with_context(|| format!("creating tlog {}", path.display()))?,
-            );
-        }
-        // The Zenoh mirror taps every message the vehicle sends.
-        let mirror = match &opts.zenoh {
-            Some(z) if z.enabled => {
-                match link::mirror::Mirror::start(
-                    z,
-                    cfg.vehicle.system_id,
-                    opts.localization.name(),
-                ) {
-                    Ok(m) => {
-                        gcs.add_tap(Box::new(m.tap()));
-                        Some(m)
-                    }
-                    // The default endpoint may be taken (another blimp on this machine): fly
-                    // without the mirror. An explicitly configured mirror must start.
-                    Err(e) if *z == link::mirror::MirrorConfig::default() => {
-                        tracing::warn!(
-                            "Zenoh mirror not started on {} ({e}); use --zenoh-listen tcp/127.0.0.1:0 or --no-zenoh",
-                            link::mirror::DEFAULT_ENDPOINT
-                        );
-                        None
-                    }
-                    Err(e) => return Err(e).context("starting the Zenoh mirror"),
-                }
-            }
-            _ => None,
-        };
+        let bridge = Bridge::new(&BridgeOptions {
+            config: cfg.clone(),
+            mavlink: opts.mavlink.clone(),
+            tlog: opts.tlog.clone(),
+            state_dir: opts.state_dir.clone(),
+            plan: opts.plan.clone(),
+            zenoh: opts.zenoh.clone(),
+            localization_name: opts.localization.name(),
+            raw_estimator: opts.localization == LocalizationMode::Raw,
+        })?;
         let (x, y, yaw) = opts.start;
         let gondola = sim::Gondola::new(
             cfg.sim.clone(),
@@ -205,10 +113,7 @@ impl Sitl {
             gondola,
             pipe_to_gondola: FrameDecoder::new(),
             pipe_to_bridge: FrameDecoder::new(),
-            client: GondolaClient::new(GondolaLinkConfig::default()),
-            vehicle,
-            gcs,
-            _mirror: mirror,
+            bridge,
             localizer: match opts.localization {
                 LocalizationMode::Truth => {
                     Box::new(TruthLocalizer::new(cfg.localization, opts.seed))
@@ -221,13 +126,6 @@ impl Sitl {
                     Box::new(crate::cnn::CnnLocalizer::simulated(&model, opts.seed)?)
                 }
             },
-            estimator: match opts.localization {
-                LocalizationMode::Raw => Estimator::raw(),
-                _ => Estimator::new(cfg.estimator),
-            },
-            last_fix_at: None,
-            store,
-            bridge_seq: 0,
             tick: 0,
             dt: Duration::from_secs_f64(1.0 / CONTROL_RATE_HZ),
             log: FlightLog::default(),
@@ -242,12 +140,12 @@ impl Sitl {
 
     /// The vehicle (state, mode, mission).
     pub fn vehicle(&self) -> &Vehicle {
-        &self.vehicle
+        self.bridge.vehicle()
     }
 
     /// The vehicle, mutable (to start the built-in mission).
     pub fn vehicle_mut(&mut self) -> &mut Vehicle {
-        &mut self.vehicle
+        self.bridge.vehicle_mut()
     }
 
     /// The true state of the simulated blimp.
@@ -262,94 +160,49 @@ impl Sitl {
 
     /// The GCS endpoints.
     pub fn gcs(&self) -> &GcsLinks {
-        &self.gcs
+        self.bridge.gcs()
     }
 
     /// One control period (1/30 s of simulated time).
     pub fn tick(&mut self) -> anyhow::Result<()> {
         self.tick += 1;
-        // 1. The plant moves; the gondola reports.
+        // 1. The plant moves; the gondola reports over the byte pipe.
         self.gondola.step(self.dt);
         let now = self.gondola.now();
         while let Some((header, msg)) = self.gondola.poll_transmit() {
             self.pipe_to_bridge.push(&encode(header, &msg));
         }
         while let Some(frame) = self.pipe_to_bridge.next_frame() {
-            if let Ok((header, msg)) = frame.decode() {
-                self.client.handle_message(now, &header, &msg);
-            }
+            self.bridge.handle_gondola_frame(now, &frame);
         }
-        // 2. Localization fix and laser height into the estimator.
+        // 2. Localization fix, then one bridge step (estimator, GCS traffic, control).
         let truth = *self.gondola.truth();
         let fix = self.localizer.locate(&truth);
-        let height = self.client.laser_height_m(now);
-        let accepted = self.estimator.update(
+        let out = self.bridge.step(
             now,
-            Fix {
-                xy_m: fix.map(|f| [f.x_m, f.y_m]),
-                yaw_rad: fix.map(|f| f.yaw_rad),
-                height_m: height,
+            LocalizationInput {
+                fix,
+                camera: CameraHealth::Ok,
+                latency_ms: self.localizer.last_latency_ms(),
             },
-        );
-        if accepted[0] && accepted[1] {
-            self.last_fix_at = Some(now);
-        }
-        let pose = self.estimator.estimate(now);
-        let timeout = self.vehicle.settings().failsafe.localization_timeout_s;
-        let pose_valid = self.estimator.initialised()
-            && self
-                .last_fix_at
-                .is_some_and(|t| now.saturating_sub(t).as_secs_f64() <= timeout);
-        let (roll, pitch) = self.client.tilt_rad().unwrap_or((0.0, 0.0));
-        let gyro = self.client.gyro().unwrap_or_default();
-        let input = StepInput {
-            pose,
-            pose_valid,
-            roll_rad: roll,
-            pitch_rad: pitch,
-            roll_rate_radps: gyro.p_radps,
-            pitch_rate_radps: gyro.q_radps,
-            laser_range_m: self.client.laser(now).map(|l| l.range_m),
-            laser_limits_m: self.client.laser_limits_m(),
-            battery: self.client.battery(),
-            gondola_online: self.client.online(now),
-        };
-        // 3. GCS traffic, then one control step.
-        self.gcs
-            .poll(now, &mut self.vehicle)
-            .context("reading MAVLink endpoints")?;
-        let controls = self.vehicle.step(now, &input);
-        // 4. Motor command over the gondola link.
-        let cmd = self.client.command(now, controls);
-        let header = MavHeader {
-            system_id: u32::from(self.vehicle.config().system_id),
-            component_id: self.vehicle.config().component_id,
-            sequence: self.bridge_seq,
-        };
-        self.bridge_seq = self.bridge_seq.wrapping_add(1);
-        self.pipe_to_gondola.push(&encode(header, &cmd));
+        )?;
+        self.events.append(&mut self.bridge.events);
+        // 3. The motor command over the byte pipe.
+        self.pipe_to_gondola.push(&out.command_frame);
         while let Some(frame) = self.pipe_to_gondola.next_frame() {
             if let Ok((h, m)) = frame.decode() {
                 self.gondola.handle_message(&h, &m);
             }
         }
-        if let Err(e) = self.gcs.flush_vehicle(&mut self.vehicle) {
-            tracing::debug!("sending telemetry: {e}");
-        }
-        // 5. Events: persistence and the flight log.
-        while let Some(ev) = self.vehicle.poll_event() {
-            self.persist(&ev);
-            self.events.push(ev);
-        }
         self.log.push(Sample {
             t_s: now.as_secs_f64(),
             truth_ned_m: truth.position_ned_m,
             truth_yaw_rad: truth.yaw_rad,
-            estimate: pose,
+            estimate: out.pose,
             fix_xy_m: fix.map(|f| [f.x_m, f.y_m]),
             fix_yaw_rad: fix.map(|f| f.yaw_rad),
-            armed: self.vehicle.autopilot().armed(),
-            controls,
+            armed: self.bridge.vehicle().autopilot().armed(),
+            controls: out.controls,
         });
         Ok(())
     }
@@ -357,39 +210,13 @@ impl Sitl {
     /// Serves the ground stations between control steps: reads every endpoint, runs protocol
     /// timeouts and sends the answers, at the current simulated time.
     pub fn service_gcs(&mut self) {
-        let now = self.gondola.now();
-        if let Err(e) = self.gcs.poll(now, &mut self.vehicle) {
-            tracing::warn!("reading MAVLink endpoints: {e}");
-        }
-        self.vehicle.handle_timeout(now);
-        if let Err(e) = self.gcs.flush_vehicle(&mut self.vehicle) {
-            tracing::debug!("sending: {e}");
-        }
-        while let Some(ev) = self.vehicle.poll_event() {
-            self.persist(&ev);
-            self.events.push(ev);
-        }
-    }
-
-    fn persist(&mut self, ev: &VehicleEvent) {
-        let Some(store) = &self.store else { return };
-        let result = match ev {
-            VehicleEvent::PlanChanged(t) => store.save_plan(*t, self.vehicle.missions().plan(*t)),
-            VehicleEvent::ParamsChanged => {
-                store.save_params(&params::snapshot(self.vehicle.settings()))
-            }
-            _ => Ok(()),
-        };
-        if let Err(e) = result {
-            tracing::error!("state directory: {e}");
-        }
+        self.bridge.service_gcs(self.gondola.now());
+        self.events.append(&mut self.bridge.events);
     }
 
     /// Flushes the tlog.
     pub fn finish(&mut self) {
-        if let Err(e) = self.gcs.flush_tlog() {
-            tracing::error!("tlog: {e}");
-        }
+        self.bridge.finish();
     }
 }
 

@@ -5,7 +5,7 @@ use std::time::Duration;
 use link::frame::{RawFrame, encode};
 use link::router::unsupported_command_ack;
 use link::vehicle::params::Settings;
-use link::vehicle::{StepInput, Vehicle, VehicleConfig, VehicleEvent};
+use link::vehicle::{CameraHealth, StepInput, Vehicle, VehicleConfig, VehicleEvent};
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem, StoredPlan};
@@ -141,9 +141,33 @@ fn heartbeat_says_airship_generic_px4_layout_and_armed_state() {
 
 #[test]
 fn arming_is_denied_with_a_reason_when_a_sensor_is_missing() {
+    let cases: [(Spoil, &str); 5] = [
+        (|i| i.gondola_online = false, "gondola silent"),
+        (|i| i.camera = CameraHealth::NoFrames, "no camera frames"),
+        (
+            |i| {
+                i.camera = CameraHealth::WrongSize {
+                    frame_px: [640, 480],
+                    model_px: [128, 128],
+                }
+            },
+            "camera 640x480 but model for 128x128",
+        ),
+        (|i| i.pose_valid = false, "no valid localization"),
+        (|i| i.laser_range_m = None, "no laser height"),
+    ];
+    for (spoil, reason) in cases {
+        arming_denied(spoil, reason);
+    }
+}
+
+/// Makes a ready input unready in one way.
+type Spoil = fn(&mut StepInput);
+
+fn arming_denied(spoil: Spoil, reason: &str) {
     let mut v = vehicle();
     let mut input = ready_input();
-    input.gondola_online = false;
+    spoil(&mut input);
     v.step(Duration::from_millis(100), &input);
     drain(&mut v);
     v.handle_message(
@@ -163,11 +187,20 @@ fn arming_is_denied_with_a_reason_when_a_sensor_is_missing() {
             MavResult::MAV_RESULT_DENIED
         )]
     );
-    let text = out.iter().find_map(|m| match m {
-        MavMessage::STATUSTEXT(t) => Some(String::from_utf8_lossy(&t.text[..]).to_string()),
-        _ => None,
-    });
-    assert!(text.expect("statustext").contains("gondola silent"));
+    // The reason may come in several 50-character chunks.
+    let text: String = out
+        .iter()
+        .filter_map(|m| match m {
+            MavMessage::STATUSTEXT(t) => Some(
+                String::from_utf8_lossy(&t.text[..])
+                    .trim_end_matches('\0')
+                    .to_string(),
+            ),
+            _ => None,
+        })
+        .collect();
+
+    assert!(text.contains(reason), "{text:?} does not say {reason:?}");
     assert!(!v.autopilot().armed());
 }
 

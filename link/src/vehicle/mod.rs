@@ -75,6 +75,43 @@ pub struct StepInput {
     pub battery: Battery,
     /// The gondola is talking.
     pub gondola_online: bool,
+    /// The camera feeding the localization (a pre-flight check).
+    pub camera: CameraHealth,
+    /// Frame capture to pose, ms, of the newest camera fix; `None` without a camera. Sent as
+    /// NAMED_VALUE_FLOAT `LOC_LAT_MS` at 1 Hz.
+    pub localization_latency_ms: Option<f32>,
+}
+
+/// The camera as the localization pipeline sees it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum CameraHealth {
+    /// Frames arrive and fit the model, or no camera is in use (simulated truth localization).
+    #[default]
+    Ok,
+    /// No frame for longer than the camera timeout (or the source ended).
+    NoFrames,
+    /// Frames arrive but do not fit the model: their aspect ratio differs from the model's
+    /// input (`[width, height]`, pixels, both).
+    WrongSize {
+        /// Camera frame size.
+        frame_px: [u32; 2],
+        /// The model's input size.
+        model_px: [u32; 2],
+    },
+}
+
+impl std::fmt::Display for CameraHealth {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            CameraHealth::Ok => write!(f, "camera ok"),
+            CameraHealth::NoFrames => write!(f, "no camera frames"),
+            CameraHealth::WrongSize { frame_px, model_px } => write!(
+                f,
+                "camera {}x{} but model for {}x{}",
+                frame_px[0], frame_px[1], model_px[0], model_px[1]
+            ),
+        }
+    }
 }
 
 /// Things the driver may want to act on.
@@ -602,6 +639,9 @@ impl Vehicle {
         if !i.gondola_online {
             return Some("gondola silent".into());
         }
+        if i.camera != CameraHealth::Ok {
+            return Some(i.camera.to_string());
+        }
         if !i.pose_valid {
             return Some("no valid localization".into());
         }
@@ -850,6 +890,18 @@ impl Vehicle {
         {
             self.outbox.push_back(msg);
         }
+        if let Some(ms) = input.localization_latency_ms
+            && self.schedule.take_due(ids::NAMED_VALUE_FLOAT, now)
+        {
+            let mut name = [0u8; 10];
+            name.copy_from_slice(b"LOC_LAT_MS");
+            self.outbox
+                .push_back(MavMessage::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA {
+                    time_boot_ms: t,
+                    value: ms,
+                    name: name.into(),
+                }));
+        }
         let current = (
             self.autopilot
                 .current_item()
@@ -937,7 +989,7 @@ impl Vehicle {
         if input.laser_range_m.is_none() {
             health.remove(MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_LASER_POSITION);
         }
-        if !input.pose_valid {
+        if !input.pose_valid || input.camera != CameraHealth::Ok {
             health.remove(MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_VISION_POSITION);
         }
         if !input.gondola_online {

@@ -34,6 +34,8 @@ pub mod ids {
     pub const AVAILABLE_MODES: u32 = 435;
     /// CURRENT_MODE.
     pub const CURRENT_MODE: u32 = 436;
+    /// NAMED_VALUE_FLOAT (`LOC_LAT_MS`: localization latency).
+    pub const NAMED_VALUE_FLOAT: u32 = 251;
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -53,7 +55,7 @@ pub struct Schedule {
 /// their interval.
 impl Schedule {
     /// The default rates: HEARTBEAT, SYS_STATUS, BATTERY_STATUS, MISSION_CURRENT,
-    /// EXTENDED_SYS_STATE 1 Hz; GLOBAL_POSITION_INT 10 Hz; DISTANCE_SENSOR 10 Hz; HOME_POSITION
+    /// EXTENDED_SYS_STATE, NAMED_VALUE_FLOAT (where there is a value) 1 Hz; GLOBAL_POSITION_INT 10 Hz; DISTANCE_SENSOR 10 Hz; HOME_POSITION
     /// and GPS_GLOBAL_ORIGIN 0.2 Hz; LOCAL_POSITION_NED / ATTITUDE at the pose rate.
     pub fn new(pose_interval: Duration) -> Self {
         let mut entries = BTreeMap::new();
@@ -74,6 +76,7 @@ impl Schedule {
         add(ids::MISSION_CURRENT, Some(s));
         add(ids::EXTENDED_SYS_STATE, Some(s));
         add(ids::CURRENT_MODE, Some(s));
+        add(ids::NAMED_VALUE_FLOAT, Some(s));
         add(ids::GLOBAL_POSITION_INT, Some(Duration::from_millis(100)));
         add(ids::DISTANCE_SENSOR, Some(Duration::from_millis(100)));
         add(ids::HOME_POSITION, Some(Duration::from_secs(5)));

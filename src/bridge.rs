@@ -1,0 +1,325 @@
+//! The bridge proper: gondola client, pose estimator, vehicle services and ground-station links,
+//! independent of where the gondola's bytes, the camera fixes and the clock come from. The
+//! simulator ([`crate::sitl`]) drives it on simulated time with the simulated gondola;
+//! [`crate::fly`] drives it on the wall clock with a real gondola and camera.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use autopilot::{Estimator, Fix, PoseEstimate};
+use link::endpoint::EndpointSpec;
+use link::frame::{RawFrame, encode};
+use link::gondola::{GondolaClient, GondolaLinkConfig};
+use link::router::GcsLinks;
+use link::store::StateDir;
+use link::tlog::TlogWriter;
+use link::vehicle::{CameraHealth, StepInput, Vehicle, VehicleEvent, params};
+use mavlink::MavHeader;
+use missions::MissionType;
+
+use crate::config::Config;
+use crate::localization::LocalizationFix;
+
+/// What the bridge is built from.
+#[derive(Clone, Debug)]
+pub struct BridgeOptions {
+    /// Configuration (file plus defaults).
+    pub config: Config,
+    /// GCS endpoints.
+    pub mavlink: Vec<EndpointSpec>,
+    /// Telemetry log.
+    pub tlog: Option<PathBuf>,
+    /// State directory (mission, parameters).
+    pub state_dir: Option<PathBuf>,
+    /// A plan file (QGroundControl .plan or WPL) to load instead of the stored plans.
+    pub plan: Option<missions::plan::PlanFile>,
+    /// Zenoh mirror of everything the vehicle sends; `None` for no mirror.
+    pub zenoh: Option<link::mirror::MirrorConfig>,
+    /// The localization's name in the mirror's status ("truth", "raw", "cnn").
+    pub localization_name: &'static str,
+    /// Fly on the unfiltered fixes (the paper's behaviour) instead of the Kalman filter.
+    pub raw_estimator: bool,
+}
+
+/// What the localization delivered for one control step.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LocalizationInput {
+    /// A new fix, if one arrived since the last step.
+    pub fix: Option<LocalizationFix>,
+    /// The camera's pre-flight state.
+    pub camera: CameraHealth,
+    /// Frame capture to pose, ms, of the newest camera fix (`None` without a camera).
+    pub latency_ms: Option<f64>,
+}
+
+/// The result of one control step.
+#[derive(Clone, Debug)]
+pub struct StepOutput {
+    /// The pose estimate the autopilot flew on.
+    pub pose: PoseEstimate,
+    /// Motor commands, -1..1.
+    pub controls: [f32; 4],
+    /// The motor command for the gondola, an encoded MAVLink 2 frame.
+    pub command_frame: Vec<u8>,
+}
+
+/// The wired-up bridge. Feed it gondola frames with [`Bridge::handle_gondola_frame`], step it
+/// at the control rate with [`Bridge::step`] and serve the ground stations in between with
+/// [`Bridge::service_gcs`]; every call takes the time `now` since start.
+pub struct Bridge {
+    client: GondolaClient,
+    vehicle: Vehicle,
+    gcs: GcsLinks,
+    /// Zenoh mirror; dropped with the bridge, withdrawing its liveliness token.
+    _mirror: Option<link::mirror::Mirror>,
+    estimator: Estimator,
+    last_fix_at: Option<Duration>,
+    store: Option<StateDir>,
+    seq: u8,
+    /// Events since the caller last drained them.
+    pub events: Vec<VehicleEvent>,
+}
+
+impl Bridge {
+    /// Builds the bridge: restores the state directory if given, loads the plan file and opens
+    /// the GCS endpoints and the Zenoh mirror.
+    pub fn new(opts: &BridgeOptions) -> anyhow::Result<Self> {
+        let cfg = &opts.config;
+        let mut settings = cfg.settings.clone();
+        let store = match &opts.state_dir {
+            Some(dir) => Some(
+                StateDir::open(dir)
+                    .with_context(|| format!("opening state directory {}", dir.display()))?,
+            ),
+            None => None,
+        };
+        if let Some(store) = &store {
+            match store.load_params() {
+                Ok(Some(saved)) => {
+                    for e in params::restore(&mut settings, &saved) {
+                        tracing::warn!("saved parameter skipped: {e}");
+                    }
+                }
+                Ok(None) => {}
+                Err(e) => tracing::error!("{e}"),
+            }
+        }
+        let mut vehicle = Vehicle::new(cfg.vehicle.clone(), settings);
+        if let Some(store) = &store {
+            for t in [MissionType::Mission, MissionType::Fence, MissionType::Rally] {
+                match store.load_plan(t) {
+                    Ok(Some(plan)) => {
+                        if let Err((seq, e)) = vehicle.load_plan(t, plan) {
+                            tracing::error!("stored {t:?} plan rejected at item {seq}: {e:?}");
+                        }
+                    }
+                    Ok(None) => {}
+                    Err(e) => tracing::error!("{e}"),
+                }
+            }
+        }
+        if let Some(file) = &opts.plan {
+            for (t, items) in [
+                (MissionType::Mission, &file.mission),
+                (MissionType::Fence, &file.fence),
+                (MissionType::Rally, &file.rally),
+            ] {
+                vehicle
+                    .load_plan(t, missions::StoredPlan::new(items.clone()))
+                    .map_err(|(seq, e)| {
+                        anyhow::anyhow!("{t:?} item {seq} of the plan file rejected: {e:?}")
+                    })?;
+                if let Some(store) = &store
+                    && let Err(e) = store.save_plan(t, vehicle.missions().plan(t))
+                {
+                    tracing::error!("state directory: {e}");
+                }
+            }
+        }
+        let mut gcs = GcsLinks::open(
+            &opts.mavlink,
+            cfg.vehicle.system_id,
+            cfg.vehicle.component_id,
+        )
+        .context("opening MAVLink endpoints")?;
+        if let Some(path) = &opts.tlog {
+            gcs.set_tlog(
+                TlogWriter::create(path)
+                    .with_context(|| format!("creating tlog {}", path.display()))?,
+            );
+        }
+        // The Zenoh mirror taps every message the vehicle sends.
+        let mirror = match &opts.zenoh {
+            Some(z) if z.enabled => {
+                match link::mirror::Mirror::start(z, cfg.vehicle.system_id, opts.localization_name)
+                {
+                    Ok(m) => {
+                        gcs.add_tap(Box::new(m.tap()));
+                        Some(m)
+                    }
+                    // The default endpoint may be taken (another blimp on this machine): fly
+                    // without the mirror. An explicitly configured mirror must start.
+                    Err(e) if *z == link::mirror::MirrorConfig::default() => {
+                        tracing::warn!(
+                            "Zenoh mirror not started on {} ({e}); use --zenoh-listen tcp/127.0.0.1:0 or --no-zenoh",
+                            link::mirror::DEFAULT_ENDPOINT
+                        );
+                        None
+                    }
+                    Err(e) => return Err(e).context("starting the Zenoh mirror"),
+                }
+            }
+            _ => None,
+        };
+        Ok(Self {
+            client: GondolaClient::new(GondolaLinkConfig::default()),
+            vehicle,
+            gcs,
+            _mirror: mirror,
+            estimator: if opts.raw_estimator {
+                Estimator::raw()
+            } else {
+                Estimator::new(cfg.estimator)
+            },
+            last_fix_at: None,
+            store,
+            seq: 0,
+            events: Vec::new(),
+        })
+    }
+
+    /// The vehicle (state, mode, mission).
+    pub fn vehicle(&self) -> &Vehicle {
+        &self.vehicle
+    }
+
+    /// The vehicle, mutable (to start the built-in mission).
+    pub fn vehicle_mut(&mut self) -> &mut Vehicle {
+        &mut self.vehicle
+    }
+
+    /// The GCS endpoints.
+    pub fn gcs(&self) -> &GcsLinks {
+        &self.gcs
+    }
+
+    /// The gondola as last heard.
+    pub fn gondola(&self) -> &GondolaClient {
+        &self.client
+    }
+
+    /// A frame from the gondola link; undecodable frames are counted by the caller's decoder
+    /// and dropped here with a debug line.
+    pub fn handle_gondola_frame(&mut self, now: Duration, frame: &RawFrame) {
+        match frame.decode() {
+            Ok((header, msg)) => self.client.handle_message(now, &header, &msg),
+            Err(e) => tracing::debug!("gondola link: undecodable frame: {e}"),
+        }
+    }
+
+    /// One control period: the fix (if any) and the laser height into the estimator, ground
+    /// station traffic, one vehicle step, telemetry out. Returns the motor command to send.
+    pub fn step(
+        &mut self,
+        now: Duration,
+        localization: LocalizationInput,
+    ) -> anyhow::Result<StepOutput> {
+        let fix = localization.fix;
+        let height = self.client.laser_height_m(now);
+        let accepted = self.estimator.update(
+            now,
+            Fix {
+                xy_m: fix.map(|f| [f.x_m, f.y_m]),
+                yaw_rad: fix.map(|f| f.yaw_rad),
+                height_m: height,
+            },
+        );
+        if accepted[0] && accepted[1] {
+            self.last_fix_at = Some(now);
+        }
+        let pose = self.estimator.estimate(now);
+        let timeout = self.vehicle.settings().failsafe.localization_timeout_s;
+        let pose_valid = self.estimator.initialised()
+            && self
+                .last_fix_at
+                .is_some_and(|t| now.saturating_sub(t).as_secs_f64() <= timeout);
+        let (roll, pitch) = self.client.tilt_rad().unwrap_or((0.0, 0.0));
+        let gyro = self.client.gyro().unwrap_or_default();
+        let input = StepInput {
+            pose,
+            pose_valid,
+            roll_rad: roll,
+            pitch_rad: pitch,
+            roll_rate_radps: gyro.p_radps,
+            pitch_rate_radps: gyro.q_radps,
+            laser_range_m: self.client.laser(now).map(|l| l.range_m),
+            laser_limits_m: self.client.laser_limits_m(),
+            battery: self.client.battery(),
+            gondola_online: self.client.online(now),
+            camera: localization.camera,
+            localization_latency_ms: localization.latency_ms.map(|ms| ms as f32),
+        };
+        self.gcs
+            .poll(now, &mut self.vehicle)
+            .context("reading MAVLink endpoints")?;
+        let controls = self.vehicle.step(now, &input);
+        let cmd = self.client.command(now, controls);
+        let header = MavHeader {
+            system_id: u32::from(self.vehicle.config().system_id),
+            component_id: self.vehicle.config().component_id,
+            sequence: self.seq,
+        };
+        self.seq = self.seq.wrapping_add(1);
+        if let Err(e) = self.gcs.flush_vehicle(&mut self.vehicle) {
+            tracing::debug!("sending telemetry: {e}");
+        }
+        self.drain_events();
+        Ok(StepOutput {
+            pose,
+            controls,
+            command_frame: encode(header, &cmd),
+        })
+    }
+
+    /// Serves the ground stations between control steps: reads every endpoint, runs protocol
+    /// timeouts and sends the answers.
+    pub fn service_gcs(&mut self, now: Duration) {
+        if let Err(e) = self.gcs.poll(now, &mut self.vehicle) {
+            tracing::warn!("reading MAVLink endpoints: {e}");
+        }
+        self.vehicle.handle_timeout(now);
+        if let Err(e) = self.gcs.flush_vehicle(&mut self.vehicle) {
+            tracing::debug!("sending: {e}");
+        }
+        self.drain_events();
+    }
+
+    fn drain_events(&mut self) {
+        while let Some(ev) = self.vehicle.poll_event() {
+            self.persist(&ev);
+            self.events.push(ev);
+        }
+    }
+
+    fn persist(&mut self, ev: &VehicleEvent) {
+        let Some(store) = &self.store else { return };
+        let result = match ev {
+            VehicleEvent::PlanChanged(t) => store.save_plan(*t, self.vehicle.missions().plan(*t)),
+            VehicleEvent::ParamsChanged => {
+                store.save_params(&params::snapshot(self.vehicle.settings()))
+            }
+            _ => Ok(()),
+        };
+        if let Err(e) = result {
+            tracing::error!("state directory: {e}");
+        }
+    }
+
+    /// Flushes the tlog.
+    pub fn finish(&mut self) {
+        if let Err(e) = self.gcs.flush_tlog() {
+            tracing::error!("tlog: {e}");
+        }
+    }
+}
