@@ -5,6 +5,8 @@
 //!   one thread: simulated seconds per wall-clock second.
 //! - `pose-latency`: pose handed to the vehicle -> LOCAL_POSITION_NED datagram received by a
 //!   UDP socket on loopback, µs.
+//! - `pipeline`: `blimp fly` end to end on a 30 Hz replayed camera (frame capture -> pose flown
+//!   and published, ms; fixes per second), and the simulation's real-time factor with the CNN.
 //!
 //! Each figure is the median of `--runs` runs (the machine is noisy); the spread is printed too.
 
@@ -45,6 +47,10 @@ pub enum Which {
     Render,
     /// The shipped CNN: one-image inference.
     Cnn,
+    /// The localization pipeline end to end: `blimp fly` with a 30 Hz replayed camera and the
+    /// gondola emulator on UDP (frame capture -> pose used and published), and `blimp sim`
+    /// with the CNN in the loop (real-time factor).
+    Pipeline,
 }
 
 /// `blimp bench` arguments.
@@ -96,7 +102,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     if all || args.which == Which::Sim {
         let mut factors = Vec::new();
         for i in 0..runs {
-            factors.push(sim_speed(i as u64 + 1)?);
+            factors.push(sim_speed(
+                i as u64 + 1,
+                crate::localization::LocalizationMode::Truth,
+            )?);
         }
         let (lo, hi) = (
             factors.iter().copied().fold(f64::INFINITY, f64::min),
@@ -143,6 +152,34 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             "shipped CNN ({w}x{h}), one image: median {:.2} ms = {:.0} Hz (medians of {runs} runs of 100)",
             median(&mut ms),
             1000.0 / median(&mut ms)
+        );
+    }
+    if all || args.which == Which::Pipeline {
+        let (mut med, mut p99, mut rate) = (Vec::new(), Vec::new(), Vec::new());
+        for i in 0..runs.min(3) {
+            let r = fly_pipeline(8.0, i as u64)?;
+            med.push(r.latency_ms.median);
+            p99.push(r.latency_ms.p99);
+            rate.push(r.localization_rate_hz);
+        }
+        println!(
+            "localization pipeline (blimp fly, 30 Hz replayed camera, shipped CNN, emulator on UDP): frame capture -> pose median {:.2} ms, p99 {:.2} ms; {:.1} fixes/s sustained (medians of {} runs of 8 s)",
+            median(&mut med),
+            median(&mut p99),
+            median(&mut rate),
+            runs.min(3)
+        );
+        let mut factors = Vec::new();
+        for i in 0..runs.min(3) {
+            factors.push(sim_speed(
+                i as u64 + 1,
+                crate::localization::LocalizationMode::Cnn,
+            )?);
+        }
+        println!(
+            "simulation with the CNN in the loop (render + CNN per 30 Hz frame), 1 lap: median {:.1}x real time over {} runs",
+            median(&mut factors),
+            runs.min(3)
         );
     }
     if all || args.which == Which::Mission {
@@ -232,7 +269,10 @@ pub fn control_step_ns(n: usize) -> f64 {
 }
 
 /// Simulated seconds per wall second for one lap of the experiment.
-pub fn sim_speed(seed: u64) -> anyhow::Result<f64> {
+pub fn sim_speed(
+    seed: u64,
+    localization: crate::localization::LocalizationMode,
+) -> anyhow::Result<f64> {
     let dir = std::env::temp_dir().join(format!("blimp-bench-{}", std::process::id()));
     let opts = ExperimentOptions {
         sitl: SitlOptions {
@@ -244,7 +284,7 @@ pub fn sim_speed(seed: u64) -> anyhow::Result<f64> {
             state_dir: None,
             start: (0.0, 0.0, 0.0),
             plan: None,
-            localization: crate::localization::LocalizationMode::Truth,
+            localization,
             model: None,
             zenoh: None,
         },
@@ -266,6 +306,80 @@ pub fn sim_speed(seed: u64) -> anyhow::Result<f64> {
     // The report's wall time includes writing the plot; use the flight loop's simulated time
     // over the whole wall time (conservative).
     Ok(report.flight_time_s / wall)
+}
+
+/// `blimp fly` for `seconds` with a 30 Hz replay of frames rendered at the shipped model's size
+/// from poses spread over the flight area, and the gondola emulator on loopback UDP.
+pub fn fly_pipeline(seconds: f64, seed: u64) -> anyhow::Result<crate::fly::FlyReport> {
+    use sim::render::{CameraModel, Pose, Room, SceneVariation, render};
+    let model = crate::cnn::default_model_path();
+    let [h, w] = crate::cnn::load_model(&model)?.input_hw();
+    let dir = std::env::temp_dir().join(format!("blimp-bench-fly-{}", std::process::id()));
+    let frames = dir.join("frames");
+    std::fs::create_dir_all(&frames).with_context(|| format!("creating {}", frames.display()))?;
+    let room = Room::default();
+    let camera = CameraModel::with_size(w as u32, h as u32);
+    let n = (seconds * 30.0).ceil() as usize + 30;
+    let mut rng = sim::render::SplitMix::new(seed);
+    for i in 0..n {
+        let pose = Pose {
+            position_ned_m: [
+                3.0 * rng.unit() - 1.5,
+                3.0 * rng.unit() - 1.5,
+                -1.0 - 1.5 * rng.unit(),
+            ],
+            yaw_rad: std::f64::consts::TAU * rng.unit() - std::f64::consts::PI,
+            roll_rad: 0.0,
+            pitch_rad: 0.0,
+        };
+        render(&room, &SceneVariation::default(), &pose, &camera)
+            .save(frames.join(format!("{i:05}.png")))
+            .context("writing a benchmark frame")?;
+    }
+    let emulator_end =
+        link::endpoint::Endpoint::open(&"udpin:127.0.0.1:0".parse().map_err(anyhow::Error::msg)?)?;
+    let addr = emulator_end.local_addr().context("emulator address")?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    let emulator = std::thread::spawn(move || {
+        crate::emulator::run_on(
+            emulator_end,
+            sim::SimConfig::default(),
+            seed,
+            &s,
+            Duration::from_millis(2),
+        )
+    });
+    let opts = crate::fly::FlyOptions {
+        config: Config::default(),
+        gondola: format!("udpout:{addr}")
+            .parse()
+            .map_err(anyhow::Error::msg)?,
+        camera: format!("dir:{}", frames.display())
+            .parse()
+            .map_err(anyhow::Error::msg)?,
+        model,
+        localization: crate::localization::LocalizationMode::Cnn,
+        mavlink: Vec::new(),
+        truth: None,
+        tlog: None,
+        state_dir: None,
+        plan: None,
+        zenoh: None,
+        camera_timeout_s: 1.0,
+        truth_tolerance_s: 0.1,
+        duration_s: Some(seconds),
+        out_dir: dir.join("report"),
+        progress: false,
+    };
+    let report = crate::fly::run(&opts, &Arc::new(AtomicBool::new(false)));
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let emulated = emulator.join();
+    let _ = std::fs::remove_dir_all(&dir);
+    emulated
+        .map_err(|_| anyhow::anyhow!("emulator thread panicked"))?
+        .context("gondola emulator")?;
+    report
 }
 
 /// Median and p99 pose-to-wire latency, µs.
