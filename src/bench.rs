@@ -351,7 +351,7 @@ pub fn fly_pipeline(seconds: f64, seed: u64) -> anyhow::Result<crate::fly::FlyRe
         )
     });
     let opts = crate::fly::FlyOptions {
-        config: Config::default(),
+        bridge: crate::bridge::BridgeOptions::new(Config::default()),
         gondola: format!("udpout:{addr}")
             .parse()
             .map_err(anyhow::Error::msg)?,
@@ -359,13 +359,7 @@ pub fn fly_pipeline(seconds: f64, seed: u64) -> anyhow::Result<crate::fly::FlyRe
             .parse()
             .map_err(anyhow::Error::msg)?,
         model,
-        localization: crate::localization::LocalizationMode::Cnn,
-        mavlink: Vec::new(),
         truth: None,
-        tlog: None,
-        state_dir: None,
-        plan: None,
-        zenoh: None,
         camera_timeout_s: 1.0,
         truth_tolerance_s: 0.1,
         duration_s: Some(seconds),

@@ -81,6 +81,22 @@ pub struct Bridge {
     pub events: Vec<VehicleEvent>,
 }
 
+impl BridgeOptions {
+    /// A bridge with no endpoints, no state directory and no mirror, filtering the fixes.
+    pub fn new(config: Config) -> Self {
+        Self {
+            config,
+            mavlink: Vec::new(),
+            tlog: None,
+            state_dir: None,
+            plan: None,
+            zenoh: None,
+            localization_name: "cnn",
+            raw_estimator: false,
+        }
+    }
+}
+
 impl Bridge {
     /// Builds the bridge: restores the state directory if given, loads the plan file and opens
     /// the GCS endpoints and the Zenoh mirror.

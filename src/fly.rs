@@ -27,8 +27,7 @@ use serde::Serialize;
 
 use crate::bridge::{Bridge, BridgeOptions, LocalizationInput};
 use crate::camera::{CameraSpec, GlitchStats, unix_now_s};
-use crate::config::Config;
-use crate::localization::{LocalizationFix, LocalizationMode};
+use crate::localization::LocalizationFix;
 use crate::record::{Pairing, TruthBuffer, TruthSample, truth_pose};
 use crate::report::{FlightLog, Sample, Stat, TableII};
 use crate::sitl::CONTROL_RATE_HZ;
@@ -36,28 +35,17 @@ use crate::sitl::CONTROL_RATE_HZ;
 /// Everything `blimp fly` needs.
 #[derive(Clone, Debug)]
 pub struct FlyOptions {
-    /// Configuration (file plus defaults).
-    pub config: Config,
+    /// The bridge: configuration, GCS endpoints, tlog, state directory, plan, Zenoh mirror,
+    /// raw or filtered localization.
+    pub bridge: BridgeOptions,
     /// The gondola link, e.g. `serial:/dev/ttyUSB0:115200`.
     pub gondola: EndpointSpec,
     /// The camera source.
     pub camera: CameraSpec,
     /// Model file.
     pub model: PathBuf,
-    /// `cnn` (Kalman filter) or `raw` (unfiltered fixes, the paper's behaviour).
-    pub localization: LocalizationMode,
-    /// GCS endpoints.
-    pub mavlink: Vec<EndpointSpec>,
     /// Motion-capture endpoint for live error against the truth.
     pub truth: Option<EndpointSpec>,
-    /// Telemetry log.
-    pub tlog: Option<PathBuf>,
-    /// State directory (mission, parameters).
-    pub state_dir: Option<PathBuf>,
-    /// A plan file to load.
-    pub plan: Option<missions::plan::PlanFile>,
-    /// Zenoh mirror.
-    pub zenoh: Option<link::mirror::MirrorConfig>,
     /// No camera frame for this long: "no camera frames", s.
     pub camera_timeout_s: f64,
     /// A truth pose further than this from an estimate's time leaves it unpaired, s.
@@ -220,16 +208,7 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         ),
         None => None,
     };
-    let mut bridge = Bridge::new(&BridgeOptions {
-        config: opts.config.clone(),
-        mavlink: opts.mavlink.clone(),
-        tlog: opts.tlog.clone(),
-        state_dir: opts.state_dir.clone(),
-        plan: opts.plan.clone(),
-        zenoh: opts.zenoh.clone(),
-        localization_name: opts.localization.name(),
-        raw_estimator: opts.localization == LocalizationMode::Raw,
-    })?;
+    let mut bridge = Bridge::new(&opts.bridge)?;
     let camera_stop = Arc::new(AtomicBool::new(false));
     let (camera_rx, camera_worker) = start_camera(&opts.camera, net, camera_stop.clone())?;
     if opts.progress {

@@ -330,29 +330,33 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Fly(args) => {
             let stop = stop_flag()?;
+            let localization = match args.localization {
+                blimp::localization::LocalizationMode::Truth => {
+                    anyhow::bail!("--localization truth exists in simulation only; use cnn or raw")
+                }
+                l => l,
+            };
             let opts = blimp::fly::FlyOptions {
-                zenoh: Some(args.zenoh.apply(config.zenoh.clone())),
-                config,
+                bridge: blimp::bridge::BridgeOptions {
+                    zenoh: Some(args.zenoh.apply(config.zenoh.clone())),
+                    config,
+                    mavlink: gcs_endpoints(args.mavlink)?,
+                    tlog: args.tlog,
+                    state_dir: args
+                        .state_dir
+                        .or_else(|| dirs::data_dir().map(|d| d.join("blimp").join("state"))),
+                    plan: args
+                        .mission
+                        .as_deref()
+                        .map(blimp::mission_cmd::load)
+                        .transpose()?,
+                    localization_name: localization.name(),
+                    raw_estimator: localization == blimp::localization::LocalizationMode::Raw,
+                },
                 gondola: args.gondola,
                 camera: args.camera,
                 model: args.model.unwrap_or_else(blimp::cnn::default_model_path),
-                localization: match args.localization {
-                    blimp::localization::LocalizationMode::Truth => anyhow::bail!(
-                        "--localization truth exists in simulation only; use cnn or raw"
-                    ),
-                    l => l,
-                },
-                mavlink: gcs_endpoints(args.mavlink)?,
                 truth: args.truth,
-                tlog: args.tlog,
-                state_dir: args
-                    .state_dir
-                    .or_else(|| dirs::data_dir().map(|d| d.join("blimp").join("state"))),
-                plan: args
-                    .mission
-                    .as_deref()
-                    .map(blimp::mission_cmd::load)
-                    .transpose()?,
                 camera_timeout_s: args.camera_timeout,
                 truth_tolerance_s: args.truth_tolerance,
                 duration_s: args.duration,

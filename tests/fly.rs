@@ -9,6 +9,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use blimp::bridge::BridgeOptions;
 use blimp::fly::{FlyOptions, FlyReport};
 use link::frame::{FrameDecoder, encode};
 use mavlink::MavHeader;
@@ -128,17 +129,14 @@ fn options(
     out: &Path,
 ) -> FlyOptions {
     FlyOptions {
-        config: blimp::config::Config::default(),
+        bridge: BridgeOptions {
+            mavlink: vec![format!("udpin:127.0.0.1:{gcs_port}").parse().expect("gcs")],
+            ..BridgeOptions::new(blimp::config::Config::default())
+        },
         gondola: gondola.spec.clone(),
         camera: format!("dir:{}", camera.display()).parse().expect("camera"),
         model: blimp::cnn::default_model_path(),
-        localization: blimp::localization::LocalizationMode::Cnn,
-        mavlink: vec![format!("udpin:127.0.0.1:{gcs_port}").parse().expect("gcs")],
         truth: truth_port.map(|p| format!("udpin:127.0.0.1:{p}").parse().expect("truth")),
-        tlog: None,
-        state_dir: None,
-        plan: None,
-        zenoh: None,
         camera_timeout_s: 1.0,
         truth_tolerance_s: 0.1,
         duration_s: Some(duration_s),
