@@ -445,12 +445,7 @@ fn coverage_plot(path: &Path, ds: &dataset::Dataset, area: f64) -> anyhow::Resul
             BLACK.stroke_width(2),
         )))
         .context("plot flight area")?;
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .context("plot legend")?;
+    crate::plot::draw_legend(&mut chart)?;
     let fractions: Vec<(String, Vec<(f64, f64)>)> = ds
         .splits
         .iter()
@@ -494,14 +489,8 @@ fn coverage_plot(path: &Path, ds: &dataset::Dataset, area: f64) -> anyhow::Resul
             .label(name.clone())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
-    hist.configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .context("plot legend")?;
-    root.present()
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    crate::plot::draw_legend(&mut hist)?;
+    crate::plot::present(&root, path)
 }
 
 #[cfg(test)]

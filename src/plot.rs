@@ -7,6 +7,29 @@ use plotters::prelude::*;
 
 use crate::report::FlightLog;
 
+/// Draws the legend of `chart` (upper right, white box) — every figure's legend style.
+pub fn draw_legend<'a, CT: plotters::coord::CoordTranslate>(
+    chart: &mut ChartContext<'a, BitMapBackend<'a>, CT>,
+) -> anyhow::Result<()> {
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .context("plot legend")?;
+    Ok(())
+}
+
+/// Writes the finished figure to `path`.
+pub fn present(
+    root: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    path: &Path,
+) -> anyhow::Result<()> {
+    root.present()
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
 /// One line on a top-down plot.
 pub struct Track<'a> {
     /// Legend text.
@@ -68,15 +91,8 @@ pub fn top_down(
             .label("waypoints")
             .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .context("plot legend")?;
-    root.present()
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    draw_legend(&mut chart)?;
+    present(&root, path)
 }
 
 /// Top-down view of the flight (the paper's Fig. 7): true path, estimate, waypoints.
@@ -154,15 +170,8 @@ pub fn heading(path: &Path, log: &FlightLog) -> anyhow::Result<()> {
         .context("plot truth")?
         .label("true")
         .legend(|(x, y)| Circle::new((x + 10, y), 3, BLUE.filled()));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .context("plot legend")?;
-    root.present()
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    draw_legend(&mut chart)?;
+    present(&root, path)
 }
 
 /// The flight in 3D with the waypoints (the paper's Fig. 6).
@@ -221,13 +230,6 @@ pub fn trajectory_3d(
         .context("plot waypoints")?
         .label("waypoints")
         .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .context("plot legend")?;
-    root.present()
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    draw_legend(&mut chart)?;
+    present(&root, path)
 }
