@@ -20,15 +20,16 @@ import torch.nn as nn
 
 
 class Compact(nn.Module):
-    def __init__(self, widths=(16, 32, 64, 64, 128, 128), input_hw=(224, 224), hidden=0):
+    def __init__(self, widths=(16, 32, 64, 64, 128, 128), input_hw=(224, 224), hidden=0, strides=None):
         super().__init__()
         chans = [3, *widths]
+        strides = strides or [2] * len(widths)
         self.convs = nn.ModuleList(
-            nn.Conv2d(chans[i], chans[i + 1], 3, stride=2, padding=1) for i in range(len(widths))
+            nn.Conv2d(chans[i], chans[i + 1], 3, stride=strides[i], padding=1) for i in range(len(widths))
         )
         h, w = input_hw
-        for _ in widths:
-            h, w = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+        for s in strides:
+            h, w = (h - 1) // s + 1, (w - 1) // s + 1
         flat = h * w * widths[-1]
         self.hidden = nn.Linear(flat, hidden) if hidden else None
         self.head = nn.Linear(hidden or flat, 4)
@@ -92,6 +93,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--vgg16", action="store_true", help="also time torchvision's VGG-16 (Linear(25088, 4) head)")
+    ap.add_argument("--shipped", action="store_true", help="also time the architecture of models/compact.safetensors")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -100,6 +102,13 @@ def main():
     print(json.dumps({**common, "net": "compact", "what": "inference batch 1", "timing": bench_inference(net, 1, 10, 100)}))
     print(json.dumps({**common, "net": "compact", "what": "inference batch 16", "timing": bench_inference(net, 16, 2, 10)}))
     print(json.dumps({**common, "net": "compact", "what": "train step batch 16", "timing": bench_train(net, 16, 2, 10)}))
+    if a.shipped:
+        net = Compact(widths=(16, 32, 64, 64, 64, 128, 128, 128), input_hw=(128, 128), hidden=256,
+                      strides=(2, 2, 2, 1, 2, 1, 2, 1))
+        hw = (128, 128)
+        print(json.dumps({**common, "net": "shipped", "what": "inference batch 1", "timing": bench_inference(net, 1, 10, 100, hw)}))
+        print(json.dumps({**common, "net": "shipped", "what": "inference batch 16", "timing": bench_inference(net, 16, 2, 10, hw)}))
+        print(json.dumps({**common, "net": "shipped", "what": "train step batch 16", "timing": bench_train(net, 16, 2, 10, hw)}))
     if a.vgg16:
         import torchvision
         vgg = torchvision.models.vgg16(weights=None)

@@ -1,7 +1,7 @@
 //! Times the networks on random inputs (what `blimp bench cnn` reports).
 //!
 //! ```text
-//! RAYON_NUM_THREADS=2 cargo run --release -p vision --example bench_cnn -- [compact|vgg16|all] [--no-candle]
+//! RAYON_NUM_THREADS=2 cargo run --release -p vision --example bench_cnn -- [compact|shipped|vgg16|all] [--no-candle]
 //! ```
 //! Prints one JSON line per measurement.
 
@@ -10,6 +10,42 @@ use vision::{
     Architecture, CompactConfig, ConvBackend, LocNet, ModelSpec, Vgg16Config, bench_inference,
     bench_train_step,
 };
+
+fn bench_compact(
+    name: &str,
+    config: CompactConfig,
+    backends: &[ConvBackend],
+    threads: usize,
+) -> vision::Result<()> {
+    for &backend in backends {
+        let mut net = LocNet::new(
+            ModelSpec {
+                architecture: Architecture::Compact(config.clone()),
+                ..Default::default()
+            },
+            &Device::Cpu,
+            0,
+        )?;
+        net.set_backend(backend);
+        let backend = format!("{backend:?}");
+        let inf = bench_inference(&net, 1, 10, 100)?;
+        println!(
+            "{}",
+            serde_json::json!({"net": name, "backend": backend, "threads": threads, "what": "inference batch 1", "timing": inf})
+        );
+        let inf16 = bench_inference(&net, 16, 2, 10)?;
+        println!(
+            "{}",
+            serde_json::json!({"net": name, "backend": backend, "threads": threads, "what": "inference batch 16", "timing": inf16})
+        );
+        let tr = bench_train_step(&net, 16, 2, 10)?;
+        println!(
+            "{}",
+            serde_json::json!({"net": name, "backend": backend, "threads": threads, "what": "train step batch 16", "timing": tr})
+        );
+    }
+    Ok(())
+}
 
 fn main() -> vision::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -26,33 +62,18 @@ fn main() -> vision::Result<()> {
         &[ConvBackend::Fast]
     };
     if which == "compact" || which == "all" {
-        for &backend in backends {
-            let arch = Architecture::Compact(CompactConfig::default());
-            let mut net = LocNet::new(
-                ModelSpec {
-                    architecture: arch,
-                    ..Default::default()
-                },
-                &Device::Cpu,
-                0,
-            )?;
-            net.set_backend(backend);
-            let inf = bench_inference(&net, 1, 10, 100)?;
-            println!(
-                "{}",
-                serde_json::json!({"net": "compact", "backend": format!("{backend:?}"), "threads": threads, "what": "inference batch 1", "timing": inf})
-            );
-            let inf16 = bench_inference(&net, 16, 2, 10)?;
-            println!(
-                "{}",
-                serde_json::json!({"net": "compact", "backend": format!("{backend:?}"), "threads": threads, "what": "inference batch 16", "timing": inf16})
-            );
-            let tr = bench_train_step(&net, 16, 2, 10)?;
-            println!(
-                "{}",
-                serde_json::json!({"net": "compact", "backend": format!("{backend:?}"), "threads": threads, "what": "train step batch 16", "timing": tr})
-            );
-        }
+        bench_compact("compact", CompactConfig::default(), backends, threads)?;
+    }
+    if which == "shipped" || which == "all" {
+        // The architecture of models/compact.safetensors (see BENCHMARKS.md).
+        let shipped = CompactConfig {
+            widths: vec![16, 32, 64, 64, 64, 128, 128, 128],
+            strides: Some(vec![2, 2, 2, 1, 2, 1, 2, 1]),
+            hidden: 256,
+            input_hw: [128, 128],
+            ..CompactConfig::default()
+        };
+        bench_compact("shipped", shipped, backends, threads)?;
     }
     if which == "vgg16" || which == "all" {
         for &backend in backends {
