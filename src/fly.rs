@@ -196,6 +196,11 @@ fn start_camera(
 
 /// Runs the bridge until `stop` is set or the duration is over; writes the report.
 pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyReport> {
+    if opts.camera == CameraSpec::Sim {
+        anyhow::bail!(
+            "camera sim renders from a simulated pose, which `blimp fly` does not have: use v4l2:/dev/videoN or dir:PATH (or `blimp sim --serve` for a simulated blimp)"
+        );
+    }
     let net = crate::cnn::load_model(&opts.model)?;
     let [mh, mw] = net.input_hw();
     let model_px = [mw as u32, mh as u32];

@@ -400,4 +400,7 @@ fn fly_stops_before_starting_on_a_missing_model_or_device() {
     ]);
     assert_ne!(code, Some(0));
     assert!(err.contains("cannot open"), "{err}");
+    let (code, err) = run(&["--gondola", "udpin:127.0.0.1:0", "--camera", "sim"]);
+    assert_ne!(code, Some(0));
+    assert!(err.contains("camera sim"), "{err}");
 }
