@@ -251,10 +251,10 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         .map(|s| start + Duration::from_secs_f64(s.max(0.0)));
 
     while !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| Instant::now() < d) {
-        // Between steps: serve the ground stations until the next period is due or a camera
+        // Between steps: serve the ground stations until the next step is due or a camera
         // result arrives (the loop is frame-driven, as the paper's: a fix is flown on as soon
         // as it exists; without frames it still steps at 30 Hz). At most one step per half
-        // period, so a fast camera does not make the controller run faster.
+        // period, so a fast camera does not make the controller run faster than 60 Hz.
         let mut inbox = Vec::new();
         let earliest = last_step + dt / 2;
         while Instant::now() < next_tick {
@@ -273,7 +273,6 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
             );
         }
         last_step = Instant::now();
-        next_tick = last_step + dt;
         let now = start.elapsed();
         frames.clear();
         if let Err(e) = gondola.poll_recv(&mut frames) {
@@ -333,6 +332,9 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
             Some((_, frame_px, false)) => CameraHealth::WrongSize { frame_px, model_px },
             Some(_) => CameraHealth::Ok,
         };
+        // While frames flow, the timer is only a fallback, set later than the camera period so
+        // that the next frame, not a timer step a hair before it, triggers the next step.
+        next_tick = last_step + if newest.is_some() { dt * 3 / 2 } else { dt };
         let fix = newest.as_ref().and_then(|r| r.fix);
         let latency = newest
             .as_ref()
