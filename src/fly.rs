@@ -85,7 +85,7 @@ pub struct FlyReport {
     pub glitches: GlitchStatsReport,
     /// Time armed, s.
     pub armed_s: f64,
-    /// Estimates paired with a motion-capture pose, and not paired.
+    /// Estimates paired with a motion-capture pose.
     pub truth_paired: u64,
     /// Estimates without a motion-capture pose within the tolerance.
     pub truth_unpaired: u64,

@@ -383,36 +383,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Mission(args) => {
-            blimp::mission_cmd::run(&args, &config.vehicle.origin)?;
-            Ok(ExitCode::SUCCESS)
+            blimp::mission_cmd::run(&args, &config.vehicle.origin).map(|()| ExitCode::SUCCESS)
         }
-        Command::Observe(args) => {
-            blimp::observe::run(&args)?;
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Bench(args) => {
-            blimp::bench::run(&args)?;
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Dataset(args) => {
-            blimp::dataset_cmd::run(&args)?;
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Record(args) => {
-            blimp::record::run(&args)?;
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Train(args) => {
-            blimp::train_cmd::train(&args)?;
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Eval(args) => {
-            blimp::train_cmd::eval(&args)?;
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Ablate(args) => {
-            blimp::train_cmd::ablate(&args)?;
-            Ok(ExitCode::SUCCESS)
-        }
+        Command::Observe(args) => blimp::observe::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Bench(args) => blimp::bench::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Dataset(args) => blimp::dataset_cmd::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Record(args) => blimp::record::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Train(args) => blimp::train_cmd::train(&args).map(|()| ExitCode::SUCCESS),
+        Command::Eval(args) => blimp::train_cmd::eval(&args).map(|()| ExitCode::SUCCESS),
+        Command::Ablate(args) => blimp::train_cmd::ablate(&args).map(|()| ExitCode::SUCCESS),
     }
 }
