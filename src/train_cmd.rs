@@ -75,6 +75,10 @@ pub struct TrainArgs {
     /// Learning-rate factor applied every epoch.
     #[arg(long, default_value_t = 0.9)]
     pub gamma: f64,
+    /// Epoch (0-based) at which the rate is `--lr`, stepping by `--gamma` from there. With
+    /// `--resume`, the first epoch of this run makes a warm restart.
+    #[arg(long, default_value_t = 0)]
+    pub lr_from_epoch: usize,
     /// Network input size (square), pixels; images are resized to it.
     #[arg(long, default_value_t = 128)]
     pub input: usize,
@@ -98,6 +102,11 @@ pub struct TrainArgs {
     /// Colour jitter on training images.
     #[arg(long)]
     pub jitter: bool,
+    /// Fraction of training images (0..1) given an extra wireless-camera glitch (tear, colour
+    /// bands or roll, as the renderer draws them), on top of those already in the data; the
+    /// label stays the true pose, so the network learns to see through them.
+    #[arg(long, default_value_t = 0.0)]
+    pub glitches: f64,
     /// Continue from the checkpoint an earlier run wrote next to `--out`.
     #[arg(long)]
     pub resume: bool,
@@ -129,6 +138,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         epochs: args.epochs,
         batch_size: args.batch,
         lr_gamma: args.gamma,
+        lr_start_epoch: args.lr_from_epoch,
         seed: args.seed,
         colour_jitter: args.jitter.then_some(vision::ColourJitter {
             brightness: 0.2,
@@ -145,10 +155,17 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("creating {}", parent.display()))?;
     }
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.glitches),
+        "--glitches must be in [0, 1], got {}",
+        args.glitches
+    );
+    let glitches = glitch_augmentation(args.glitches);
     let mut on_epoch = |e: &vision::EpochStats| eprintln!("{e:?}");
     let hooks = TrainHooks {
         progress: true,
         on_epoch: Some(&mut on_epoch),
+        augment: (args.glitches > 0.0).then_some(&glitches as &vision::AugmentFn),
         ..TrainHooks::default()
     };
     let report = vision::train(config, &train, &val, &args.out, hooks)?;
@@ -159,6 +176,28 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     );
     println!("training curve: {}", report.curve_png.display());
     Ok(())
+}
+
+/// Augmentation that gives a fraction `rate` of images one of the renderer's glitches (tear,
+/// colour bands or roll; not a frozen frame, which needs the previous image).
+pub fn glitch_augmentation(
+    rate: f64,
+) -> impl Fn(&mut sim::render::RgbImage, &mut rand_chacha::ChaCha8Rng) + Sync {
+    let effects = sim::render::Effects {
+        glitch_rate: rate,
+        glitch_weights: sim::render::GlitchWeights {
+            frozen: 0.0,
+            ..sim::render::GlitchWeights::default()
+        },
+        ..sim::render::Effects::default()
+    };
+    move |img, rng| {
+        let mut mix = sim::render::SplitMix::new(rand::RngCore::next_u64(rng));
+        let (w, h) = img.dimensions();
+        if let Some(g) = sim::render::draw_glitch(&effects, w, h, &mut mix) {
+            sim::render::apply_glitch(img, &g, None, &mut mix);
+        }
+    }
 }
 
 /// `blimp eval` arguments.
@@ -262,4 +301,35 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::glitch_augmentation;
+    use rand::SeedableRng;
+
+    fn picture() -> sim::render::RgbImage {
+        sim::render::RgbImage::from_fn(64, 48, |x, y| {
+            image::Rgb([(x * 4) as u8, (y * 5) as u8, ((x * y) % 251) as u8])
+        })
+    }
+
+    #[test]
+    fn glitch_augmentation_glitches_the_requested_fraction() {
+        let clean = picture();
+        let count = |rate: f64| {
+            let f = glitch_augmentation(rate);
+            (0..400u64)
+                .filter(|&s| {
+                    let mut img = clean.clone();
+                    f(&mut img, &mut rand_chacha::ChaCha8Rng::seed_from_u64(s));
+                    img != clean
+                })
+                .count()
+        };
+        assert_eq!(count(0.0), 0);
+        assert_eq!(count(1.0), 400, "every frame glitched (no frozen frames)");
+        let some = count(0.25);
+        assert!((60..140).contains(&some), "{some} of 400 at rate 0.25");
+    }
 }

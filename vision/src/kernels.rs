@@ -39,6 +39,9 @@ use candle_core::{
 use rayon::prelude::*;
 use std::cell::RefCell;
 
+mod stack;
+pub use stack::{StackConv, conv_stack_nhwc};
+
 /// Target size (in f32s) of one im2col tile buffer: about 1 MB, so a tile and its slice of the
 /// kernel stay in L2.
 const TILE_FLOATS: usize = 1 << 18;
@@ -381,25 +384,7 @@ impl CustomOp3 for ConvFwd {
                 g.k
             );
         }
-        let (pp, kkc, tile) = (g.pixels(), g.kkc(), g.tile());
-        let relu = self.spec.relu_input;
-        let mut out = vec![0f32; g.b * pp * cout];
-        out.par_chunks_mut(pp * cout)
-            .enumerate()
-            .for_each(|(bi, ob)| {
-                ob.par_chunks_mut(tile * cout)
-                    .enumerate()
-                    .for_each(|(t, ot)| {
-                        let np = ot.len() / cout;
-                        with_scratch(np * kkc, |col| {
-                            im2col(x, v, &g, bi, t * tile, np, relu, col);
-                            for row in ot.chunks_exact_mut(cout) {
-                                row.copy_from_slice(bias);
-                            }
-                            matmul(np, cout, kkc, ot, cout, true, col, kkc, 1, wm, cout, 1);
-                        });
-                    });
-            });
+        let out = conv_forward(x, v, &g, self.spec.relu_input, wm, bias);
         Ok((CpuStorage::F32(out), Shape::from((g.b, g.ho, g.wo, cout))))
     }
 
@@ -439,6 +424,31 @@ impl CustomOp3 for ConvFwd {
         let gb = flat.narrow(0, nx + nw, cout)?;
         Ok((gx, Some(gw), Some(gb)))
     }
+}
+
+/// `conv(relu?(x))` of input view `v` with kernel `wm` `[K,K,Cin,Cout]` and `bias` `[Cout]`:
+/// contiguous `[B, Ho, Wo, Cout]`.
+fn conv_forward(x: &[f32], v: View, g: &Geom, relu: bool, wm: &[f32], bias: &[f32]) -> Vec<f32> {
+    let cout = bias.len();
+    let (pp, kkc, tile) = (g.pixels(), g.kkc(), g.tile());
+    let mut out = vec![0f32; g.b * pp * cout];
+    out.par_chunks_mut(pp * cout)
+        .enumerate()
+        .for_each(|(bi, ob)| {
+            ob.par_chunks_mut(tile * cout)
+                .enumerate()
+                .for_each(|(t, ot)| {
+                    let np = ot.len() / cout;
+                    with_scratch(np * kkc, |col| {
+                        im2col(x, v, g, bi, t * tile, np, relu, col);
+                        for row in ot.chunks_exact_mut(cout) {
+                            row.copy_from_slice(bias);
+                        }
+                        matmul(np, cout, kkc, ot, cout, true, col, kkc, 1, wm, cout, 1);
+                    });
+                });
+        });
+    out
 }
 
 /// The whole backward pass of one convolution: (x, w `[K,K,Cin,Cout]`, g `[B,Ho,Wo,Cout]`) ->
@@ -543,6 +553,24 @@ impl CustomOp3 for ConvBwd {
         if l3.dims() != [g.b, g.ho, g.wo, cout] {
             bail!("conv2d backward: grad {:?} does not fit {:?}", l3.dims(), g);
         }
+        Ok((
+            CpuStorage::F32(self.run(x, v, wm, gy, &g, cout)),
+            Shape::from(
+                if self.need_gx {
+                    g.b * g.h * g.w * g.cin
+                } else {
+                    0
+                } + g.kkc() * cout
+                    + cout,
+            ),
+        ))
+    }
+}
+
+impl ConvBwd {
+    /// All images: `[gx (if need_gx) | gw | gb]`.
+    fn run(&self, x: &[f32], v: View, wm: &[f32], gy: &[f32], g: &Geom, cout: usize) -> Vec<f32> {
+        let g = *g;
         let nw = g.kkc() * cout;
         let hwc = g.h * g.w * g.cin;
         let nx = if self.need_gx { g.b * hwc } else { 0 };
@@ -578,7 +606,7 @@ impl CustomOp3 for ConvBwd {
                 .reduce(zero, add)
         };
         acc_out.copy_from_slice(&acc);
-        Ok((CpuStorage::F32(out), Shape::from(nx + nw + cout)))
+        out
     }
 }
 

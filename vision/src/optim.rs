@@ -142,8 +142,9 @@ impl SgdMomentum {
     }
 }
 
-/// PyTorch's `StepLR`: `lr(epoch) = lr0 * gamma ^ floor(epoch / step_size)`, stepped once per
-/// epoch. The paper steps every epoch (`step_size = 1`).
+/// PyTorch's `StepLR`: `lr(epoch) = lr0 * gamma ^ floor((epoch - start_epoch) / step_size)`,
+/// stepped once per epoch, and `lr0` before `start_epoch`. The paper steps every epoch
+/// (`step_size = 1`) from epoch 0; a later `start_epoch` is a warm restart of a resumed run.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StepLr {
@@ -153,11 +154,15 @@ pub struct StepLr {
     pub gamma: f64,
     /// Epochs between steps (>= 1).
     pub step_size: usize,
+    /// Epoch (0-based) whose rate is `lr0`; steps are counted from it.
+    #[serde(default)]
+    pub start_epoch: usize,
 }
 
 impl StepLr {
     /// Learning rate for `epoch` (0-based).
     pub fn lr(&self, epoch: usize) -> f64 {
-        self.lr0 * self.gamma.powi((epoch / self.step_size.max(1)) as i32)
+        let steps = epoch.saturating_sub(self.start_epoch) / self.step_size.max(1);
+        self.lr0 * self.gamma.powi(steps as i32)
     }
 }

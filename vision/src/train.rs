@@ -42,6 +42,9 @@ pub struct TrainConfig {
     pub lr_gamma: f64,
     /// Epochs between learning-rate steps (default 1: every epoch, as in the paper).
     pub lr_step_epochs: usize,
+    /// Epoch at which the schedule is at `sgd.lr` and starts stepping (default 0). Set to the
+    /// first epoch of a resumed run for a warm restart.
+    pub lr_start_epoch: usize,
     /// Seed for initialisation, shuffling and augmentation (default 0).
     pub seed: u64,
     /// Colour jitter on training images (default off).
@@ -64,6 +67,7 @@ impl Default for TrainConfig {
             sgd: SgdParams::default(),
             lr_gamma: 0.9,
             lr_step_epochs: 1,
+            lr_start_epoch: 0,
             seed: 0,
             colour_jitter: None,
             resume: None,
@@ -182,6 +186,7 @@ pub fn train(
         lr0: config.sgd.lr,
         gamma: config.lr_gamma,
         step_size: config.lr_step_epochs,
+        start_epoch: config.lr_start_epoch,
     };
     let ckpt = checkpoint_path(out);
 

@@ -5,7 +5,7 @@
 use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use vision::kernels::{ConvSpec, conv2d_nhwc, max_pool2x2_nhwc};
+use vision::kernels::{ConvSpec, StackConv, conv_stack_nhwc, conv2d_nhwc, max_pool2x2_nhwc};
 
 fn rand_vec(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
@@ -458,4 +458,102 @@ fn rejects_mismatched_shapes() {
     let x64 = x.to_dtype(candle_core::DType::F64).unwrap();
     let w = Tensor::zeros((3, 3, 3, 8), candle_core::DType::F32, &dev).unwrap();
     assert!(conv2d_nhwc(&x64, &w, &b, spec).is_err());
+}
+
+/// A three-layer chain (mixed strides, odd sizes) as one `conv_stack_nhwc` op and as chained
+/// `conv2d_nhwc` ops: same output, same gradients for every kernel, bias and the input.
+#[test]
+fn conv_stack_matches_the_chain_of_single_convolutions() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let (b, h, w) = (3, 13, 10);
+    let layers = [(3usize, 5usize, 2usize), (5, 6, 1), (6, 4, 2)];
+    let x_nchw = Var::from_vec(
+        rand_vec(&mut rng, b * 3 * h * w),
+        (b, 3, h, w),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let params: Vec<(Var, Var)> = layers
+        .iter()
+        .map(|&(cin, cout, _)| {
+            (
+                Var::from_vec(
+                    rand_vec(&mut rng, 9 * cin * cout),
+                    (cout, cin, 3, 3),
+                    &Device::Cpu,
+                )
+                .unwrap(),
+                Var::from_vec(rand_vec(&mut rng, cout), cout, &Device::Cpu).unwrap(),
+            )
+        })
+        .collect();
+    let ws: Vec<Tensor> = params
+        .iter()
+        .map(|(w, _)| w.permute((2, 3, 1, 0)).unwrap().contiguous().unwrap())
+        .collect();
+    let x = x_nchw.permute((0, 2, 3, 1)).unwrap();
+
+    let mut chain = x.clone();
+    for (i, ((_, bias), w)) in params.iter().zip(&ws).enumerate() {
+        let spec = ConvSpec {
+            stride: layers[i].2,
+            pad: 1,
+            relu_input: i > 0,
+        };
+        chain = conv2d_nhwc(&chain, w, bias, spec).unwrap();
+    }
+    let convs: Vec<StackConv> = params
+        .iter()
+        .zip(&ws)
+        .zip(&layers)
+        .map(|(((_, bias), w), l)| StackConv {
+            w,
+            b: bias,
+            stride: l.2,
+            pad: 1,
+        })
+        .collect();
+    let stacked = conv_stack_nhwc(&x, &convs).unwrap();
+    assert_eq!(stacked.dims(), chain.dims());
+    assert!(max_abs_diff(&stacked, &chain) < 1e-5);
+
+    let r = Tensor::from_vec(
+        rand_vec(&mut rng, chain.elem_count()),
+        chain.dims(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let g_chain = (chain * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let g_stack = (stacked * &r)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let mut checked = 0;
+    for v in params
+        .iter()
+        .flat_map(|(w, b)| [w.as_tensor(), b.as_tensor()])
+        .chain([x_nchw.as_tensor()])
+    {
+        let want = g_chain.get(v).expect("chain gradient");
+        let got = g_stack.get(v).expect("stack gradient");
+        assert!(
+            max_abs_diff(got, want) < 1e-4,
+            "gradient of {:?} differs",
+            v.dims()
+        );
+        checked += 1;
+    }
+    assert_eq!(checked, 7);
+
+    // Without gradients it is the plain chain; a kernel that does not fit is refused.
+    let plain = conv_stack_nhwc(
+        &x_nchw.as_tensor().detach().permute((0, 2, 3, 1)).unwrap(),
+        &convs,
+    );
+    assert!(plain.is_ok());
+    let bad = [convs[0], convs[2]];
+    let err = conv_stack_nhwc(&x, &bad).unwrap_err().to_string();
+    assert!(err.contains("layer 1"), "{err}");
 }

@@ -132,6 +132,7 @@ fn step_lr_matches_torch_step_lr() {
         lr0: 0.1,
         gamma: 0.5,
         step_size: 2,
+        start_epoch: 0,
     };
     let got: Vec<f64> = (0..5).map(|e| s.lr(e)).collect();
     for (g, w) in got.iter().zip([0.1, 0.1, 0.05, 0.05, 0.025]) {
@@ -141,6 +142,15 @@ fn step_lr_matches_torch_step_lr() {
         lr0: 0.01,
         gamma: 0.9,
         step_size: 1,
+        start_epoch: 0,
     };
     assert!((every.lr(3) - 0.01 * 0.729).abs() < 1e-12);
+    // A warm restart at epoch 45: the rate goes back to lr0 there and steps from it.
+    let restart = StepLr {
+        start_epoch: 45,
+        ..every
+    };
+    assert!((restart.lr(44) - 0.01).abs() < 1e-12);
+    assert!((restart.lr(45) - 0.01).abs() < 1e-12);
+    assert!((restart.lr(48) - 0.01 * 0.729).abs() < 1e-12);
 }

@@ -31,7 +31,7 @@ use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::conv::{Conv, ConvBackend};
-use crate::kernels::conv_out_size;
+use crate::kernels::{StackConv, conv_out_size, conv_stack_nhwc};
 
 /// Configuration of [`Compact`].
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -162,12 +162,22 @@ impl Compact {
         let feats = match self.config.backend {
             ConvBackend::Fast => {
                 // NHWC view, no copy. Each ReLU is fused into the next convolution's input;
-                // the last one runs on the small final map.
-                let mut x = xs.permute((0, 2, 3, 1))?;
-                for (i, c) in self.convs.iter().enumerate() {
-                    x = c.forward_nhwc(&x, i > 0)?;
-                }
-                x.relu()?.permute((0, 3, 1, 2))?
+                // the last one runs on the small final map. Training runs the whole chain as
+                // one op (see `kernels::conv_stack_nhwc`).
+                let ws = self
+                    .convs
+                    .iter()
+                    .map(Conv::weight_nhwc)
+                    .collect::<Result<Vec<_>>>()?;
+                let stack: Vec<StackConv> = self
+                    .convs
+                    .iter()
+                    .zip(&ws)
+                    .map(|(c, w)| c.stack_conv(w))
+                    .collect();
+                conv_stack_nhwc(&xs.permute((0, 2, 3, 1))?, &stack)?
+                    .relu()?
+                    .permute((0, 3, 1, 2))?
             }
             ConvBackend::Candle => {
                 let mut x = xs.clone();

@@ -4,7 +4,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use crate::kernels::{ConvSpec, conv2d_nhwc};
+use crate::kernels::{ConvSpec, StackConv, conv2d_nhwc};
 
 /// Which convolution implementation a model uses. Both give the same numbers (tested); they
 /// differ in speed and in activation layout.
@@ -59,10 +59,26 @@ impl Conv {
         })
     }
 
+    /// The kernel in the custom ops' `[K, K, Cin, Cout]` layout (a copy).
+    pub(crate) fn weight_nhwc(&self) -> Result<Tensor> {
+        self.weight.permute((2, 3, 1, 0))?.contiguous()
+    }
+
+    /// This layer in a [`crate::kernels::conv_stack_nhwc`], with `w` from
+    /// [`Conv::weight_nhwc`].
+    pub(crate) fn stack_conv<'a>(&'a self, w: &'a Tensor) -> StackConv<'a> {
+        StackConv {
+            w,
+            b: &self.bias,
+            stride: self.stride,
+            pad: self.pad,
+        }
+    }
+
     /// NHWC in, NHWC out (contiguous), via the custom ops: `conv(relu(x))` if `relu_input`,
     /// else `conv(x)`.
     pub(crate) fn forward_nhwc(&self, x: &Tensor, relu_input: bool) -> Result<Tensor> {
-        let w = self.weight.permute((2, 3, 1, 0))?.contiguous()?;
+        let w = self.weight_nhwc()?;
         conv2d_nhwc(
             x,
             &w,

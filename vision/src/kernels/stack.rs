@@ -1,0 +1,268 @@
+//! A chain of convolutions as one custom op, for training.
+//!
+//! Candle's backward pass adds every gradient it receives into its gradient store, and the
+//! store starts each entry as `zeros_like` of the tensor: for every activation between two
+//! layers that is an allocation, a zero fill and an add, three single-threaded passes over an
+//! activation-sized buffer. Over the `compact` network at 224x224, batch 16, those passes cost
+//! more than the convolutions' own backward work on some layers. [`conv_stack_nhwc`] runs the
+//! whole chain `conv -> ReLU -> conv -> ... -> conv` as one op: the activations between layers
+//! stay inside it (kept for the backward pass), and the backward pass walks the layers in
+//! reverse handing each input gradient straight to the layer below. The gradient store then
+//! sees only the input, the packed parameters and the output.
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor, bail};
+
+use super::{
+    ConvBwd, ConvSpec, Geom, View, contiguous, conv_forward, conv_out_size, conv2d_nhwc,
+    device_is_cpu, ensure_f32, f32_slice,
+};
+
+/// One convolution of [`conv_stack_nhwc`]: kernel `w` `[K, K, Cin, Cout]` (PyTorch's
+/// `[Cout, Cin, K, K]` permuted `(2, 3, 1, 0)`), bias `b` `[Cout]`.
+#[derive(Debug, Clone, Copy)]
+pub struct StackConv<'a> {
+    /// Kernel, `[K, K, Cin, Cout]`.
+    pub w: &'a Tensor,
+    /// Bias, `[Cout]`.
+    pub b: &'a Tensor,
+    /// Stride (both axes).
+    pub stride: usize,
+    /// Zero padding (both axes, both sides).
+    pub pad: usize,
+}
+
+/// `conv_n(relu(... conv_1(relu(conv_0(x)))))` on NHWC activations: the input of every layer
+/// but the first goes through a ReLU, the output of the last does not.
+///
+/// `x` is `[B, H, W, Cin]` (any strides). Returns `[B, Ho, Wo, Cout]` of the last layer,
+/// contiguous. Same numbers as chaining [`conv2d_nhwc`] (tested), differentiable in `x` and
+/// every kernel and bias. When nothing needs a gradient, on a non-CPU device, or for a single
+/// layer, it is exactly that chain; otherwise one op that keeps the intermediate activations
+/// (about one activation-sized buffer per layer) until the graph is dropped.
+pub fn conv_stack_nhwc(x: &Tensor, convs: &[StackConv]) -> candle_core::Result<Tensor> {
+    let tracked = x.track_op() || convs.iter().any(|c| c.w.track_op() || c.b.track_op());
+    if !tracked || convs.len() < 2 || !device_is_cpu(x) {
+        let mut y = x.clone();
+        for (i, c) in convs.iter().enumerate() {
+            let spec = ConvSpec {
+                stride: c.stride,
+                pad: c.pad,
+                relu_input: i > 0,
+            };
+            y = conv2d_nhwc(&y, c.w, c.b, spec)?;
+        }
+        return Ok(y);
+    }
+    ensure_f32(x)?;
+    let (b, mut h, mut w, mut cin) = x.dims4()?;
+    let mut layers = Vec::with_capacity(convs.len());
+    let mut parts = Vec::with_capacity(2 * convs.len());
+    let mut offset = 0;
+    for (i, c) in convs.iter().enumerate() {
+        let (k, k2, wcin, cout) = c.w.dims4()?;
+        if k != k2 || wcin != cin || c.b.dims1()? != cout {
+            bail!(
+                "conv_stack_nhwc: layer {i}: input with {cin} channels, w {:?}, b {:?} do not fit",
+                c.w.dims(),
+                c.b.dims()
+            );
+        }
+        if h + 2 * c.pad < k || w + 2 * c.pad < k {
+            bail!("conv_stack_nhwc: layer {i}: input {h}x{w} is smaller than the kernel {k}");
+        }
+        ensure_f32(c.w)?;
+        ensure_f32(c.b)?;
+        let g = Geom {
+            b,
+            h,
+            w,
+            cin,
+            ho: conv_out_size(h, k, c.stride, c.pad),
+            wo: conv_out_size(w, k, c.stride, c.pad),
+            k,
+            stride: c.stride,
+            pad: c.pad,
+        };
+        layers.push(StackLayer { g, cout, offset });
+        offset += g.kkc() * cout + cout;
+        parts.push(c.w.flatten_all()?);
+        parts.push(c.b.clone());
+        (h, w, cin) = (g.ho, g.wo, cout);
+    }
+    let params = Tensor::cat(&parts, 0)?;
+    x.apply_op2(
+        &params,
+        ConvStack {
+            layers: Arc::new(layers),
+            saved: Mutex::new(None),
+        },
+    )
+}
+
+#[derive(Debug, Clone, Copy)]
+struct StackLayer {
+    g: Geom,
+    cout: usize,
+    /// Start of this layer's `[w | b]` in the packed parameters.
+    offset: usize,
+}
+
+impl StackLayer {
+    fn weights<'a>(&self, params: &'a [f32]) -> (&'a [f32], &'a [f32]) {
+        let nw = self.g.kkc() * self.cout;
+        params[self.offset..self.offset + nw + self.cout].split_at(nw)
+    }
+
+    fn view(&self) -> View {
+        View {
+            off: 0,
+            sb: self.g.h * self.g.w * self.g.cin,
+            sh: self.g.w * self.g.cin,
+            sw: self.g.cin,
+            sc: 1,
+        }
+    }
+}
+
+/// Forward op: (x, packed parameters) -> output of the last layer.
+struct ConvStack {
+    layers: Arc<Vec<StackLayer>>,
+    /// Inputs of layers 1.. (outputs of layers ..n-1), saved by the forward pass.
+    saved: Mutex<Option<Arc<Vec<Vec<f32>>>>>,
+}
+
+impl CustomOp2 for ConvStack {
+    fn name(&self) -> &'static str {
+        "blimp-conv-stack-nhwc"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, "conv stack x")?;
+        let params = contiguous(s2, l2, "conv stack parameters")?;
+        let mut acts: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
+        for (i, l) in self.layers.iter().enumerate() {
+            let (wm, bias) = l.weights(params);
+            let y = match acts.last() {
+                None => conv_forward(x, View::of(l1)?, &l.g, false, wm, bias),
+                Some(prev) => conv_forward(prev, l.view(), &l.g, i > 0, wm, bias),
+            };
+            acts.push(y);
+        }
+        let out = acts.pop().unwrap_or_default();
+        let last = self.layers[self.layers.len() - 1];
+        *self.saved.lock().unwrap_or_else(|e| e.into_inner()) = Some(Arc::new(acts));
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((last.g.b, last.g.ho, last.g.wo, last.cout)),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        params: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let Some(saved) = self.saved.lock().unwrap_or_else(|e| e.into_inner()).clone() else {
+            bail!("conv stack: backward pass without a forward pass");
+        };
+        let need_gx = x.track_op();
+        let flat = x.apply_op3_no_bwd(
+            params,
+            &grad.contiguous()?,
+            &ConvStackBwd {
+                layers: self.layers.clone(),
+                saved,
+                need_gx,
+            },
+        )?;
+        let nx = if need_gx { x.elem_count() } else { 0 };
+        let gx = if need_gx {
+            Some(flat.narrow(0, 0, nx)?.reshape(x.shape())?)
+        } else {
+            None
+        };
+        let gp = flat.narrow(0, nx, params.elem_count())?;
+        Ok((gx, Some(gp)))
+    }
+}
+
+/// Backward op: (x, packed parameters, output gradient) -> `[gx (if need_gx) | g params]`.
+struct ConvStackBwd {
+    layers: Arc<Vec<StackLayer>>,
+    saved: Arc<Vec<Vec<f32>>>,
+    need_gx: bool,
+}
+
+impl CustomOp3 for ConvStackBwd {
+    fn name(&self) -> &'static str {
+        "blimp-conv-stack-nhwc-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, "conv stack x")?;
+        let params = contiguous(s2, l2, "conv stack parameters")?;
+        let gy = contiguous(s3, l3, "conv stack grad")?;
+        let last = self.layers[self.layers.len() - 1];
+        if l3.dims() != [last.g.b, last.g.ho, last.g.wo, last.cout] {
+            bail!(
+                "conv stack backward: grad {:?} does not fit the output",
+                l3.dims()
+            );
+        }
+        let mut gparams = vec![0f32; params.len()];
+        let mut g_out: Option<Vec<f32>> = None;
+        for (i, l) in self.layers.iter().enumerate().rev() {
+            let (wm, _) = l.weights(params);
+            let need = i > 0 || self.need_gx;
+            let bwd = ConvBwd {
+                k: l.g.k,
+                stride: l.g.stride,
+                pad: l.g.pad,
+                relu_input: i > 0,
+                need_gx: need,
+            };
+            let gy_i = g_out.as_deref().unwrap_or(gy);
+            let mut r = if i == 0 {
+                bwd.run(x, View::of(l1)?, wm, gy_i, &l.g, l.cout)
+            } else {
+                bwd.run(&self.saved[i - 1], l.view(), wm, gy_i, &l.g, l.cout)
+            };
+            let nx = if need {
+                l.g.b * l.g.h * l.g.w * l.g.cin
+            } else {
+                0
+            };
+            let n = r.len() - nx;
+            gparams[l.offset..l.offset + n].copy_from_slice(&r[nx..]);
+            r.truncate(nx);
+            g_out = Some(r);
+        }
+        let out = match (self.need_gx, g_out) {
+            (true, Some(mut gx)) => {
+                gx.extend_from_slice(&gparams);
+                gx
+            }
+            _ => gparams,
+        };
+        let n = out.len();
+        Ok((CpuStorage::F32(out), Shape::from(n)))
+    }
+}
