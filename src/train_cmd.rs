@@ -225,7 +225,11 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         .unwrap_or_else(crate::cnn::default_model_path);
     let net = crate::cnn::load_model(&model)?;
     let samples = SplitSamples::load(&args.data, &args.split)?;
-    let report = vision::evaluate(&net, &samples, 16, true)?;
+    let mut report = vision::evaluate(&net, &samples, 16, true)?;
+    let flagged = glitch_flags(&samples.samples);
+    let n_flagged = flagged.iter().filter(|f| **f).count();
+    report.add_subset("frames the glitch detector flags", |p| flagged[p.index]);
+    report.add_subset("frames it passes", |p| !flagged[p.index]);
     let files = vision::write_eval_report(&report, &args.out)?;
     println!(
         "{} images: x {:.2} cm, y {:.2} cm, 2D {:.2} cm (std {:.2}), heading {:.2} deg (std {:.2}); paper: 4.47, 4.56, 7.32 (6.49), 1.53 (3.72)",
@@ -237,10 +241,33 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         report.heading_deg.mean,
         report.heading_deg.std
     );
+    if let [bad, good] = report.subsets.as_slice() {
+        println!(
+            "{n_flagged} frames flagged as glitched (2D {:.2} cm, heading {:.2} deg); the other {}: 2D {:.2} cm, heading {:.2} deg",
+            bad.pos_cm.mean, bad.heading_deg.mean, good.n, good.pos_cm.mean, good.heading_deg.mean
+        );
+    }
     for f in files {
         println!("wrote {}", f.display());
     }
     Ok(())
+}
+
+/// Which samples [`crate::camera::GlitchDetector`] flags, looking at each session's frames in
+/// order (as a camera would deliver them).
+fn glitch_flags(samples: &[Sample]) -> Vec<bool> {
+    let mut detector = crate::camera::GlitchDetector::default();
+    let mut session: Option<&str> = None;
+    samples
+        .iter()
+        .map(|s| {
+            if session != Some(s.session.as_str()) {
+                detector = crate::camera::GlitchDetector::default();
+                session = Some(s.session.as_str());
+            }
+            detector.observe(&s.image).is_some()
+        })
+        .collect()
 }
 
 /// `blimp ablate` arguments.

@@ -138,6 +138,10 @@ pub struct EvalReport {
     pub heading_deg: ErrorStats,
     /// Per-session breakdown, sorted by session name.
     pub sessions: Vec<SessionReport>,
+    /// Named subsets of the test set (for example the frames a glitch detector flags), added
+    /// with [`EvalReport::add_subset`]; `session` holds the subset's name.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub subsets: Vec<SessionReport>,
     /// Batch size used.
     pub batch_size: usize,
     /// Network throughput (forward passes only), images/s.
@@ -271,6 +275,7 @@ fn report_from(
         pos_cm: col(Prediction::pos_err_m).scaled(100.0),
         heading_deg: col(Prediction::heading_err_deg),
         sessions,
+        subsets: Vec::new(),
         batch_size: batch,
         model_images_per_s: (n as f64 / model_secs.max(1e-9)) as f32,
         pipeline_images_per_s: (n as f64 / total_secs.max(1e-9)) as f32,
@@ -279,6 +284,27 @@ fn report_from(
 }
 
 impl EvalReport {
+    /// Adds the errors of the predictions `keep` selects as subset `name` (nothing if it
+    /// selects none).
+    pub fn add_subset(&mut self, name: &str, keep: impl Fn(&Prediction) -> bool) {
+        let ps: Vec<Prediction> = self
+            .predictions
+            .iter()
+            .filter(|p| keep(p))
+            .cloned()
+            .collect();
+        if ps.is_empty() {
+            return;
+        }
+        let (pos, head) = summarise_errors(&ps);
+        self.subsets.push(SessionReport {
+            session: name.to_string(),
+            n: ps.len(),
+            pos_cm: pos.scaled(100.0),
+            heading_deg: head,
+        });
+    }
+
     /// The report as Markdown (Table I layout, paper's numbers for comparison).
     pub fn to_markdown(&self) -> String {
         let mut s = String::new();
@@ -303,23 +329,31 @@ impl EvalReport {
         row(&mut s, "y", &self.y_cm, "cm", "4.56");
         row(&mut s, "2D position", &self.pos_cm, "cm", "7.32 / 6.49");
         row(&mut s, "heading", &self.heading_deg, "deg", "1.53 / 3.72");
-        let _ = writeln!(s, "\n## Per session\n");
-        let _ = writeln!(
-            s,
-            "| session | n | 2D mean (cm) | 2D median (cm) | heading mean (deg) | heading median (deg) |"
-        );
-        let _ = writeln!(s, "|---|---|---|---|---|---|");
-        for r in &self.sessions {
+        for (title, what, rows) in [
+            ("Per session", "session", &self.sessions),
+            ("Subsets", "subset", &self.subsets),
+        ] {
+            if rows.is_empty() {
+                continue;
+            }
+            let _ = writeln!(s, "\n## {title}\n");
             let _ = writeln!(
                 s,
-                "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} |",
-                r.session,
-                r.n,
-                r.pos_cm.mean,
-                r.pos_cm.median,
-                r.heading_deg.mean,
-                r.heading_deg.median
+                "| {what} | n | 2D mean (cm) | 2D median (cm) | heading mean (deg) | heading median (deg) |"
             );
+            let _ = writeln!(s, "|---|---|---|---|---|---|");
+            for r in rows {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} |",
+                    r.session,
+                    r.n,
+                    r.pos_cm.mean,
+                    r.pos_cm.median,
+                    r.heading_deg.mean,
+                    r.heading_deg.median
+                );
+            }
         }
         let _ = writeln!(
             s,

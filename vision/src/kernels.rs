@@ -21,6 +21,10 @@
 //! images in the backward pass; each tile is one single-threaded `gemm` call (the crate Candle
 //! itself uses, with AVX2/AVX-512 kernels).
 //!
+//! For training, [`conv_stack_nhwc`] runs a whole chain `conv -> ReLU -> ... -> conv` as one
+//! op, so that Candle's gradient store never sees the activations between the layers (it would
+//! zero-fill and add every one of them; see the `stack` module).
+//!
 //! The input of [`conv2d_nhwc`] may be any strided view (for example an NCHW tensor viewed as
 //! NHWC with `permute((0, 2, 3, 1))`); im2col reads it through its strides, so the first layer
 //! needs no layout copy. Outputs are contiguous NHWC.

@@ -209,8 +209,20 @@ fn evaluation_reports_and_ablation_maps_are_written() {
     .unwrap();
     let net = vision::load(&out, &Device::Cpu).unwrap();
 
-    let report = vision::evaluate(&net, &test, 8, false).unwrap();
+    let mut report = vision::evaluate(&net, &test, 8, false).unwrap();
     assert_eq!(report.n, 20);
+    report.add_subset("first five", |p| p.index < 5);
+    report.add_subset("none", |_| false);
+    assert_eq!(report.subsets.len(), 1, "an empty subset is left out");
+    let five = &report.subsets[0];
+    let mean5 = report.predictions[..5]
+        .iter()
+        .map(|p| p.pos_err_m())
+        .sum::<f32>()
+        * 100.0
+        / 5.0;
+    assert_eq!(five.n, 5);
+    assert!((five.pos_cm.mean - mean5).abs() < 1e-3);
     assert_eq!(
         report
             .sessions
@@ -233,7 +245,9 @@ fn evaluation_reports_and_ablation_maps_are_written() {
     }
     let md = std::fs::read_to_string(dir.path().join("eval/eval.md")).unwrap();
     assert!(
-        md.contains("| 2D position (cm) |") && md.contains("| s2 | 8 |"),
+        md.contains("| 2D position (cm) |")
+            && md.contains("| s2 | 8 |")
+            && md.contains("| first five | 5 |"),
         "{md}"
     );
     let json: serde_json::Value =
