@@ -110,10 +110,32 @@ pub struct TrainArgs {
     /// Continue from the checkpoint an earlier run wrote next to `--out`.
     #[arg(long)]
     pub resume: bool,
+    /// Where to train: `cpu` or `cuda[:N]` (a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+/// `cpu`, `cuda` or `cuda:N` as a Candle device.
+pub fn parse_device(s: &str) -> anyhow::Result<candle_core::Device> {
+    let ordinal = match s {
+        "cpu" => return Ok(candle_core::Device::Cpu),
+        "cuda" => 0,
+        _ => match s.strip_prefix("cuda:").map(str::parse::<usize>) {
+            Some(Ok(n)) => n,
+            _ => anyhow::bail!("unknown device {s:?} (cpu, cuda, cuda:N)"),
+        },
+    };
+    if !cfg!(feature = "cuda") {
+        anyhow::bail!(
+            "device {s:?}: this blimp was built without CUDA (rebuild with `--features cuda`)"
+        );
+    }
+    candle_core::Device::new_cuda(ordinal).with_context(|| format!("opening CUDA device {ordinal}"))
 }
 
 /// Trains a model.
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
+    let device = parse_device(&args.device)?;
     let train = SplitSamples::load(&args.data, "train")?;
     let val = SplitSamples::load(&args.data, "test")?;
     let architecture = match args.arch.as_str() {
@@ -166,6 +188,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         progress: true,
         on_epoch: Some(&mut on_epoch),
         augment: (args.glitches > 0.0).then_some(&glitches as &vision::AugmentFn),
+        device,
         ..TrainHooks::default()
     };
     let report = vision::train(config, &train, &val, &args.out, hooks)?;
@@ -215,6 +238,9 @@ pub struct EvalArgs {
     /// Split to evaluate.
     #[arg(long, default_value = "test")]
     pub split: String,
+    /// Where to run the network: `cpu` or `cuda[:N]` (a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 /// Evaluates a model: the paper's Table I plus medians, p95, per-session rows, throughput.
@@ -223,7 +249,9 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         .model
         .clone()
         .unwrap_or_else(crate::cnn::default_model_path);
-    let net = crate::cnn::load_model(&model)?;
+    let device = parse_device(&args.device)?;
+    let net = vision::LocNet::load(&model, &device)
+        .with_context(|| format!("loading model {}", model.display()))?;
     let samples = SplitSamples::load(&args.data, &args.split)?;
     let mut report = vision::evaluate(&net, &samples, 16, true)?;
     let flagged = glitch_flags(&samples.samples);
@@ -332,7 +360,20 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::glitch_augmentation;
+    use super::{glitch_augmentation, parse_device};
+
+    #[test]
+    fn devices_parse_or_say_what_is_wrong() {
+        assert!(parse_device("cpu").expect("cpu").is_cpu());
+        for bad in ["gpu", "cuda:x", "cuda:"] {
+            let e = parse_device(bad).expect_err(bad).to_string();
+            assert!(e.contains("unknown device"), "{e}");
+        }
+        if !cfg!(feature = "cuda") {
+            let e = parse_device("cuda:1").expect_err("no CUDA").to_string();
+            assert!(e.contains("--features cuda"), "{e}");
+        }
+    }
     use rand::SeedableRng;
 
     fn picture() -> sim::render::RgbImage {
