@@ -189,7 +189,6 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         on_epoch: Some(&mut on_epoch),
         augment: (args.glitches > 0.0).then_some(&glitches as &vision::AugmentFn),
         device,
-        ..TrainHooks::default()
     };
     let report = vision::train(config, &train, &val, &args.out, hooks)?;
     println!(
