@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Compiles blimp with Candle's CUDA backend (`--features cuda`): Candle's CUDA kernels with
-# nvcc, the vision crate as a library, and a type check of every crate and target. No GPU is
+# nvcc (its build script) and a check of every crate and target with the feature. No GPU is
 # needed, only the CUDA compiler: nvcc from $CUDA_HOME or PATH if there is one, otherwise
 # NVIDIA's CUDA 13.0 compiler wheels from PyPI, installed into target/cuda-venv. Linking an
 # executable also needs the CUDA driver and runtime libraries (libcuda, libcudart, libcublas,
@@ -30,7 +30,6 @@ export CUDA_COMPUTE_CAP="${CUDA_COMPUTE_CAP:-90}"
 nvcc --version | tail -1
 echo "== cargo build --release --features cuda (compute capability $CUDA_COMPUTE_CAP)"
 export CARGO_TARGET_DIR=target/cuda
-cargo build --release -p vision --features cuda --lib
 cargo check --release --workspace --all-targets --features cuda
 if [ -n "${CUDA_LINK:-}" ]; then
   # Where the CUDA libraries are installed: the executables too.
