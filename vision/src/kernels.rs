@@ -520,6 +520,16 @@ impl ConvBwd {
         });
         if let (Some(gxb), true) = (gxb, self.relu_input) {
             // d relu(x) / dx = [x > 0]
+            if v.sc == 1 && v.sw == g.cin && v.sh == g.w * g.cin {
+                // Contiguous image: one vectorisable pass.
+                let xb = &x[v.off + bi * v.sb..][..gxb.len()];
+                for (d, s) in gxb.iter_mut().zip(xb) {
+                    if *s <= 0.0 {
+                        *d = 0.0;
+                    }
+                }
+                return;
+            }
             for yy in 0..g.h {
                 for xx in 0..g.w {
                     let base = v.off + bi * v.sb + yy * v.sh + xx * v.sw;
