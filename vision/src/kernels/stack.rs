@@ -3,8 +3,9 @@
 //! Candle's backward pass adds every gradient it receives into its gradient store, and the
 //! store starts each entry as `zeros_like` of the tensor: for every activation between two
 //! layers that is an allocation, a zero fill and an add, three single-threaded passes over an
-//! activation-sized buffer. Over the `compact` network at 224x224, batch 16, those passes cost
-//! more than the convolutions' own backward work on some layers. [`conv_stack_nhwc`] runs the
+//! activation-sized buffer. For the `compact` network at 224x224, batch 16, those passes alone
+//! measured about 22 ms on this 2-core machine, against about 55 ms for the whole backward
+//! pass of a training step (BENCHMARKS.md). [`conv_stack_nhwc`] runs the
 //! whole chain `conv -> ReLU -> conv -> ... -> conv` as one op: the activations between layers
 //! stay inside it (kept for the backward pass), and the backward pass walks the layers in
 //! reverse handing each input gradient straight to the layer below. The gradient store then
