@@ -224,6 +224,7 @@ fn gcs_endpoints(given: Vec<EndpointSpec>) -> anyhow::Result<Vec<EndpointSpec>> 
 }
 
 fn main() -> ExitCode {
+    vision::kernels::retain_large_allocations();
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(

@@ -736,6 +736,23 @@ impl CustomOp2 for MaxPool2Grad {
     }
 }
 
+/// Makes glibc keep freed buffers of up to 32 MB in the heap instead of unmapping them (and
+/// keep up to 256 MB of free heap). A training step allocates and frees activation- and
+/// gradient-sized buffers by the dozen; by default each one over 128 kB is a fresh mapping,
+/// paid for with page faults, zeroing and TLB-shootdown interrupts on every core — a quarter
+/// of a training step of the shipped network on two cores (BENCHMARKS.md). Process-wide, so
+/// for programs to call at start-up; a no-op where the C library is not glibc.
+pub fn retain_large_allocations() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    #[allow(unsafe_code)]
+    // SAFETY: mallopt only changes allocator tunables; it is thread-safe and any values are
+    // valid (it returns 0 for ones it rejects, which leaves the defaults).
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
+    }
+}
+
 /// Checks that `t` is f32 (the only dtype the custom ops support).
 pub(crate) fn ensure_f32(t: &Tensor) -> candle_core::Result<()> {
     if t.dtype() != DType::F32 {
