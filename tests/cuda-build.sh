@@ -28,7 +28,7 @@ if [ -n "${CUDA_HOME:-}" ]; then
 fi
 export CUDA_COMPUTE_CAP="${CUDA_COMPUTE_CAP:-90}"
 nvcc --version | tail -1
-echo "== cargo build --release --features cuda (compute capability $CUDA_COMPUTE_CAP)"
+echo "== cargo check --release --workspace --all-targets --features cuda (compute capability $CUDA_COMPUTE_CAP)"
 export CARGO_TARGET_DIR=target/cuda
 cargo check --release --workspace --all-targets --features cuda
 if [ -n "${CUDA_LINK:-}" ]; then
