@@ -26,8 +26,12 @@ pub fn default_model_path() -> std::path::PathBuf {
 
 /// Loads a model file for CPU inference.
 pub fn load_model(path: &Path) -> anyhow::Result<vision::LocNet> {
-    vision::LocNet::load(path, &candle_core::Device::Cpu)
-        .with_context(|| format!("loading model {}", path.display()))
+    load_model_on(path, &candle_core::Device::Cpu)
+}
+
+/// Loads a model file for inference on `device`.
+pub fn load_model_on(path: &Path, device: &candle_core::Device) -> anyhow::Result<vision::LocNet> {
+    vision::LocNet::load(path, device).with_context(|| format!("loading model {}", path.display()))
 }
 
 /// The network's fix for one camera image (resized to the model's input if need be); `None`

@@ -249,12 +249,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(crate::cnn::default_model_path);
     let device = parse_device(&args.device)?;
-    let net = vision::LocNet::load(&model, &device)
-        .with_context(|| format!("loading model {}", model.display()))?;
+    let net = crate::cnn::load_model_on(&model, &device)?;
     let samples = SplitSamples::load(&args.data, &args.split)?;
     let mut report = vision::evaluate(&net, &samples, 16, true)?;
     let flagged = glitch_flags(&samples.samples);
-    let n_flagged = flagged.iter().filter(|f| **f).count();
     report.add_subset("frames the glitch detector flags", |p| flagged[p.index]);
     report.add_subset("frames it passes", |p| !flagged[p.index]);
     let files = vision::write_eval_report(&report, &args.out)?;
@@ -270,8 +268,13 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     );
     if let [bad, good] = report.subsets.as_slice() {
         println!(
-            "{n_flagged} frames flagged as glitched (2D {:.2} cm, heading {:.2} deg); the other {}: 2D {:.2} cm, heading {:.2} deg",
-            bad.pos_cm.mean, bad.heading_deg.mean, good.n, good.pos_cm.mean, good.heading_deg.mean
+            "{} frames flagged as glitched (2D {:.2} cm, heading {:.2} deg); the other {}: 2D {:.2} cm, heading {:.2} deg",
+            bad.n,
+            bad.pos_cm.mean,
+            bad.heading_deg.mean,
+            good.n,
+            good.pos_cm.mean,
+            good.heading_deg.mean
         );
     }
     for f in files {
@@ -360,6 +363,7 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::{glitch_augmentation, parse_device};
+    use rand::SeedableRng;
 
     #[test]
     fn devices_parse_or_say_what_is_wrong() {
@@ -373,7 +377,6 @@ mod tests {
             assert!(e.contains("--features cuda"), "{e}");
         }
     }
-    use rand::SeedableRng;
 
     fn picture() -> sim::render::RgbImage {
         sim::render::RgbImage::from_fn(64, 48, |x, y| {

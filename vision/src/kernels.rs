@@ -95,6 +95,10 @@ impl Geom {
     fn tiles(&self) -> usize {
         self.pixels().div_ceil(self.tile())
     }
+    /// The padded input is at least as large as the kernel.
+    fn kernel_fits(&self) -> bool {
+        self.h + 2 * self.pad >= self.k && self.w + 2 * self.pad >= self.k
+    }
 }
 
 /// A 4-D strided view `[B, H, W, C]` over a slice.
@@ -380,7 +384,7 @@ impl CustomOp3 for ConvFwd {
         let bias = contiguous(s3, l3, "conv2d b")?;
         let cout = l2.dims()[3];
         let g = geom(l1.dims(), self.k, self.spec.stride, self.spec.pad);
-        if g.h + 2 * g.pad < g.k || g.w + 2 * g.pad < g.k {
+        if !g.kernel_fits() {
             bail!(
                 "conv2d: input {}x{} is smaller than the kernel {}",
                 g.h,
@@ -543,45 +547,7 @@ impl ConvBwd {
             }
         }
     }
-}
 
-impl CustomOp3 for ConvBwd {
-    fn name(&self) -> &'static str {
-        "blimp-conv2d-nhwc-backward"
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, "conv2d x")?;
-        let v = View::of(l1)?;
-        let wm = contiguous(s2, l2, "conv2d w")?;
-        let gy = contiguous(s3, l3, "conv2d grad")?;
-        let cout = l2.dims()[3];
-        let g = geom(l1.dims(), self.k, self.stride, self.pad);
-        if l3.dims() != [g.b, g.ho, g.wo, cout] {
-            bail!("conv2d backward: grad {:?} does not fit {:?}", l3.dims(), g);
-        }
-        Ok((
-            CpuStorage::F32(self.run(x, v, wm, gy, &g, cout)),
-            Shape::from(
-                if self.need_gx {
-                    g.b * g.h * g.w * g.cin
-                } else {
-                    0
-                } + g.kkc() * cout
-                    + cout,
-            ),
-        ))
-    }
-}
-
-impl ConvBwd {
     /// All images: `[gx (if need_gx) | gw | gb]`.
     fn run(&self, x: &[f32], v: View, wm: &[f32], gy: &[f32], g: &Geom, cout: usize) -> Vec<f32> {
         let g = *g;
@@ -621,6 +587,34 @@ impl ConvBwd {
         };
         acc_out.copy_from_slice(&acc);
         out
+    }
+}
+
+impl CustomOp3 for ConvBwd {
+    fn name(&self) -> &'static str {
+        "blimp-conv2d-nhwc-backward"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, "conv2d x")?;
+        let v = View::of(l1)?;
+        let wm = contiguous(s2, l2, "conv2d w")?;
+        let gy = contiguous(s3, l3, "conv2d grad")?;
+        let cout = l2.dims()[3];
+        let g = geom(l1.dims(), self.k, self.stride, self.pad);
+        if l3.dims() != [g.b, g.ho, g.wo, cout] {
+            bail!("conv2d backward: grad {:?} does not fit {:?}", l3.dims(), g);
+        }
+        let out = self.run(x, v, wm, gy, &g, cout);
+        let n = out.len();
+        Ok((CpuStorage::F32(out), Shape::from(n)))
     }
 }
 

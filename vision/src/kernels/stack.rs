@@ -16,8 +16,8 @@ use std::sync::{Arc, Mutex};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor, bail};
 
 use super::{
-    ConvBwd, ConvSpec, Geom, View, contiguous, conv_forward, conv_out_size, conv2d_nhwc,
-    device_is_cpu, ensure_f32, f32_slice,
+    ConvBwd, ConvSpec, Geom, View, contiguous, conv_forward, conv2d_nhwc, device_is_cpu,
+    ensure_f32, f32_slice, geom,
 };
 
 /// One convolution of [`conv_stack_nhwc`]: kernel `w` `[K, K, Cin, Cout]` (PyTorch's
@@ -70,22 +70,12 @@ pub fn conv_stack_nhwc(x: &Tensor, convs: &[StackConv]) -> candle_core::Result<T
                 c.b.dims()
             );
         }
-        if h + 2 * c.pad < k || w + 2 * c.pad < k {
+        let g = geom(&[b, h, w, cin], k, c.stride, c.pad);
+        if !g.kernel_fits() {
             bail!("conv_stack_nhwc: layer {i}: input {h}x{w} is smaller than the kernel {k}");
         }
         ensure_f32(c.w)?;
         ensure_f32(c.b)?;
-        let g = Geom {
-            b,
-            h,
-            w,
-            cin,
-            ho: conv_out_size(h, k, c.stride, c.pad),
-            wo: conv_out_size(w, k, c.stride, c.pad),
-            k,
-            stride: c.stride,
-            pad: c.pad,
-        };
         layers.push(StackLayer { g, cout, offset });
         offset += g.kkc() * cout + cout;
         parts.push(c.w.flatten_all()?);
