@@ -3,12 +3,15 @@
 //! VISION_POSITION_ESTIMATE) received on a MAVLink endpoint, interpolated to the frame's
 //! timestamp.
 //!
-//! Clocks: truth poses are stamped with their arrival time on this host (Unix time), frames with
-//! their capture time on this host (see [`crate::camera`]), so no clock needs syncing with the
-//! motion-capture system; the link's latency (a few ms on a LAN) is the error. A frame is paired
-//! when a truth pose arrived at most `--tolerance` before it and another at most `--tolerance`
-//! after it (linear interpolation, yaw along the shorter arc); otherwise it is dropped and
-//! counted. The frames are written in the dataset format of the `dataset` crate, one split and
+//! Clocks: frames carry their capture time on this host (Unix time, see [`crate::camera`]); truth
+//! poses carry the motion-capture system's own timestamp (`time_usec` / `usec`, Unix or boot
+//! time), which [`SenderClock`] maps onto this host's clock by the smallest arrival-minus-sent
+//! offset of the last [`CLOCK_WINDOW_S`] seconds. No clock needs syncing, and a pose that waited
+//! in the socket while the recorder was busy (writing an image, descheduled) keeps the time it was
+//! sent: the error is the link's least latency (well under a millisecond on a LAN), not its
+//! jitter. A message without a timestamp (0) is stamped on arrival. A frame is paired when a truth
+//! pose was sent at most `--tolerance` before it and another at most `--tolerance` after it
+//! (linear interpolation, yaw along the shorter arc); otherwise it is dropped and counted. The frames are written in the dataset format of the `dataset` crate, one split and
 //! one session per recording.
 
 use std::collections::VecDeque;
@@ -65,10 +68,10 @@ pub struct RecordArgs {
     pub quiet: bool,
 }
 
-/// One motion-capture pose and when it arrived.
+/// One motion-capture pose and when it was sent.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TruthSample {
-    /// Arrival time, s.
+    /// Time on the sender's clock, s (see [`SenderClock`]).
     pub t_s: f64,
     /// The pose.
     pub pose: Pose,
@@ -85,7 +88,98 @@ pub enum Pairing {
     NoTruth,
 }
 
-/// Recent truth poses, in arrival order.
+/// How long the arrival-minus-sent offsets are remembered, s: long enough to hold a message that
+/// crossed the link without waiting, short enough that two clocks' drift (tens of ppm) stays far
+/// below a millisecond.
+pub const CLOCK_WINDOW_S: f64 = 10.0;
+
+/// A jump of the sender's clock, s, beyond which its earlier timestamps are forgotten (the
+/// motion-capture system restarted or its clock was set).
+const CLOCK_JUMP_S: f64 = 1.0;
+
+/// Maps a sender's timestamps onto this host's clock (sans-IO: both times are arguments).
+///
+/// Each message's `arrival - sent` is the clocks' offset plus that message's latency; the smallest
+/// over a sliding window is the offset plus the least latency, so `sent + offset` stamps a message
+/// that waited in a buffer with the time it left the sender. Clock drift between the hosts is
+/// followed as old offsets leave the window.
+#[derive(Clone, Debug)]
+pub struct SenderClock {
+    window_s: f64,
+    /// (arrival s, offset s), offsets strictly increasing: the front is the window's minimum.
+    offsets: VecDeque<(f64, f64)>,
+    last_sent_s: Option<f64>,
+}
+
+/// What [`SenderClock::observe`] found.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Observed {
+    /// The message's time on the sender's clock, s.
+    pub sent_s: f64,
+    /// The sender's clock jumped (by more than a second): times before this are on another clock.
+    pub jumped: bool,
+}
+
+impl SenderClock {
+    /// A clock remembering offsets for `window_s` seconds.
+    pub fn new(window_s: f64) -> Self {
+        Self {
+            window_s,
+            offsets: VecDeque::new(),
+            last_sent_s: None,
+        }
+    }
+
+    /// Host time minus sender time, s, if any message carried a time.
+    pub fn offset_s(&self) -> Option<f64> {
+        self.offsets.front().map(|&(_, o)| o)
+    }
+
+    /// A message that arrived at `arrival_s` (host clock), sent at `sent_s` (sender clock; `None`
+    /// when it carries no time: it is taken as sent on arrival).
+    pub fn observe(&mut self, sent_s: Option<f64>, arrival_s: f64) -> Observed {
+        let Some(sent_s) = sent_s.filter(|t| t.is_finite()) else {
+            return Observed {
+                sent_s: self.to_sender(arrival_s),
+                jumped: false,
+            };
+        };
+        let offset_s = arrival_s - sent_s;
+        let went_back = self
+            .last_sent_s
+            .is_some_and(|last| sent_s < last - CLOCK_JUMP_S);
+        let went_ahead = self
+            .offset_s()
+            .is_some_and(|min| offset_s < min - CLOCK_JUMP_S);
+        let jumped = went_back || went_ahead;
+        if jumped {
+            self.offsets.clear();
+        }
+        self.last_sent_s = Some(match self.last_sent_s {
+            Some(last) if !jumped => last.max(sent_s),
+            _ => sent_s,
+        });
+        while self.offsets.back().is_some_and(|&(_, o)| o >= offset_s) {
+            self.offsets.pop_back();
+        }
+        self.offsets.push_back((arrival_s, offset_s));
+        while self
+            .offsets
+            .front()
+            .is_some_and(|&(t, _)| t < arrival_s - self.window_s)
+        {
+            self.offsets.pop_front();
+        }
+        Observed { sent_s, jumped }
+    }
+
+    /// A host time on the sender's clock (unchanged until a message carried a time).
+    pub fn to_sender(&self, host_s: f64) -> f64 {
+        host_s - self.offset_s().unwrap_or(0.0)
+    }
+}
+
+/// Recent truth poses, in time order.
 #[derive(Clone, Debug, Default)]
 pub struct TruthBuffer {
     samples: VecDeque<TruthSample>,
@@ -110,6 +204,11 @@ impl TruthBuffer {
             .rposition(|x| x.t_s <= s.t_s)
             .map_or(0, |i| i + 1);
         self.samples.insert(at, s);
+    }
+
+    /// Forgets every pose.
+    pub fn clear(&mut self) {
+        self.samples.clear();
     }
 
     /// Forgets poses older than `t_s`, keeping the last one before it.
@@ -206,6 +305,16 @@ pub fn truth_pose(msg: &MavMessage) -> Option<Pose> {
     }
 }
 
+/// The sender's timestamp of a motion-capture message, s: `None` when it is 0 (not set).
+pub fn truth_time_s(msg: &MavMessage) -> Option<f64> {
+    let usec = match msg {
+        MavMessage::ATT_POS_MOCAP(m) => m.time_usec,
+        MavMessage::VISION_POSITION_ESTIMATE(m) => m.usec,
+        _ => 0,
+    };
+    (usec != 0).then(|| usec as f64 * 1e-6)
+}
+
 fn finite(p: Pose) -> Option<Pose> {
     let all = p
         .position_ned_m
@@ -283,6 +392,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
 
     let mut stats = RecordStats::default();
     let mut truth = TruthBuffer::default();
+    let mut clock = SenderClock::new(CLOCK_WINDOW_S);
     let mut pending: VecDeque<Frame> = VecDeque::new();
     let mut writer: Option<(SplitWriter, ImageInfo)> = None;
     let mut raw = Vec::new();
@@ -301,7 +411,17 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
                 && let Some(pose) = truth_pose(&msg)
             {
                 stats.truth_poses += 1;
-                truth.push(TruthSample { t_s: now, pose });
+                let seen = clock.observe(truth_time_s(&msg), now);
+                if seen.jumped {
+                    tracing::warn!(
+                        "the motion-capture clock jumped; its earlier poses are dropped"
+                    );
+                    truth.clear();
+                }
+                truth.push(TruthSample {
+                    t_s: seen.sent_s,
+                    pose,
+                });
                 if let Some(h) = &pose_handle
                     && let Ok(mut p) = h.lock()
                 {
@@ -327,9 +447,9 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
                 }
             }
         }
-        let now = unix_now_s();
+        let now = clock.to_sender(unix_now_s());
         while let Some(frame) = pending.front() {
-            match truth.pair(frame.timestamp_s, args.tolerance, now) {
+            match truth.pair(clock.to_sender(frame.timestamp_s), args.tolerance, now) {
                 Pairing::Pending => break,
                 Pairing::NoTruth => {
                     stats.dropped_no_truth += 1;
@@ -370,7 +490,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
             }
         }
         if let Some(f) = pending.front() {
-            truth.prune(f.timestamp_s - args.tolerance);
+            truth.prune(clock.to_sender(f.timestamp_s) - args.tolerance);
         } else {
             truth.prune(now - args.tolerance);
         }
@@ -579,6 +699,54 @@ mod tests {
     }
 
     #[test]
+    fn a_pose_that_waited_in_the_socket_keeps_the_time_it_was_sent() {
+        // The sender's clock runs 1000 s behind this host's; the link takes 1 ms, and the recorder
+        // is busy for 80 ms, then reads the eight poses (100 Hz) that waited meanwhile.
+        let mut c = SenderClock::new(CLOCK_WINDOW_S);
+        assert_eq!(c.to_sender(5.0), 5.0, "no offset before the first time");
+        for i in 0..10 {
+            let sent = f64::from(i) * 0.01;
+            let seen = c.observe(Some(sent), sent + 1000.001);
+            assert_eq!(seen.sent_s, sent);
+        }
+        for i in 10..18 {
+            let sent = f64::from(i) * 0.01;
+            let seen = c.observe(Some(sent), 0.18 + 1000.001);
+            assert!((seen.sent_s - sent).abs() < 1e-12 && !seen.jumped);
+        }
+        assert!((c.offset_s().expect("offset") - 1000.001).abs() < 1e-9);
+        assert!((c.to_sender(1000.101) - 0.1).abs() < 1e-9);
+        // A first message that waited is corrected by the ones that follow.
+        let mut late = SenderClock::new(CLOCK_WINDOW_S);
+        late.observe(Some(0.0), 0.08);
+        late.observe(Some(0.01), 0.081);
+        assert!((late.offset_s().expect("offset") - 0.071).abs() < 1e-9);
+        late.observe(Some(0.02), 0.0205);
+        assert!((late.offset_s().expect("offset") - 0.0005).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_offset_follows_drift_and_forgets_a_jumped_clock() {
+        let mut c = SenderClock::new(1.0);
+        c.observe(Some(0.0), 0.001);
+        // Every later message is 2 ms slower (drift, a longer route): the old minimum expires.
+        for i in 1..=30 {
+            c.observe(Some(f64::from(i) * 0.1), f64::from(i) * 0.1 + 0.003);
+        }
+        assert!((c.offset_s().expect("offset") - 0.003).abs() < 1e-9);
+        // The motion-capture system restarts with a boot-time clock.
+        let seen = c.observe(Some(0.5), 3.2);
+        assert!(seen.jumped && (c.offset_s().expect("offset") - 2.7).abs() < 1e-9);
+        // Its clock is set ahead by an hour.
+        assert!(c.observe(Some(3600.6), 3.3).jumped);
+        assert!(!c.observe(Some(3600.7), 3.4).jumped);
+        // A message without a time is taken as sent on arrival.
+        let none = c.observe(None, 3.5);
+        assert!((none.sent_s - (3.5 - c.offset_s().expect("offset"))).abs() < 1e-9);
+        assert!(!none.jumped);
+    }
+
+    #[test]
     fn mocap_messages_become_poses() {
         let yaw = 0.7f64;
         let q = [(yaw / 2.0).cos() as f32, 0.0, 0.0, (yaw / 2.0).sin() as f32];
@@ -607,6 +775,12 @@ mod tests {
         let p = truth_pose(&v).expect("pose");
         assert_eq!(p.position_ned_m, [1.0, 2.0, -1.0]);
         assert!((p.yaw_rad + 2.0).abs() < 1e-6);
+        assert_eq!(truth_time_s(&v), None, "usec 0: no time");
+        let stamped = MavMessage::ATT_POS_MOCAP(ATT_POS_MOCAP_DATA {
+            time_usec: 1_700_000_000_250_000,
+            ..Default::default()
+        });
+        assert_eq!(truth_time_s(&stamped), Some(1_700_000_000.25));
         let zero = MavMessage::ATT_POS_MOCAP(ATT_POS_MOCAP_DATA::default());
         assert!(
             truth_pose(&zero).is_none(),

@@ -103,9 +103,10 @@ def test_record_pairs_frames_with_interpolated_mocap(tmp_path):
         assert t > last_t
         last_t = t
         ex, ey, ez, eyaw = truth_at(t, t0)
-        # Arrival-time stamping on the loopback: a few ms of latency, so a few mm and mrad.
-        assert abs(x - ex) < 0.01 and abs(y - ey) < 0.01 and abs(z - ez) < 1e-4, (r, ex, ey)
-        assert abs(math.atan2(math.sin(yaw - eyaw), math.cos(yaw - eyaw))) < 0.03, (r, eyaw)
+        # The poses carry the sender's time (time_usec), so even one that waited while the recorder
+        # was busy is placed where it was sent (the bound is 15 ms of motion).
+        assert abs(x - ex) < 0.003 and abs(y - ey) < 0.003 and abs(z - ez) < 1e-4, (r, ex, ey)
+        assert abs(math.atan2(math.sin(yaw - eyaw), math.cos(yaw - eyaw))) < 0.015, (r, eyaw)
         assert r[8] == "0"
 
     inspect = subprocess.run([str(blimp_bin()), "dataset", "--inspect", str(out)], capture_output=True, text=True, timeout=60)
