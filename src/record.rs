@@ -312,7 +312,7 @@ pub fn truth_time_s(msg: &MavMessage) -> Option<f64> {
         MavMessage::VISION_POSITION_ESTIMATE(m) => m.usec,
         _ => 0,
     };
-    (usec != 0).then(|| usec as f64 * 1e-6)
+    (usec != 0).then_some(usec as f64 * 1e-6)
 }
 
 fn finite(p: Pose) -> Option<Pose> {
