@@ -53,6 +53,8 @@ enum Command {
     Eval(blimp::train_cmd::EvalArgs),
     /// Occlusion sensitivity: slide a black patch over test images (the paper's Fig. 5).
     Ablate(blimp::train_cmd::AblateArgs),
+    /// Average the weights of models or checkpoints of one run (checkpoint averaging).
+    Average(blimp::train_cmd::AverageArgs),
     /// Show or convert mission files (QGroundControl .plan, QGC WPL 110).
     Mission(blimp::mission_cmd::MissionArgs),
     /// Watch every blimp on the Zenoh network (mode, pose, mission, rates), optionally
@@ -393,5 +395,6 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Train(args) => blimp::train_cmd::train(&args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => blimp::train_cmd::eval(&args).map(|()| ExitCode::SUCCESS),
         Command::Ablate(args) => blimp::train_cmd::ablate(&args).map(|()| ExitCode::SUCCESS),
+        Command::Average(args) => blimp::train_cmd::average(&args).map(|()| ExitCode::SUCCESS),
     }
 }

@@ -124,6 +124,14 @@ pub enum ModelFileProblem {
     /// A tensor in the file is not used by the architecture.
     #[error("tensor `{0}` is not part of the architecture (wrong architecture or config?)")]
     UnexpectedTensor(String),
+    /// A file to average with others is of another model.
+    #[error("cannot be averaged with {first}: its {what} differs")]
+    NotAveragable {
+        /// The first file of the average.
+        first: PathBuf,
+        /// What differs (architecture and config, normalisation).
+        what: &'static str,
+    },
     /// The input size in the metadata does not fit the tensors.
     #[error("input size {h}x{w} in the metadata does not fit the weights: {reason}")]
     WrongInputSize {

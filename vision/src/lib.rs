@@ -47,7 +47,7 @@ pub use bench::{InferenceTiming, TrainStepTiming, bench_inference, bench_train_s
 pub use data::{AugmentFn, ColourJitter, InMemorySamples, Sample, Samples};
 pub use error::{ModelFileProblem, Result, VisionError};
 pub use eval::{ErrorStats, EvalReport, Prediction, SessionReport, evaluate, write_eval_report};
-pub use modelfile::{FORMAT, load, load_state_dict, load_torchvision_vgg16, save};
+pub use modelfile::{FORMAT, average, load, load_state_dict, load_torchvision_vgg16, save};
 pub use models::{
     Architecture, Compact, CompactConfig, ConvBackend, LocNet, ModelSpec, Normalisation, Pose2,
     Provenance, Vgg16, Vgg16Config, VggHead, adaptive_avg_pool2d, images_to_tensor,

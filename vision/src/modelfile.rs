@@ -197,6 +197,74 @@ pub fn load(path: &Path, device: &Device) -> Result<LocNet> {
     from_tensors(path, raw.spec, &raw.tensors, device, false)
 }
 
+/// Averages the weights of model files (or training checkpoints) of one architecture: checkpoint
+/// averaging, e.g. of a run's last epochs at a small learning rate, which lands nearer the middle
+/// of the minimum the run was circling than any one of them (no batch-norm statistics to
+/// recompute: neither architecture has batch norm). Every file is checked like [`load`] and must
+/// have the first one's architecture, config and normalisation. The result keeps the first file's
+/// provenance, its `training` metadata becoming `{"average_of": [file names], "training": ...}`.
+pub fn average(paths: &[&Path], device: &Device) -> Result<LocNet> {
+    let Some((first, rest)) = paths.split_first() else {
+        return Err(VisionError::Config("nothing to average".into()));
+    };
+    let mut net = load(first, &Device::Cpu)?;
+    let mut sums: Vec<(String, Tensor)> = net
+        .named_vars()
+        .into_iter()
+        .map(|(n, v)| (n, v.as_tensor().to_dtype(DType::F64)))
+        .map(|(n, t)| t.map(|t| (n, t)))
+        .collect::<candle_core::Result<_>>()?;
+    for path in rest {
+        let other = load(path, &Device::Cpu)?;
+        let differs = |what| {
+            VisionError::model_file(
+                *path,
+                P::NotAveragable {
+                    first: first.to_path_buf(),
+                    what,
+                },
+            )
+        };
+        if other.spec().architecture != net.spec().architecture {
+            return Err(differs("architecture or config"));
+        }
+        if other.spec().normalisation != net.spec().normalisation {
+            return Err(differs("normalisation"));
+        }
+        for ((name, sum), (other_name, var)) in sums.iter_mut().zip(other.named_vars()) {
+            debug_assert_eq!(*name, other_name, "same architecture, same sorted names");
+            *sum = (&*sum + var.as_tensor().to_dtype(DType::F64)?)?;
+        }
+    }
+    let n = paths.len() as f64;
+    for ((_, sum), (_, var)) in sums.iter().zip(net.named_vars()) {
+        var.set(&(sum / n)?.to_dtype(DType::F32)?)?;
+    }
+    let names: Vec<String> = paths
+        .iter()
+        .map(|p| {
+            p.file_name()
+                .map_or_else(|| p.display().to_string(), |f| f.to_string_lossy().into())
+        })
+        .collect();
+    let mut provenance = net.spec().provenance.clone();
+    let training = serde_json::from_str::<serde_json::Value>(&provenance.training)
+        .unwrap_or(serde_json::Value::String(provenance.training.clone()));
+    provenance.training =
+        serde_json::json!({ "average_of": names, "training": training }).to_string();
+    net.set_provenance(provenance);
+    if device.is_cpu() {
+        Ok(net)
+    } else {
+        let raw: HashMap<String, Tensor> = net
+            .named_vars()
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().clone()))
+            .collect();
+        from_tensors(first, net.spec().clone(), &raw, device, false)
+    }
+}
+
 /// Builds a network for `spec` and fills it from `tensors`, checking names and shapes.
 /// With `allow_missing_head`, classifier tensors that are absent or of another shape keep their
 /// fresh initialisation (to fine-tune from ImageNet weights).

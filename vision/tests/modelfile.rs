@@ -202,3 +202,81 @@ fn unexpected_tensor_and_garbage_files_are_rejected() {
     let missing = vision::load(&dir.path().join("nope.safetensors"), &Device::Cpu).unwrap_err();
     assert!(matches!(missing, VisionError::Io { .. }), "{missing}");
 }
+
+#[test]
+fn average_is_the_mean_of_each_weight_and_refuses_other_models() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = small_net().spec().clone();
+    let nets: Vec<LocNet> = (0..3)
+        .map(|seed| LocNet::new(spec.clone(), &Device::Cpu, seed).unwrap())
+        .collect();
+    let paths: Vec<_> = (0..3)
+        .map(|i| dir.path().join(format!("m{i}.safetensors")))
+        .collect();
+    for (n, p) in nets.iter().zip(&paths) {
+        vision::save(n, p).unwrap();
+    }
+    // The second one as a training checkpoint: its optimiser tensors are not weights.
+    rewrite(&paths[1], &paths[1], |t, _| {
+        t.insert(
+            "optim.momentum.head.weight".into(),
+            Tensor::ones((4, 8 * 8 * 8), candle_core::DType::F32, &Device::Cpu).unwrap(),
+        );
+    });
+    let refs: Vec<&Path> = paths.iter().map(|p| p.as_path()).collect();
+    let avg = vision::average(&refs, &Device::Cpu).unwrap();
+    for (name, var) in avg.named_vars() {
+        let got: Vec<f32> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let parts: Vec<Vec<f32>> = nets
+            .iter()
+            .map(|n| {
+                let v = n
+                    .named_vars()
+                    .into_iter()
+                    .find(|(k, _)| *k == name)
+                    .unwrap()
+                    .1;
+                v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()
+            })
+            .collect();
+        assert_ne!(
+            parts[0], parts[1],
+            "{name}: the seeds give different weights"
+        );
+        for (i, g) in got.iter().enumerate() {
+            let mean = (parts[0][i] + parts[1][i] + parts[2][i]) / 3.0;
+            assert!((g - mean).abs() <= 1e-6, "{name}[{i}]: {g} vs {mean}");
+        }
+    }
+    let training: serde_json::Value =
+        serde_json::from_str(&avg.spec().provenance.training).unwrap();
+    assert_eq!(training["average_of"][2], "m2.safetensors");
+    assert_eq!(training["training"]["epochs"], 1);
+    assert_eq!(avg.spec().architecture, spec.architecture);
+
+    let mut other = spec.clone();
+    other.normalisation.mean = [0.0; 3];
+    let odd = dir.path().join("odd.safetensors");
+    vision::save(&LocNet::new(other, &Device::Cpu, 0).unwrap(), &odd).unwrap();
+    match vision::average(&[&paths[0], &odd], &Device::Cpu) {
+        Err(VisionError::ModelFile {
+            path,
+            problem: ModelFileProblem::NotAveragable { what, .. },
+        }) => {
+            assert_eq!(path, odd);
+            assert_eq!(what, "normalisation");
+        }
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+    let mut wider = spec;
+    wider.architecture = Architecture::Compact(CompactConfig {
+        widths: vec![4, 16],
+        hidden: 0,
+        input_hw: [32, 32],
+        ..Default::default()
+    });
+    vision::save(&LocNet::new(wider, &Device::Cpu, 0).unwrap(), &odd).unwrap();
+    let e = vision::average(&[&paths[0], &odd], &Device::Cpu).unwrap_err();
+    assert!(e.to_string().contains("architecture or config"), "{e}");
+    assert!(vision::average(&[], &Device::Cpu).is_err());
+}
