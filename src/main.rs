@@ -238,10 +238,27 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             ExitCode::FAILURE
         }
     }
+}
+
+/// `e` and its causes, `a: b: c`, leaving out a cause its parent's message already ends with
+/// (library errors that print their source as well as returning it).
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let s = cause.to_string();
+        if !s.is_empty() && out.ends_with(&s) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&s);
+    }
+    out
 }
 
 fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
@@ -396,5 +413,37 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Eval(args) => blimp::train_cmd::eval(&args).map(|()| ExitCode::SUCCESS),
         Command::Ablate(args) => blimp::train_cmd::ablate(&args).map(|()| ExitCode::SUCCESS),
         Command::Average(args) => blimp::train_cmd::average(&args).map(|()| ExitCode::SUCCESS),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::error_chain;
+
+    #[test]
+    fn a_cause_already_in_its_parents_message_is_printed_once() {
+        #[derive(Debug)]
+        struct Io {
+            path: String,
+            source: std::io::Error,
+        }
+        impl std::fmt::Display for Io {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                write!(f, "{}: {}", self.path, self.source)
+            }
+        }
+        impl std::error::Error for Io {
+            fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+                Some(&self.source)
+            }
+        }
+        let e = anyhow::Error::new(Io {
+            path: "/x".into(),
+            source: std::io::Error::other("gone"),
+        })
+        .context("loading");
+        assert_eq!(error_chain(&e), "loading: /x: gone");
+        let plain = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(error_chain(&plain), "outer: inner");
     }
 }
