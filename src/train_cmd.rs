@@ -110,9 +110,19 @@ pub struct TrainArgs {
     /// Continue from the checkpoint an earlier run wrote next to `--out`.
     #[arg(long)]
     pub resume: bool,
+    /// Keep a copy of the checkpoint after every epoch N (1-based, as the progress shows),
+    /// `<out>.epochNNN.ckpt.safetensors` (about twice the model's size each), for
+    /// `blimp average`.
+    #[arg(long)]
+    pub keep_epochs: bool,
     /// Where to train: `cpu` or `cuda[:N]` (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: String,
+}
+
+/// Where `--keep-epochs` keeps the checkpoint of 1-based epoch `n` of model file `out`.
+pub fn epoch_checkpoint_path(out: &Path, n: usize) -> PathBuf {
+    out.with_extension(format!("epoch{n:03}.ckpt.safetensors"))
 }
 
 /// `cpu`, `cuda` or `cuda:N` as a Candle device.
@@ -183,7 +193,16 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         args.glitches
     );
     let glitches = glitch_augmentation(args.glitches);
-    let mut on_epoch = |e: &vision::EpochStats| eprintln!("{e:?}");
+    let ckpt = vision::checkpoint_path(&args.out);
+    let mut on_epoch = |e: &vision::EpochStats| {
+        eprintln!("{e:?}");
+        if args.keep_epochs {
+            let kept = epoch_checkpoint_path(&args.out, e.epoch + 1);
+            if let Err(err) = std::fs::copy(&ckpt, &kept) {
+                eprintln!("warning: could not keep {}: {err}", kept.display());
+            }
+        }
+    };
     let hooks = TrainHooks {
         progress: true,
         on_epoch: Some(&mut on_epoch),

@@ -190,3 +190,96 @@ fn sim_flies_a_plan_file() {
         "{stdout}"
     );
 }
+
+#[test]
+fn train_keeps_each_epoch_and_average_writes_a_model_eval_loads() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = dir.path().join("data");
+    let run = |args: &[&str]| {
+        let out = blimp().args(args).output().expect("run");
+        let text = format!(
+            "{}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        (out.status.success(), text)
+    };
+    let d = data.to_str().expect("utf-8 path");
+    let (ok, text) = run(&[
+        "dataset",
+        "--out",
+        d,
+        "--width",
+        "32",
+        "--height",
+        "32",
+        "--train",
+        "24",
+        "--test",
+        "8",
+        "--train-sessions",
+        "2",
+        "--test-sessions",
+        "1",
+        "--seed",
+        "3",
+    ]);
+    assert!(ok, "{text}");
+    let model = dir.path().join("m.safetensors");
+    let m = model.to_str().expect("utf-8 path");
+    let (ok, text) = run(&[
+        "train",
+        "--data",
+        d,
+        "--out",
+        m,
+        "--epochs",
+        "2",
+        "--input",
+        "32",
+        "--widths",
+        "4,8",
+        "--hidden",
+        "0",
+        "--keep-epochs",
+    ]);
+    assert!(ok, "{text}");
+    let kept: Vec<_> = (1..=2)
+        .map(|n| dir.path().join(format!("m.epoch{n:03}.ckpt.safetensors")))
+        .collect();
+    for k in &kept {
+        assert!(k.is_file(), "{} missing: {text}", k.display());
+    }
+    assert!(!dir.path().join("m.epoch003.ckpt.safetensors").exists());
+    let avg = dir.path().join("avg.safetensors");
+    let (ok, text) = run(&[
+        "average",
+        "--out",
+        avg.to_str().expect("utf-8 path"),
+        kept[0].to_str().expect("utf-8 path"),
+        kept[1].to_str().expect("utf-8 path"),
+    ]);
+    assert!(ok && text.contains("the mean of 2 models"), "{text}");
+    let report = dir.path().join("eval");
+    let (ok, text) = run(&[
+        "eval",
+        "--data",
+        d,
+        "--model",
+        avg.to_str().expect("utf-8 path"),
+        "--out",
+        report.to_str().expect("utf-8 path"),
+    ]);
+    assert!(ok && text.contains("8 images"), "{text}");
+    // One input only, or the output among the inputs: refused.
+    let (ok, text) = run(&["average", "--out", m, m]);
+    assert!(!ok, "{text}");
+    let (ok, text) = run(&[
+        "average",
+        "--out",
+        m,
+        m,
+        kept[0].to_str().expect("utf-8 path"),
+    ]);
+    assert!(!ok && text.contains("is one of the inputs"), "{text}");
+}
