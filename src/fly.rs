@@ -28,7 +28,9 @@ use serde::Serialize;
 use crate::bridge::{Bridge, BridgeOptions, LocalizationInput};
 use crate::camera::{CameraSpec, GlitchStats, unix_now_s};
 use crate::localization::LocalizationFix;
-use crate::record::{Pairing, TruthBuffer, TruthSample, truth_pose};
+use crate::record::{
+    CLOCK_WINDOW_S, Pairing, SenderClock, TruthBuffer, TruthSample, truth_pose, truth_time_s,
+};
 use crate::report::{FlightLog, Sample, Stat, TableII};
 use crate::sitl::CONTROL_RATE_HZ;
 
@@ -233,6 +235,8 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
     let mut last_step = start;
     let mut frames: Vec<RawFrame> = Vec::new();
     let mut truth = TruthBuffer::default();
+    // The motion-capture timestamps on this host's clock (see `record`).
+    let mut truth_clock = SenderClock::new(CLOCK_WINDOW_S);
     // Published estimates waiting for the truth around their time.
     let mut pending: std::collections::VecDeque<(f64, Sample)> = Default::default();
     let mut log = FlightLog::default();
@@ -291,7 +295,17 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
                 if let Ok((_, msg)) = f.decode()
                     && let Some(pose) = truth_pose(&msg)
                 {
-                    truth.push(TruthSample { t_s: t, pose });
+                    let seen = truth_clock.observe(truth_time_s(&msg), t);
+                    if seen.jumped {
+                        tracing::warn!(
+                            "the motion-capture clock jumped; its earlier poses dropped"
+                        );
+                        truth.clear();
+                    }
+                    truth.push(TruthSample {
+                        t_s: seen.sent_s,
+                        pose,
+                    });
                 }
             }
         }
@@ -376,9 +390,9 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
                 controls: out.controls,
             };
             pending.push_back((unix_now_s(), sample));
-            let now_unix = unix_now_s();
+            let now_unix = truth_clock.to_sender(unix_now_s());
             while let Some((t, s)) = pending.front().copied() {
-                match truth.pair(t, opts.truth_tolerance_s, now_unix) {
+                match truth.pair(truth_clock.to_sender(t), opts.truth_tolerance_s, now_unix) {
                     Pairing::Pending => break,
                     Pairing::NoTruth => unpaired += 1,
                     Pairing::Paired(p) => {
