@@ -28,9 +28,7 @@ use serde::Serialize;
 use crate::bridge::{Bridge, BridgeOptions, LocalizationInput};
 use crate::camera::{CameraSpec, GlitchStats, unix_now_s};
 use crate::localization::LocalizationFix;
-use crate::record::{
-    CLOCK_WINDOW_S, Pairing, SenderClock, TruthBuffer, TruthSample, truth_pose, truth_time_s,
-};
+use crate::record::{Pairing, TruthTrack};
 use crate::report::{FlightLog, Sample, Stat, TableII};
 use crate::sitl::CONTROL_RATE_HZ;
 
@@ -234,9 +232,7 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
     let mut next_tick = start;
     let mut last_step = start;
     let mut frames: Vec<RawFrame> = Vec::new();
-    let mut truth = TruthBuffer::default();
-    // The motion-capture timestamps on this host's clock (see `record`).
-    let mut truth_clock = SenderClock::new(CLOCK_WINDOW_S);
+    let mut truth = TruthTrack::default();
     // Published estimates waiting for the truth around their time.
     let mut pending: std::collections::VecDeque<(f64, Sample)> = Default::default();
     let mut log = FlightLog::default();
@@ -292,20 +288,8 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
             }
             let t = unix_now_s();
             for f in &frames {
-                if let Ok((_, msg)) = f.decode()
-                    && let Some(pose) = truth_pose(&msg)
-                {
-                    let seen = truth_clock.observe(truth_time_s(&msg), t);
-                    if seen.jumped {
-                        tracing::warn!(
-                            "the motion-capture clock jumped; its earlier poses dropped"
-                        );
-                        truth.clear();
-                    }
-                    truth.push(TruthSample {
-                        t_s: seen.sent_s,
-                        pose,
-                    });
+                if let Ok((_, msg)) = f.decode() {
+                    truth.receive(&msg, t);
                 }
             }
         }
@@ -390,9 +374,9 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
                 controls: out.controls,
             };
             pending.push_back((unix_now_s(), sample));
-            let now_unix = truth_clock.to_sender(unix_now_s());
+            let now_unix = unix_now_s();
             while let Some((t, s)) = pending.front().copied() {
-                match truth.pair(truth_clock.to_sender(t), opts.truth_tolerance_s, now_unix) {
+                match truth.pair(t, opts.truth_tolerance_s, now_unix) {
                     Pairing::Pending => break,
                     Pairing::NoTruth => unpaired += 1,
                     Pairing::Paired(p) => {

@@ -179,6 +179,52 @@ impl SenderClock {
     }
 }
 
+/// Motion-capture poses as they arrive, kept on the sender's clock by a [`SenderClock`]: every
+/// time in and out is a host time.
+#[derive(Clone, Debug)]
+pub struct TruthTrack {
+    clock: SenderClock,
+    buffer: TruthBuffer,
+}
+
+impl Default for TruthTrack {
+    fn default() -> Self {
+        Self {
+            clock: SenderClock::new(CLOCK_WINDOW_S),
+            buffer: TruthBuffer::default(),
+        }
+    }
+}
+
+impl TruthTrack {
+    /// Keeps the pose `msg` carries, if any (see [`truth_pose`]), received at `arrival_s`.
+    pub fn receive(&mut self, msg: &MavMessage, arrival_s: f64) -> Option<Pose> {
+        let pose = truth_pose(msg)?;
+        let seen = self.clock.observe(truth_time_s(msg), arrival_s);
+        if seen.jumped {
+            tracing::warn!("the motion-capture clock jumped; its earlier poses are dropped");
+            self.buffer.clear();
+        }
+        self.buffer.push(TruthSample {
+            t_s: seen.sent_s,
+            pose,
+        });
+        Some(pose)
+    }
+
+    /// [`TruthBuffer::pair`] at host times.
+    pub fn pair(&self, t_s: f64, tolerance_s: f64, now_s: f64) -> Pairing {
+        let c = &self.clock;
+        self.buffer
+            .pair(c.to_sender(t_s), tolerance_s, c.to_sender(now_s))
+    }
+
+    /// [`TruthBuffer::prune`] at a host time.
+    pub fn prune(&mut self, t_s: f64) {
+        self.buffer.prune(self.clock.to_sender(t_s));
+    }
+}
+
 /// Recent truth poses, in time order.
 #[derive(Clone, Debug, Default)]
 pub struct TruthBuffer {
@@ -391,8 +437,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
     });
 
     let mut stats = RecordStats::default();
-    let mut truth = TruthBuffer::default();
-    let mut clock = SenderClock::new(CLOCK_WINDOW_S);
+    let mut truth = TruthTrack::default();
     let mut pending: VecDeque<Frame> = VecDeque::new();
     let mut writer: Option<(SplitWriter, ImageInfo)> = None;
     let mut raw = Vec::new();
@@ -408,20 +453,9 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
         let now = unix_now_s();
         for f in &raw {
             if let Ok((_, msg)) = f.decode()
-                && let Some(pose) = truth_pose(&msg)
+                && let Some(pose) = truth.receive(&msg, now)
             {
                 stats.truth_poses += 1;
-                let seen = clock.observe(truth_time_s(&msg), now);
-                if seen.jumped {
-                    tracing::warn!(
-                        "the motion-capture clock jumped; its earlier poses are dropped"
-                    );
-                    truth.clear();
-                }
-                truth.push(TruthSample {
-                    t_s: seen.sent_s,
-                    pose,
-                });
                 if let Some(h) = &pose_handle
                     && let Ok(mut p) = h.lock()
                 {
@@ -447,9 +481,9 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
                 }
             }
         }
-        let now = clock.to_sender(unix_now_s());
+        let now = unix_now_s();
         while let Some(frame) = pending.front() {
-            match truth.pair(clock.to_sender(frame.timestamp_s), args.tolerance, now) {
+            match truth.pair(frame.timestamp_s, args.tolerance, now) {
                 Pairing::Pending => break,
                 Pairing::NoTruth => {
                     stats.dropped_no_truth += 1;
@@ -490,7 +524,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
             }
         }
         if let Some(f) = pending.front() {
-            truth.prune(clock.to_sender(f.timestamp_s) - args.tolerance);
+            truth.prune(f.timestamp_s - args.tolerance);
         } else {
             truth.prune(now - args.tolerance);
         }
@@ -723,6 +757,44 @@ mod tests {
         assert!((late.offset_s().expect("offset") - 0.071).abs() < 1e-9);
         late.observe(Some(0.02), 0.0205);
         assert!((late.offset_s().expect("offset") - 0.0005).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_track_pairs_host_times_with_poses_placed_by_their_send_time() {
+        // Sent at 100 Hz from a clock 5 s behind this host's, x = t (sender time); read in two
+        // batches, the second 60 ms late.
+        let msg = |sent_s: f64| {
+            MavMessage::ATT_POS_MOCAP(ATT_POS_MOCAP_DATA {
+                time_usec: (sent_s * 1e6).round() as u64,
+                q: [1.0, 0.0, 0.0, 0.0],
+                x: sent_s as f32,
+                ..Default::default()
+            })
+        };
+        let mut track = TruthTrack::default();
+        for i in 1..=5 {
+            let sent = 100.0 + f64::from(i) * 0.01;
+            assert!(track.receive(&msg(sent), sent + 5.0005).is_some());
+        }
+        for i in 6..=10 {
+            track.receive(&msg(100.0 + f64::from(i) * 0.01), 100.16 + 5.0);
+        }
+        assert!(
+            track
+                .receive(&MavMessage::HEARTBEAT(Default::default()), 105.2)
+                .is_none()
+        );
+        // A frame at host time 105.0825 was taken at sender time 100.082.
+        let Pairing::Paired(p) = track.pair(105.0825, 0.05, 105.2) else {
+            panic!("paired")
+        };
+        assert!(
+            (p.position_ned_m[0] - 100.082).abs() < 1e-4,
+            "{:?}",
+            p.position_ned_m
+        );
+        track.prune(105.09);
+        assert_eq!(track.pair(105.02, 0.005, 105.2), Pairing::NoTruth);
     }
 
     #[test]
