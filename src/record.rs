@@ -11,8 +11,9 @@
 //! sent: the error is the link's least latency (well under a millisecond on a LAN), not its
 //! jitter. A message without a timestamp (0) is stamped on arrival. A frame is paired when a truth
 //! pose was sent at most `--tolerance` before it and another at most `--tolerance` after it
-//! (linear interpolation, yaw along the shorter arc); otherwise it is dropped and counted. The frames are written in the dataset format of the `dataset` crate, one split and
-//! one session per recording.
+//! (linear interpolation, yaw along the shorter arc); otherwise it is dropped and counted. The
+//! frames are written in the dataset format of the `dataset` crate, one split and one session per
+//! recording.
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
