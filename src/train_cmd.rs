@@ -110,6 +110,13 @@ pub struct TrainArgs {
     /// Continue from the checkpoint an earlier run wrote next to `--out`.
     #[arg(long)]
     pub resume: bool,
+    /// Start from the weights of this model file (or checkpoint) instead of a fresh
+    /// initialisation: fine-tuning, e.g. the shipped model on a dataset recorded in your room.
+    /// The network is the file's (so no `--arch`, `--widths`, `--strides`, `--hidden` or
+    /// `--input`); the momentum starts at zero and epochs count from 1. Not with `--resume`
+    /// (which continues a checkpoint of `--out`).
+    #[arg(long, conflicts_with_all = ["resume", "arch", "widths", "strides", "hidden", "input"])]
+    pub init: Option<PathBuf>,
     /// Keep a copy of the checkpoint after every epoch N (1-based, as the progress shows),
     /// `<out>.epochNNN.ckpt.safetensors` (about twice the model's size each), for
     /// `blimp average`.
@@ -148,22 +155,13 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
     let train = SplitSamples::load(&args.data, "train")?;
     let val = SplitSamples::load(&args.data, "test")?;
-    let architecture = match args.arch.as_str() {
-        "compact" => Architecture::Compact(CompactConfig {
-            widths: args
-                .widths
-                .clone()
-                .unwrap_or_else(|| CompactConfig::default().widths),
-            strides: args.strides.clone(),
-            hidden: args.hidden,
-            input_hw: [args.input, args.input],
-            ..CompactConfig::default()
-        }),
-        "vgg16" => Architecture::Vgg16(vision::Vgg16Config {
-            input_hw: [args.input, args.input],
-            ..vision::Vgg16Config::default()
-        }),
-        other => anyhow::bail!("unknown architecture {other:?} (compact, vgg16)"),
+    let architecture = match &args.init {
+        Some(path) => vision::load(path, &candle_core::Device::Cpu)
+            .with_context(|| format!("reading --init {}", path.display()))?
+            .spec()
+            .architecture
+            .clone(),
+        None => architecture(args)?,
     };
     let mut config = TrainConfig {
         architecture,
@@ -178,6 +176,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
             saturation: 0.2,
         }),
         resume: args.resume.then(|| vision::checkpoint_path(&args.out)),
+        init: args.init.clone(),
         dataset: args.data.display().to_string(),
         room: "sim default room".into(),
         ..TrainConfig::default()
@@ -217,6 +216,27 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     );
     println!("training curve: {}", report.curve_png.display());
     Ok(())
+}
+
+/// The network `blimp train`'s architecture options describe.
+fn architecture(args: &TrainArgs) -> anyhow::Result<Architecture> {
+    Ok(match args.arch.as_str() {
+        "compact" => Architecture::Compact(CompactConfig {
+            widths: args
+                .widths
+                .clone()
+                .unwrap_or_else(|| CompactConfig::default().widths),
+            strides: args.strides.clone(),
+            hidden: args.hidden,
+            input_hw: [args.input, args.input],
+            ..CompactConfig::default()
+        }),
+        "vgg16" => Architecture::Vgg16(vision::Vgg16Config {
+            input_hw: [args.input, args.input],
+            ..vision::Vgg16Config::default()
+        }),
+        other => anyhow::bail!("unknown architecture {other:?} (compact, vgg16)"),
+    })
 }
 
 /// Augmentation that gives a fraction `rate` of images one of the renderer's glitches (tear,

@@ -192,7 +192,7 @@ fn sim_flies_a_plan_file() {
 }
 
 #[test]
-fn train_keeps_each_epoch_and_average_writes_a_model_eval_loads() {
+fn train_keeps_each_epoch_average_writes_a_model_eval_loads_and_init_fine_tunes() {
     let dir = tempfile::tempdir().expect("tempdir");
     let data = dir.path().join("data");
     let run = |args: &[&str]| {
@@ -271,6 +271,25 @@ fn train_keeps_each_epoch_and_average_writes_a_model_eval_loads() {
         report.to_str().expect("utf-8 path"),
     ]);
     assert!(ok && text.contains("8 images"), "{text}");
+    // Fine-tuning the average: the network comes from the file, so no architecture options
+    // (the default input of 128 px and hidden layer of 256 would not fit it)...
+    let tuned = dir.path().join("tuned.safetensors");
+    let t = tuned.to_str().expect("utf-8 path");
+    let a = avg.to_str().expect("utf-8 path");
+    let fine_tune = [
+        "train", "--data", d, "--out", t, "--epochs", "1", "--init", a,
+    ];
+    let (ok, text) = run(&fine_tune);
+    assert!(ok && text.contains("best epoch 0"), "{text}");
+    assert!(
+        vision::load(&tuned, &candle_core::Device::Cpu).is_ok(),
+        "{text}"
+    );
+    // ...and asking for one, or for a resume as well, is refused before anything is read
+    for extra in [&["--widths", "4,8"][..], &["--resume"]] {
+        let (ok, text) = run(&[&fine_tune[..], extra].concat());
+        assert!(!ok && text.contains("cannot be used with"), "{text}");
+    }
     // One input only, or the output among the inputs: refused.
     let (ok, text) = run(&["average", "--out", m, m]);
     assert!(!ok, "{text}");

@@ -51,6 +51,11 @@ pub struct TrainConfig {
     pub colour_jitter: Option<ColourJitter>,
     /// Continue from this checkpoint (written by an earlier run with the same settings).
     pub resume: Option<PathBuf>,
+    /// Start from the weights of this model file or checkpoint instead of a fresh
+    /// initialisation (fine-tuning, e.g. the shipped model on a recorded room): its architecture
+    /// and normalisation must be the configuration's; the optimiser's momentum starts at zero and
+    /// epochs count from 0. Not with `resume`.
+    pub init: Option<PathBuf>,
     /// Name of the training data set, stored with the model.
     pub dataset: String,
     /// Room (scene) of the training data, stored with the model.
@@ -71,6 +76,7 @@ impl Default for TrainConfig {
             seed: 0,
             colour_jitter: None,
             resume: None,
+            init: None,
             dataset: String::new(),
             room: String::new(),
         }
@@ -168,6 +174,11 @@ pub fn train(
             "batch_size and epochs must be at least 1".into(),
         ));
     }
+    if config.resume.is_some() && config.init.is_some() {
+        return Err(VisionError::Config(
+            "resume continues a checkpoint and init starts from a model's weights: give one".into(),
+        ));
+    }
     let device = hooks.device.clone();
     let settings = serde_json::to_string(&TrainConfig {
         resume: None,
@@ -190,13 +201,16 @@ pub fn train(
     };
     let ckpt = checkpoint_path(out);
 
-    let (net, mut opt, mut history, mut best) = match &config.resume {
-        None => {
-            let net = LocNet::new(spec, &device, config.seed)?;
+    let (net, mut opt, mut history, mut best) = match (&config.resume, &config.init) {
+        (Some(path), _) => resume(path, spec, &config, &device)?,
+        (None, init) => {
+            let net = match init {
+                None => LocNet::new(spec, &device, config.seed)?,
+                Some(path) => init_from(path, spec, &device)?,
+            };
             let opt = SgdMomentum::new(net.named_vars(), config.sgd)?;
             (net, opt, Vec::new(), None)
         }
-        Some(path) => resume(path, spec, &config, &device)?,
     };
     let start_epoch = history.len();
 
@@ -388,6 +402,34 @@ fn save_checkpoint(
         .map(|(n, t)| (format!("{OPTIM_PREFIX}momentum.{n}"), t))
         .collect();
     modelfile::save_with(net, path, meta, bufs)
+}
+
+/// The network of model file (or checkpoint) `path`, which must be `spec`'s architecture and
+/// normalisation, with `spec`'s provenance.
+fn init_from(path: &Path, spec: ModelSpec, device: &Device) -> Result<LocNet> {
+    let raw = modelfile::read(path)?;
+    for (what, same) in [
+        ("architecture", raw.spec.architecture == spec.architecture),
+        (
+            "normalisation",
+            raw.spec.normalisation == spec.normalisation,
+        ),
+    ] {
+        if !same {
+            return Err(VisionError::Config(format!(
+                "cannot start from {}: its {what} is not the configuration's ({:?} / {:?} there, \
+                 {:?} / {:?} asked for)",
+                path.display(),
+                raw.spec.architecture,
+                raw.spec.normalisation,
+                spec.architecture,
+                spec.normalisation
+            )));
+        }
+    }
+    let mut net = modelfile::from_tensors(path, raw.spec, &raw.tensors, device, false)?;
+    net.set_provenance(spec.provenance);
+    Ok(net)
 }
 
 type Resumed = (LocNet, SgdMomentum, Vec<EpochStats>, Option<(usize, f32)>);

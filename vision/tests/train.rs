@@ -193,6 +193,74 @@ fn resume_refuses_a_different_architecture() {
 }
 
 #[test]
+fn init_starts_from_a_models_weights_and_refuses_another_network() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, val) = (synthetic(64, 1, "a"), synthetic(16, 2, "b"));
+    let base = dir.path().join("base.safetensors");
+    let trained = vision::train(config(3), &train, &val, &base, TrainHooks::default()).unwrap();
+
+    // GIVEN a run started from the trained model with a learning rate of zero
+    let frozen = |init: Option<std::path::PathBuf>| TrainConfig {
+        sgd: SgdParams {
+            lr: 0.0,
+            ..Default::default()
+        },
+        init,
+        ..config(1)
+    };
+    let tuned = dir.path().join("tuned.safetensors");
+    let run = vision::train(
+        frozen(Some(base.clone())),
+        &train,
+        &val,
+        &tuned,
+        TrainHooks::default(),
+    )
+    .unwrap();
+    // THEN its model is the trained one, weight for weight, and validates as well as it did,
+    // with a history that starts at epoch 0 and a provenance that names the starting point
+    assert_eq!(weights(&tuned), weights(&base));
+    assert_eq!(run.epochs.len(), 1);
+    let best = trained.epochs[trained.best_epoch].val_loss.unwrap();
+    assert!((run.epochs[0].val_loss.unwrap() - best).abs() < 1e-5);
+    let training = vision::load(&tuned, &Device::Cpu)
+        .unwrap()
+        .spec()
+        .provenance
+        .training
+        .clone();
+    assert!(training.contains("base.safetensors"), "{training}");
+    // while the same run from a fresh initialisation is not
+    let fresh = dir.path().join("fresh.safetensors");
+    vision::train(frozen(None), &train, &val, &fresh, TrainHooks::default()).unwrap();
+    assert_ne!(weights(&fresh), weights(&base));
+
+    // WHEN the model is another network, or init comes with resume
+    let mut other = frozen(Some(base.clone()));
+    other.architecture = Architecture::Compact(CompactConfig {
+        widths: vec![8, 8],
+        input_hw: [32, 32],
+        ..Default::default()
+    });
+    let err = vision::train(other, &train, &val, &tuned, TrainHooks::default()).unwrap_err();
+    assert!(err.to_string().contains("cannot start from"), "{err}");
+    assert!(err.to_string().contains("architecture"), "{err}");
+    let mut other = frozen(Some(base.clone()));
+    other.normalisation = vision::Normalisation {
+        mean: [0.5; 3],
+        std: [0.5; 3],
+    };
+    let err = vision::train(other, &train, &val, &tuned, TrainHooks::default()).unwrap_err();
+    assert!(err.to_string().contains("normalisation"), "{err}");
+    let both = TrainConfig {
+        resume: Some(vision::checkpoint_path(&base)),
+        ..frozen(Some(base.clone()))
+    };
+    let err = vision::train(both, &train, &val, &tuned, TrainHooks::default()).unwrap_err();
+    assert!(err.to_string().contains("give one"), "{err}");
+}
+
+#[test]
 fn evaluation_reports_and_ablation_maps_are_written() {
     let dir = tempfile::tempdir().unwrap();
     let train = synthetic(32, 1, "a");
