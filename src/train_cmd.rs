@@ -79,12 +79,16 @@ pub struct TrainArgs {
     /// `--resume`, the first epoch of this run makes a warm restart.
     #[arg(long, default_value_t = 0)]
     pub lr_from_epoch: usize,
-    /// Network input size (square), pixels; images are resized to it.
-    #[arg(long, default_value_t = 128)]
-    pub input: usize,
-    /// Width of the hidden fully connected layer of `compact` (0: none).
-    #[arg(long, default_value_t = 256)]
-    pub hidden: usize,
+    /// Network input size (square), pixels; images are resized to it (default 128).
+    ///
+    /// With `--resume` and `--init` the network options (`--arch`, `--input`, `--hidden`,
+    /// `--widths`, `--strides`) default to the file's network, and those given must describe
+    /// it.
+    #[arg(long)]
+    pub input: Option<usize>,
+    /// Width of the hidden fully connected layer of `compact` (0: none; default 256).
+    #[arg(long)]
+    pub hidden: Option<usize>,
     /// Output channels of each `compact` convolution, comma separated
     /// (default 16,32,64,64,128,128).
     #[arg(long, value_delimiter = ',')]
@@ -93,9 +97,9 @@ pub struct TrainArgs {
     /// (default: all 2).
     #[arg(long, value_delimiter = ',')]
     pub strides: Option<Vec<usize>>,
-    /// Architecture: `compact` or `vgg16`.
-    #[arg(long, default_value = "compact")]
-    pub arch: String,
+    /// Architecture: `compact` (default) or `vgg16`.
+    #[arg(long)]
+    pub arch: Option<String>,
     /// Seed (initialisation, shuffling, augmentation).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -112,10 +116,9 @@ pub struct TrainArgs {
     pub resume: bool,
     /// Start from the weights of this model file (or checkpoint) instead of a fresh
     /// initialisation: fine-tuning, e.g. the shipped model on a dataset recorded in your room.
-    /// The network is the file's (so no `--arch`, `--widths`, `--strides`, `--hidden` or
-    /// `--input`); the momentum starts at zero and epochs count from 1. Not with `--resume`
-    /// (which continues a checkpoint of `--out`).
-    #[arg(long, conflicts_with_all = ["resume", "arch", "widths", "strides", "hidden", "input"])]
+    /// The network is the file's; the momentum starts at zero and epochs count from 1. Not
+    /// with `--resume` (which continues the checkpoint of `--out`).
+    #[arg(long, conflicts_with = "resume")]
     pub init: Option<PathBuf>,
     /// Keep a copy of the checkpoint after every epoch N (1-based, as the progress shows),
     /// `<out>.epochNNN.ckpt.safetensors` (about twice the model's size each), for
@@ -155,14 +158,23 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
     let train = SplitSamples::load(&args.data, "train")?;
     let val = SplitSamples::load(&args.data, "test")?;
-    let architecture = match &args.init {
-        Some(path) => vision::load(path, &candle_core::Device::Cpu)
-            .with_context(|| format!("reading --init {}", path.display()))?
-            .spec()
-            .architecture
-            .clone(),
-        None => architecture(args)?,
+    let from_file = match (&args.init, args.resume) {
+        (Some(path), _) => Some(path.clone()),
+        (None, true) => Some(vision::checkpoint_path(&args.out)),
+        (None, false) => None,
     };
+    let file_network = match from_file {
+        Some(path) => Some(
+            vision::load(&path, &candle_core::Device::Cpu)
+                .with_context(|| format!("reading the network of {}", path.display()))?
+                .spec()
+                .architecture
+                .clone(),
+        ),
+        None => None,
+    };
+    // options given with a file override it, and the library refuses what does not fit
+    let architecture = architecture(args, file_network)?;
     let mut config = TrainConfig {
         architecture,
         epochs: args.epochs,
@@ -218,23 +230,44 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The network `blimp train`'s architecture options describe.
-fn architecture(args: &TrainArgs) -> anyhow::Result<Architecture> {
-    Ok(match args.arch.as_str() {
-        "compact" => Architecture::Compact(CompactConfig {
-            widths: args
-                .widths
-                .clone()
-                .unwrap_or_else(|| CompactConfig::default().widths),
-            strides: args.strides.clone(),
-            hidden: args.hidden,
-            input_hw: [args.input, args.input],
-            ..CompactConfig::default()
-        }),
-        "vgg16" => Architecture::Vgg16(vision::Vgg16Config {
-            input_hw: [args.input, args.input],
-            ..vision::Vgg16Config::default()
-        }),
+/// The network `blimp train`'s network options describe, the others taken from `base` (the
+/// network of `--init` or `--resume`) or the defaults.
+fn architecture(args: &TrainArgs, base: Option<Architecture>) -> anyhow::Result<Architecture> {
+    let base_name = match &base {
+        Some(Architecture::Vgg16(_)) => "vgg16",
+        _ => "compact",
+    };
+    Ok(match args.arch.as_deref().unwrap_or(base_name) {
+        "compact" => {
+            let base = match base {
+                Some(Architecture::Compact(c)) => c,
+                _ => CompactConfig {
+                    hidden: 256,
+                    input_hw: [128, 128],
+                    ..CompactConfig::default()
+                },
+            };
+            Architecture::Compact(CompactConfig {
+                widths: args.widths.clone().unwrap_or(base.widths),
+                strides: args.strides.clone().or(base.strides),
+                hidden: args.hidden.unwrap_or(base.hidden),
+                input_hw: args.input.map_or(base.input_hw, |n| [n, n]),
+                ..CompactConfig::default()
+            })
+        }
+        "vgg16" => {
+            let base = match base {
+                Some(Architecture::Vgg16(c)) => c,
+                _ => vision::Vgg16Config {
+                    input_hw: [128, 128],
+                    ..vision::Vgg16Config::default()
+                },
+            };
+            Architecture::Vgg16(vision::Vgg16Config {
+                input_hw: args.input.map_or(base.input_hw, |n| [n, n]),
+                ..base
+            })
+        }
         other => anyhow::bail!("unknown architecture {other:?} (compact, vgg16)"),
     })
 }

@@ -271,8 +271,8 @@ fn train_keeps_each_epoch_average_writes_a_model_eval_loads_and_init_fine_tunes(
         report.to_str().expect("utf-8 path"),
     ]);
     assert!(ok && text.contains("8 images"), "{text}");
-    // Fine-tuning the average: the network comes from the file, so no architecture options
-    // (the default input of 128 px and hidden layer of 256 would not fit it)...
+    // Fine-tuning the average: the network comes from the file, so no network options are
+    // needed (the default input of 128 px and hidden layer of 256 would not fit it)...
     let tuned = dir.path().join("tuned.safetensors");
     let t = tuned.to_str().expect("utf-8 path");
     let a = avg.to_str().expect("utf-8 path");
@@ -285,11 +285,18 @@ fn train_keeps_each_epoch_average_writes_a_model_eval_loads_and_init_fine_tunes(
         vision::load(&tuned, &candle_core::Device::Cpu).is_ok(),
         "{text}"
     );
-    // ...and asking for one, or for a resume as well, is refused before anything is read
-    for extra in [&["--widths", "4,8"][..], &["--resume"]] {
-        let (ok, text) = run(&[&fine_tune[..], extra].concat());
-        assert!(!ok && text.contains("cannot be used with"), "{text}");
-    }
+    // ...options that describe it are accepted, another network or a resume as well refused
+    let (ok, text) = run(&[&fine_tune[..], &["--widths", "4,8", "--input", "32"]].concat());
+    assert!(ok, "{text}");
+    let (ok, text) = run(&[&fine_tune[..], &["--widths", "4,4", "--input", "32"]].concat());
+    assert!(!ok && text.contains("cannot start from"), "{text}");
+    let (ok, text) = run(&[&fine_tune[..], &["--resume"]].concat());
+    assert!(!ok && text.contains("cannot be used with"), "{text}");
+    // A resume, too, takes the network from the checkpoint
+    let (ok, text) = run(&[
+        "train", "--data", d, "--out", t, "--epochs", "2", "--resume",
+    ]);
+    assert!(ok && text.contains("epoch 2/2"), "{text}");
     // One input only, or the output among the inputs: refused.
     let (ok, text) = run(&["average", "--out", m, m]);
     assert!(!ok, "{text}");
