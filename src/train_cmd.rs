@@ -57,9 +57,14 @@ impl Samples for SplitSamples {
 /// `blimp train` arguments.
 #[derive(Clone, Debug, clap::Args)]
 pub struct TrainArgs {
-    /// Dataset folder (with `train` and `test` splits; `test` is the validation set).
+    /// Dataset folder (with `train` and `test` splits; `test` is the validation set unless
+    /// `--val` names another).
     #[arg(long)]
     pub data: PathBuf,
+    /// Dataset folder whose `test` split is the validation set instead of `--data`'s: one
+    /// fixed validation set for a run that trains on a fresh dataset every few epochs.
+    #[arg(long, value_name = "DIR")]
+    pub val: Option<PathBuf>,
     /// Model file to write (safetensors with metadata).
     #[arg(long)]
     pub out: PathBuf,
@@ -157,7 +162,7 @@ pub fn parse_device(s: &str) -> anyhow::Result<candle_core::Device> {
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
     let train = SplitSamples::load(&args.data, "train")?;
-    let val = SplitSamples::load(&args.data, "test")?;
+    let val = SplitSamples::load(args.val.as_ref().unwrap_or(&args.data), "test")?;
     let from_file = match (&args.init, args.resume) {
         (Some(path), _) => Some(path.clone()),
         (None, true) => Some(vision::checkpoint_path(&args.out)),
@@ -189,7 +194,14 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         }),
         resume: args.resume.then(|| vision::checkpoint_path(&args.out)),
         init: args.init.clone(),
-        dataset: args.data.display().to_string(),
+        dataset: match &args.val {
+            Some(val) => format!(
+                "{} (validation: the test split of {})",
+                args.data.display(),
+                val.display()
+            ),
+            None => args.data.display().to_string(),
+        },
         room: "sim default room".into(),
         ..TrainConfig::default()
     };

@@ -271,6 +271,51 @@ fn train_keeps_each_epoch_average_writes_a_model_eval_loads_and_init_fine_tunes(
         report.to_str().expect("utf-8 path"),
     ]);
     assert!(ok && text.contains("8 images"), "{text}");
+    // --val: another dataset's test split validates, and the model says which
+    let other = dir.path().join("other");
+    let o = other.to_str().expect("utf-8 path");
+    let (ok, text) = run(&[
+        "dataset",
+        "--out",
+        o,
+        "--width",
+        "32",
+        "--height",
+        "32",
+        "--train",
+        "2",
+        "--test",
+        "6",
+        "--train-sessions",
+        "1",
+        "--test-sessions",
+        "1",
+        "--seed",
+        "4",
+    ]);
+    assert!(ok, "{text}");
+    let validated = dir.path().join("v.safetensors");
+    let v = validated.to_str().expect("utf-8 path");
+    let (ok, text) = run(&[
+        "train", "--data", d, "--val", o, "--out", v, "--epochs", "1", "--input", "32", "--widths",
+        "4,8", "--hidden", "0",
+    ]);
+    let loading = format!(
+        "loading 6 test images from {}",
+        other.join("test").display()
+    );
+    assert!(ok && text.contains(&loading), "{text}");
+    let provenance = vision::load(&validated, &candle_core::Device::Cpu)
+        .expect("load the model")
+        .spec()
+        .provenance
+        .dataset
+        .clone();
+    assert_eq!(
+        provenance,
+        format!("{d} (validation: the test split of {o})"),
+        "{text}"
+    );
     // Fine-tuning the average: the network comes from the file, so no network options are
     // needed (the default input of 128 px and hidden layer of 256 would not fit it)...
     let tuned = dir.path().join("tuned.safetensors");
