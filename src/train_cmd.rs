@@ -10,6 +10,7 @@ use vision::{Architecture, CompactConfig, Pose2, Sample, Samples, TrainConfig, T
 /// 128x128 is about 0.7 GB).
 pub struct SplitSamples {
     samples: Vec<Sample>,
+    room: String,
 }
 
 impl SplitSamples {
@@ -40,7 +41,23 @@ impl SplitSamples {
                 })
             })
             .collect::<Result<Vec<_>, dataset::DatasetError>>()?;
-        Ok(Self { samples })
+        Ok(Self {
+            samples,
+            room: room_description(&ds.info),
+        })
+    }
+
+    /// The room the frames show, as the dataset describes it (for a model's metadata).
+    pub fn room(&self) -> &str {
+        &self.room
+    }
+}
+
+/// `name (source)` from `dataset.toml`'s room table, e.g. `default office (rendered)`.
+fn room_description(info: &dataset::DatasetInfo) -> String {
+    match info.room.get("name").and_then(|v| v.as_str()) {
+        Some(name) => format!("{name} ({})", info.source),
+        None => format!("not described ({} data)", info.source),
     }
 }
 
@@ -202,7 +219,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
             ),
             None => args.data.display().to_string(),
         },
-        room: "sim default room".into(),
+        room: train.room().to_string(),
         ..TrainConfig::default()
     };
     config.sgd.lr = args.lr;
@@ -476,8 +493,21 @@ pub fn average(args: &AverageArgs) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::{glitch_augmentation, parse_device};
+    use super::{glitch_augmentation, parse_device, room_description};
     use rand::SeedableRng;
+
+    #[test]
+    fn the_room_comes_from_the_dataset() {
+        let image = dataset::ImageInfo {
+            width_px: 8,
+            height_px: 8,
+            format: dataset::ImageFormat::Png,
+        };
+        let mut info = dataset::DatasetInfo::new(image, "recorded");
+        assert_eq!(room_description(&info), "not described (recorded data)");
+        info.room.insert("name".into(), "lab 2".into());
+        assert_eq!(room_description(&info), "lab 2 (recorded)");
+    }
 
     #[test]
     fn devices_parse_or_say_what_is_wrong() {

@@ -309,13 +309,13 @@ fn train_keeps_each_epoch_average_writes_a_model_eval_loads_and_init_fine_tunes(
         .expect("load the model")
         .spec()
         .provenance
-        .dataset
         .clone();
     assert_eq!(
-        provenance,
+        provenance.dataset,
         format!("{d} (validation: the test split of {o})"),
         "{text}"
     );
+    assert_eq!(provenance.room, "default office (rendered)");
     // Fine-tuning the average: the network comes from the file, so no network options are
     // needed (the default input of 128 px and hidden layer of 256 would not fit it)...
     let tuned = dir.path().join("tuned.safetensors");
