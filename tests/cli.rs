@@ -204,27 +204,31 @@ fn train_keeps_each_epoch_average_writes_a_model_eval_loads_and_init_fine_tunes(
         );
         (out.status.success(), text)
     };
+    // a 32x32 dataset: (folder, training frames, training sessions, test frames, seed)
+    let render = |out: &str, train: &str, sessions: &str, test: &str, seed: &str| {
+        let (ok, text) = run(&[
+            "dataset",
+            "--out",
+            out,
+            "--width",
+            "32",
+            "--height",
+            "32",
+            "--train",
+            train,
+            "--test",
+            test,
+            "--train-sessions",
+            sessions,
+            "--test-sessions",
+            "1",
+            "--seed",
+            seed,
+        ]);
+        assert!(ok, "{text}");
+    };
     let d = data.to_str().expect("utf-8 path");
-    let (ok, text) = run(&[
-        "dataset",
-        "--out",
-        d,
-        "--width",
-        "32",
-        "--height",
-        "32",
-        "--train",
-        "24",
-        "--test",
-        "8",
-        "--train-sessions",
-        "2",
-        "--test-sessions",
-        "1",
-        "--seed",
-        "3",
-    ]);
-    assert!(ok, "{text}");
+    render(d, "24", "2", "8", "3");
     let model = dir.path().join("m.safetensors");
     let m = model.to_str().expect("utf-8 path");
     let (ok, text) = run(&[
@@ -274,26 +278,7 @@ fn train_keeps_each_epoch_average_writes_a_model_eval_loads_and_init_fine_tunes(
     // --val: another dataset's test split validates, and the model says which
     let other = dir.path().join("other");
     let o = other.to_str().expect("utf-8 path");
-    let (ok, text) = run(&[
-        "dataset",
-        "--out",
-        o,
-        "--width",
-        "32",
-        "--height",
-        "32",
-        "--train",
-        "2",
-        "--test",
-        "6",
-        "--train-sessions",
-        "1",
-        "--test-sessions",
-        "1",
-        "--seed",
-        "4",
-    ]);
-    assert!(ok, "{text}");
+    render(o, "2", "1", "6", "4");
     let validated = dir.path().join("v.safetensors");
     let v = validated.to_str().expect("utf-8 path");
     let (ok, text) = run(&[
