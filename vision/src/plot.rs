@@ -29,6 +29,15 @@ fn range(values: impl Iterator<Item = f32>) -> (f32, f32) {
     }
 }
 
+/// A tick label of the loss axis, which is drawn in log10(loss): the loss with two
+/// significant digits (plotters' own log axis labels only powers of ten, so a run whose loss
+/// stays within one decade, a fine-tune, got no labels at all).
+fn loss_label(log10_loss: &f32) -> String {
+    let loss = 10f32.powf(*log10_loss);
+    let decimals = (1.0 - loss.log10().floor()).max(0.0) as usize;
+    format!("{loss:.decimals$}")
+}
+
 /// Training and validation L1 loss per epoch (log scale), and validation errors.
 pub(crate) fn training_curve(path: &Path, history: &[EpochStats]) -> Result<()> {
     let e = perr(path);
@@ -40,24 +49,26 @@ pub(crate) fn training_curve(path: &Path, history: &[EpochStats]) -> Result<()> 
         .iter()
         .flat_map(|h| [Some(h.train_loss), h.val_loss])
         .flatten();
-    let (lo, hi) = range(losses.map(|v| v.max(1e-6)));
-    let (lo, hi) = (lo.max(1e-6), hi.max(lo.max(1e-6) * 1.01));
+    let (lo, hi) = range(losses.map(|v| v.max(1e-6).log10()));
     let mut chart = ChartBuilder::on(&left)
         .caption("L1 loss", ("sans-serif", 22))
         .margin(15)
         .x_label_area_size(35)
         .y_label_area_size(60)
-        .build_cartesian_2d(0.5f32..n + 0.5, (lo..hi).log_scale())
+        .build_cartesian_2d(0.5f32..n + 0.5, lo..hi)
         .map_err(&e)?;
     chart
         .configure_mesh()
         .x_desc("epoch")
-        .y_desc("loss")
+        .y_desc("loss (log scale)")
+        .y_label_formatter(&loss_label)
         .draw()
         .map_err(&e)?;
     chart
         .draw_series(LineSeries::new(
-            history.iter().map(|h| (h.epoch as f32 + 1.0, h.train_loss)),
+            history
+                .iter()
+                .map(|h| (h.epoch as f32 + 1.0, h.train_loss.max(1e-6).log10())),
             BLUE.stroke_width(2),
         ))
         .map_err(&e)?
@@ -65,7 +76,10 @@ pub(crate) fn training_curve(path: &Path, history: &[EpochStats]) -> Result<()> 
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
     let val: Vec<(f32, f32)> = history
         .iter()
-        .filter_map(|h| h.val_loss.map(|v| (h.epoch as f32 + 1.0, v)))
+        .filter_map(|h| {
+            h.val_loss
+                .map(|v| (h.epoch as f32 + 1.0, v.max(1e-6).log10()))
+        })
         .collect();
     if !val.is_empty() {
         chart
@@ -231,4 +245,19 @@ pub(crate) fn scatter(path: &Path, preds: &[Prediction]) -> Result<()> {
     }
     root.present().map_err(&e)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::loss_label;
+
+    #[test]
+    fn loss_ticks_read_as_losses_with_two_significant_digits() {
+        let label = |loss: f32| loss_label(&loss.log10());
+        assert_eq!(label(0.0265), "0.027");
+        assert_eq!(label(0.04), "0.040");
+        assert_eq!(label(0.45), "0.45");
+        assert_eq!(label(2.3), "2.3");
+        assert_eq!(label(12.0), "12");
+    }
 }
