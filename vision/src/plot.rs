@@ -34,7 +34,7 @@ fn range(values: impl Iterator<Item = f32>) -> (f32, f32) {
 /// stays within one decade, a fine-tune, got no labels at all).
 fn loss_label(log10_loss: &f32) -> String {
     let loss = 10f32.powf(*log10_loss);
-    let decimals = (1.0 - loss.log10().floor()).max(0.0) as usize;
+    let decimals = (1.0 - log10_loss.floor()).max(0.0) as usize;
     format!("{loss:.decimals$}")
 }
 
@@ -49,7 +49,9 @@ pub(crate) fn training_curve(path: &Path, history: &[EpochStats]) -> Result<()> 
         .iter()
         .flat_map(|h| [Some(h.train_loss), h.val_loss])
         .flatten();
-    let (lo, hi) = range(losses.map(|v| v.max(1e-6).log10()));
+    // the loss axis is log10(loss), losses floored at 1e-6
+    let log = |loss: f32| loss.max(1e-6).log10();
+    let (lo, hi) = range(losses.map(log));
     let mut chart = ChartBuilder::on(&left)
         .caption("L1 loss", ("sans-serif", 22))
         .margin(15)
@@ -68,7 +70,7 @@ pub(crate) fn training_curve(path: &Path, history: &[EpochStats]) -> Result<()> 
         .draw_series(LineSeries::new(
             history
                 .iter()
-                .map(|h| (h.epoch as f32 + 1.0, h.train_loss.max(1e-6).log10())),
+                .map(|h| (h.epoch as f32 + 1.0, log(h.train_loss))),
             BLUE.stroke_width(2),
         ))
         .map_err(&e)?
@@ -76,10 +78,7 @@ pub(crate) fn training_curve(path: &Path, history: &[EpochStats]) -> Result<()> 
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
     let val: Vec<(f32, f32)> = history
         .iter()
-        .filter_map(|h| {
-            h.val_loss
-                .map(|v| (h.epoch as f32 + 1.0, v.max(1e-6).log10()))
-        })
+        .filter_map(|h| h.val_loss.map(|v| (h.epoch as f32 + 1.0, log(v))))
         .collect();
     if !val.is_empty() {
         chart
