@@ -30,11 +30,19 @@ const POSE: Pose = Pose {
     pitch_rad: 0.0,
 };
 
-fn free_udp_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0")
-        .and_then(|s| s.local_addr())
-        .expect("free port")
-        .port()
+/// `N` distinct UDP ports, free at the time of asking, for `blimp fly` to bind (`udpin`). The
+/// `N` sockets are held at once, so no port repeats. Bind the test's own sockets (which ask the
+/// kernel for any free port) before asking, so that none of them can take a port meant for the
+/// bridge between now and its bind.
+fn free_udp_ports<const N: usize>() -> [u16; N] {
+    let held: [UdpSocket; N] =
+        std::array::from_fn(|_| UdpSocket::bind("127.0.0.1:0").expect("free port"));
+    held.map(|s| s.local_addr().expect("local addr").port())
+}
+
+/// A socket on any free port, for a test's own sender (ground station, motion capture).
+fn any_port_socket() -> UdpSocket {
+    UdpSocket::bind("127.0.0.1:0").expect("bind")
 }
 
 /// `n` PNG frames of `w` x `h` seen from [`POSE`] in the default room.
@@ -158,10 +166,9 @@ struct Heard {
     latency_ms: Option<f32>,
 }
 
-/// A ground station on `port`: heartbeats at 2 Hz, an ARM command at `arm_at`, listening until
-/// `until`.
-fn ground_station(port: u16, arm_at: Duration, until: Duration) -> Heard {
-    let sock = UdpSocket::bind("127.0.0.1:0").expect("bind");
+/// A ground station on `sock` talking to the bridge on `port`: heartbeats at 2 Hz, an ARM command
+/// at `arm_at`, listening until `until`.
+fn ground_station(sock: &UdpSocket, port: u16, arm_at: Duration, until: Duration) -> Heard {
     sock.set_read_timeout(Some(Duration::from_millis(20)))
         .expect("timeout");
     let to = format!("127.0.0.1:{port}");
@@ -221,10 +228,14 @@ fn ground_station(port: u16, arm_at: Duration, until: Duration) -> Heard {
     heard
 }
 
-/// A motion-capture system sending [`POSE`] as ATT_POS_MOCAP at 50 Hz until `stop`.
-fn motion_capture(port: u16, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<()> {
+/// A motion-capture system sending [`POSE`] as ATT_POS_MOCAP from `sock` to `port` at 50 Hz
+/// until `stop`.
+fn motion_capture(
+    sock: UdpSocket,
+    port: u16,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
-        let sock = UdpSocket::bind("127.0.0.1:0").expect("bind");
         let (s, c) = (
             (POSE.yaw_rad / 2.0).sin() as f32,
             (POSE.yaw_rad / 2.0).cos() as f32,
@@ -248,7 +259,8 @@ fn fly_arms_localizes_and_reports_live_error_against_motion_capture() {
     let tmp = tempfile::tempdir().expect("tmp");
     let gondola = PtyGondola::start(true);
     let frames = camera_folder(tmp.path(), 180, 128, 128);
-    let (gcs_port, truth_port) = (free_udp_port(), free_udp_port());
+    let (gcs_sock, mocap_sock) = (any_port_socket(), any_port_socket());
+    let [gcs_port, truth_port] = free_udp_ports();
     let out = tmp.path().join("report");
     let fly = fly_in_background(options(
         &gondola,
@@ -259,8 +271,9 @@ fn fly_arms_localizes_and_reports_live_error_against_motion_capture() {
         &out,
     ));
     let mocap_stop = Arc::new(AtomicBool::new(false));
-    let mocap = motion_capture(truth_port, mocap_stop.clone());
+    let mocap = motion_capture(mocap_sock, truth_port, mocap_stop.clone());
     let heard = ground_station(
+        &gcs_sock,
         gcs_port,
         Duration::from_millis(2000),
         Duration::from_millis(4500),
@@ -310,12 +323,14 @@ fn fly_refuses_to_arm_with_the_reason() {
         (&wide, true, "camera 96x64 but model for 128x128"),
         (&good, false, "gondola silent"),
     ];
+    let sockets: [UdpSocket; 3] = std::array::from_fn(|_| any_port_socket());
+    let ports: [u16; 3] = free_udp_ports();
     let runs: Vec<_> = cases
         .into_iter()
+        .zip(ports)
         .enumerate()
-        .map(|(i, (camera, with_emulator, reason))| {
+        .map(|(i, ((camera, with_emulator, reason), port))| {
             let gondola = PtyGondola::start(with_emulator);
-            let port = free_udp_port();
             let out = tmp.path().join(format!("out{i}"));
             let fly = fly_in_background(options(&gondola, camera, port, None, 3.0, &out));
             (gondola, port, fly, reason)
@@ -323,10 +338,12 @@ fn fly_refuses_to_arm_with_the_reason() {
         .collect();
     let listeners: Vec<_> = runs
         .iter()
-        .map(|(_, port, _, _)| {
+        .zip(sockets)
+        .map(|((_, port, _, _), sock)| {
             let port = *port;
             std::thread::spawn(move || {
                 ground_station(
+                    &sock,
                     port,
                     Duration::from_millis(1500),
                     Duration::from_millis(2500),

@@ -21,6 +21,9 @@ def blimp_bin() -> pathlib.Path:
 
 
 def free_udp_port() -> int:
+    """A UDP port free at the time of asking, for a client that binds it itself (MAVSDK): have
+    it bind before the bridge starts. Where we open the socket ourselves, `gcs.udpin_any_port`
+    binds first and so cannot race."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -78,13 +81,12 @@ def serve(bridge_factory, tmp_path):
     opened = []
 
     def start(*extra, state=None, speed=SPEED):
-        port = free_udp_port()
-        state = state or (tmp_path / "state")
-        bridge = bridge_factory("sim", "--serve", "--speed", speed, "--mavlink", f"udpout:127.0.0.1:{port}",
-                                "--state-dir", str(state), "-q", *extra)
-        g = Gcs(port)
+        g = Gcs()
         opened.append(g)
-        return bridge, g
+        state = state or (tmp_path / "state")
+        bridge = bridge_factory("sim", "--serve", "--speed", speed, "--mavlink", f"udpout:127.0.0.1:{g.port}",
+                                "--state-dir", str(state), "-q", *extra)
+        return bridge, g.connect()
 
     yield start
     for g in opened:

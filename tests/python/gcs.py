@@ -53,26 +53,42 @@ def opaque_id(msg):
     raise ValueError(t)
 
 
+def udpin_any_port(**kwargs):
+    """A pymavlink `udpin` connection on a port the kernel picked, and that port.
+
+    Bind it before starting the bridge that sends to it. Picking a free port, closing it and
+    binding it again after the bridge started races with every socket that asks the kernel for
+    a free port meanwhile -- the bridge's own sending socket among them (CI once failed with
+    EADDRINUSE that way)."""
+    conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", **kwargs)
+    return conn, conn.port.getsockname()[1]
+
+
 def e7(deg):
     return int(round(deg * 1e7))
 
 
 class Gcs:
-    """One pymavlink connection playing a ground station (sysid 255, compid 190)."""
+    """One pymavlink connection playing a ground station (sysid 255, compid 190).
 
-    def __init__(self, port, timeout=10.0):
-        self.m = mavutil.mavlink_connection(
-            f"udpin:127.0.0.1:{port}", source_system=255, source_component=190
-        )
+    Listens on `self.port` from construction on: start the bridge sending there, then call
+    `connect()`."""
+
+    def __init__(self):
+        self.m, self.port = udpin_any_port(source_system=255, source_component=190)
         self.seen = []  # every message read, in order (type filters never drop anything)
         self._last_hb = 0.0
+
+    def connect(self, timeout=10.0):
+        """Waits for the bridge's autopilot HEARTBEAT, checks it, and answers with ours."""
         hb = self.wait("HEARTBEAT", timeout=timeout, cond=lambda h: h.get_srcComponent() == 1)
-        assert hb is not None, f"no HEARTBEAT from the bridge on udp port {port} within {timeout} s"
+        assert hb is not None, f"no HEARTBEAT from the bridge on udp port {self.port} within {timeout} s"
         assert hb.type == mav.MAV_TYPE_AIRSHIP, hb
         assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1), hb
         assert hb.mavlink_version == 3, hb
         self.m.target_system, self.m.target_component = 1, 1
         self.heartbeat(force=True)
+        return self
 
     def close(self):
         self.m.close()

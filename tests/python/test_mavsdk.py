@@ -72,11 +72,12 @@ def sdk():
 
 def test_mavsdk_mission_raw_upload_download_start(bridge_factory, tmp_path, sdk):
     port = free_udp_port()
+    # MAVSDK binds the port before the bridge (and its sending socket) starts.
+    result = sdk.add_any_connection(f"udpin://0.0.0.0:{port}")
+    assert result == ConnectionResult.SUCCESS, result
     # Speed 2: MAVSDK's own timeouts are wall-clock; keep the simulated clock close to it.
     bridge_factory("sim", "--serve", "--speed", "2", "--mavlink", f"udpout:127.0.0.1:{port}",
                    "--state-dir", str(tmp_path / "state"), "-q")
-    result = sdk.add_any_connection(f"udpin://0.0.0.0:{port}")
-    assert result == ConnectionResult.SUCCESS, result
     system = sdk.first_autopilot(10.0)
     assert system is not None, "MAVSDK found no autopilot (HEARTBEAT from component 1) in 10 s"
     wait_for(system.is_connected, 5, "is_connected")

@@ -10,7 +10,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from conftest import free_udp_port  # noqa: E402
+from gcs import udpin_any_port  # noqa: E402
 
 EARTH_RADIUS_M = 6378137.0
 
@@ -22,8 +22,8 @@ def ned_to_global(origin, north_m, east_m):
     return lat, lon
 
 
-def connect(port):
-    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+def connect(m):
+    """Waits for the bridge's HEARTBEAT on the listening connection `m` and targets it."""
     hb = m.wait_heartbeat(timeout=10)
     assert hb is not None, "no heartbeat from the bridge"
     assert hb.type == mavutil.mavlink.MAV_TYPE_AIRSHIP
@@ -64,9 +64,9 @@ def upload(m, items):
 
 
 def test_square_mission_over_udp(bridge_factory, tmp_path):
-    port = free_udp_port()
+    m, port = udpin_any_port(source_system=255, source_component=190)
     bridge_factory("sim", "--serve", "--speed", "5", "--mavlink", f"udpout:127.0.0.1:{port}", "--state-dir", str(tmp_path / "state"), "-q")
-    m = connect(port)
+    m = connect(m)
 
     origin_msg = m.recv_match(type="GPS_GLOBAL_ORIGIN", blocking=True, timeout=10)
     assert origin_msg is not None, "GPS_GLOBAL_ORIGIN not sent"

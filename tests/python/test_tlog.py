@@ -13,7 +13,7 @@ import time
 
 from gcs import Gcs
 
-from conftest import SPEED, free_udp_port
+from conftest import SPEED
 
 MAVLOGDUMP = pathlib.Path(sys.executable).parent / "mavlogdump.py"
 
@@ -28,11 +28,11 @@ def mavlogdump(*args):
 
 def test_tlog_readable_by_mavlogdump(bridge_factory, tmp_path):
     tlog = tmp_path / "flight.tlog"
-    port = free_udp_port()
+    g = Gcs()
     t_start = time.time()
-    bridge = bridge_factory("sim", "--serve", "--speed", SPEED, "--mavlink", f"udpout:127.0.0.1:{port}",
+    bridge = bridge_factory("sim", "--serve", "--speed", SPEED, "--mavlink", f"udpout:127.0.0.1:{g.port}",
                             "--state-dir", str(tmp_path / "state"), "--tlog", str(tlog), "-q")
-    g = Gcs(port)
+    g.connect()
     g.drain(3.0)  # a few seconds of telemetry, with our HEARTBEATs going the other way
     g.close()
     assert bridge.stop() == 0

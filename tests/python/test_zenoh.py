@@ -15,7 +15,8 @@ from pymavlink import mavutil  # noqa: E402
 
 zenoh = pytest.importorskip("zenoh")
 
-from conftest import SPEED, free_udp_port  # noqa: E402
+from conftest import SPEED  # noqa: E402
+from gcs import udpin_any_port  # noqa: E402
 
 
 def free_tcp_port() -> int:
@@ -61,13 +62,13 @@ def udp_frames(conn, seconds):
 
 @pytest.mark.timeout(90)
 def test_raw_frames_status_and_liveliness(bridge_factory, tmp_path):
-    zport, uport = free_tcp_port(), free_udp_port()
+    conn, uport = udpin_any_port(source_system=255)
+    zport = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     bridge = bridge_factory("sim", "--serve", "--speed", SPEED, "-q",
                             "--mavlink", f"udpout:127.0.0.1:{uport}",
                             "--state-dir", str(tmp_path / "state"),
                             "--zenoh-listen", endpoint)
-    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{uport}", source_system=255)
     session = open_client(endpoint)
     try:
         liveliness = []
