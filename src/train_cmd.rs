@@ -185,20 +185,22 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         (None, true) => Some(vision::checkpoint_path(&args.out)),
         (None, false) => None,
     };
-    let file_network = match from_file {
+    let file_spec = match from_file {
         Some(path) => Some(
             vision::load(&path, &candle_core::Device::Cpu)
                 .with_context(|| format!("reading the network of {}", path.display()))?
                 .spec()
-                .architecture
                 .clone(),
         ),
         None => None,
     };
-    // options given with a file override it, and the library refuses what does not fit
-    let architecture = architecture(args, file_network)?;
+    // The network and its input normalisation come from the file; network options given with
+    // a file override it, and the library refuses what does not fit.
+    let normalisation = file_spec.as_ref().map(|s| s.normalisation);
+    let architecture = architecture(args, file_spec.map(|s| s.architecture))?;
     let mut config = TrainConfig {
         architecture,
+        normalisation: normalisation.unwrap_or_default(),
         epochs: args.epochs,
         batch_size: args.batch,
         lr_gamma: args.gamma,

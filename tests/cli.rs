@@ -322,6 +322,37 @@ fn train_keeps_each_epoch_average_writes_a_model_eval_loads_and_init_fine_tunes(
     assert!(!ok && text.contains("cannot start from"), "{text}");
     let (ok, text) = run(&[&fine_tune[..], &["--resume"]].concat());
     assert!(!ok && text.contains("cannot be used with"), "{text}");
+    // ...and the input normalisation comes from the file as well (a model exported with its
+    // own normalisation fine-tunes with it)
+    let mut spec = vision::load(&avg, &candle_core::Device::Cpu)
+        .expect("load the average")
+        .spec()
+        .clone();
+    spec.normalisation = vision::Normalisation {
+        mean: [0.5; 3],
+        std: [0.25; 3],
+    };
+    let own_norm = dir.path().join("own-norm.safetensors");
+    vision::LocNet::new(spec.clone(), &candle_core::Device::Cpu, 7)
+        .and_then(|net| net.save(&own_norm))
+        .expect("write a model with its own normalisation");
+    let (ok, text) = run(&[
+        "train",
+        "--data",
+        d,
+        "--out",
+        t,
+        "--epochs",
+        "1",
+        "--init",
+        own_norm.to_str().expect("utf-8 path"),
+    ]);
+    assert!(ok, "{text}");
+    let tuned_spec = vision::load(&tuned, &candle_core::Device::Cpu)
+        .expect("load the tuned model")
+        .spec()
+        .clone();
+    assert_eq!(tuned_spec.normalisation, spec.normalisation, "{text}");
     // A resume, too, takes the network from the checkpoint
     let (ok, text) = run(&[
         "train", "--data", d, "--out", t, "--epochs", "2", "--resume",

@@ -404,29 +404,38 @@ fn save_checkpoint(
     modelfile::save_with(net, path, meta, bufs)
 }
 
+/// Refuses model file (or checkpoint) `path`, whose spec is `found`, unless it has the
+/// architecture and normalisation of `wanted`; `verb` says what was tried ("start", "resume").
+fn check_same_network(
+    path: &Path,
+    found: &ModelSpec,
+    wanted: &ModelSpec,
+    verb: &str,
+) -> Result<()> {
+    for (what, same) in [
+        ("architecture", found.architecture == wanted.architecture),
+        ("normalisation", found.normalisation == wanted.normalisation),
+    ] {
+        if !same {
+            return Err(VisionError::Config(format!(
+                "cannot {verb} from {}: its {what} is not the configuration's ({:?} / {:?} there, \
+                 {:?} / {:?} asked for)",
+                path.display(),
+                found.architecture,
+                found.normalisation,
+                wanted.architecture,
+                wanted.normalisation
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// The network of model file (or checkpoint) `path`, which must be `spec`'s architecture and
 /// normalisation, with `spec`'s provenance.
 fn init_from(path: &Path, spec: ModelSpec, device: &Device) -> Result<LocNet> {
     let raw = modelfile::read(path)?;
-    for (what, same) in [
-        ("architecture", raw.spec.architecture == spec.architecture),
-        (
-            "normalisation",
-            raw.spec.normalisation == spec.normalisation,
-        ),
-    ] {
-        if !same {
-            return Err(VisionError::Config(format!(
-                "cannot start from {}: its {what} is not the configuration's ({:?} / {:?} there, \
-                 {:?} / {:?} asked for)",
-                path.display(),
-                raw.spec.architecture,
-                raw.spec.normalisation,
-                spec.architecture,
-                spec.normalisation
-            )));
-        }
-    }
+    check_same_network(path, &raw.spec, &spec, "start")?;
     let mut net = modelfile::from_tensors(path, raw.spec, &raw.tensors, device, false)?;
     net.set_provenance(spec.provenance);
     Ok(net)
@@ -436,14 +445,7 @@ type Resumed = (LocNet, SgdMomentum, Vec<EpochStats>, Option<(usize, f32)>);
 
 fn resume(path: &Path, spec: ModelSpec, config: &TrainConfig, device: &Device) -> Result<Resumed> {
     let raw = modelfile::read(path)?;
-    if raw.spec.architecture != spec.architecture {
-        return Err(VisionError::Config(format!(
-            "cannot resume from {}: it is a {:?}, the configuration asks for {:?}",
-            path.display(),
-            raw.spec.architecture,
-            spec.architecture
-        )));
-    }
+    check_same_network(path, &raw.spec, &spec, "resume")?;
     let history: Vec<EpochStats> = match raw.meta.get("checkpoint.history") {
         Some(h) => serde_json::from_str(h)?,
         None => {

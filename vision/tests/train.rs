@@ -153,7 +153,7 @@ fn training_learns_writes_its_files_and_resumes_exactly() {
 }
 
 #[test]
-fn resume_refuses_a_different_architecture() {
+fn resume_refuses_a_different_network() {
     let dir = tempfile::tempdir().unwrap();
     let train = synthetic(16, 1, "a");
     let out = dir.path().join("m.safetensors");
@@ -181,6 +181,23 @@ fn resume_refuses_a_different_architecture() {
     )
     .unwrap_err();
     assert!(err.to_string().contains("cannot resume"), "{err}");
+    assert!(err.to_string().contains("architecture"), "{err}");
+    let mut other = config(2);
+    other.normalisation = vision::Normalisation {
+        mean: [0.5; 3],
+        std: [0.5; 3],
+    };
+    other.resume = Some(vision::checkpoint_path(&out));
+    let err = vision::train(
+        other,
+        &train,
+        &InMemorySamples::default(),
+        &out,
+        TrainHooks::default(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("cannot resume"), "{err}");
+    assert!(err.to_string().contains("normalisation"), "{err}");
     let err = vision::train(
         config(1),
         &InMemorySamples::default(),
