@@ -165,39 +165,33 @@ fn resume_refuses_a_different_network() {
         TrainHooks::default(),
     )
     .unwrap();
+    // a resume of that checkpoint with another network, or another normalisation, is refused
+    let refused = |mut other: TrainConfig, what: &str| {
+        other.resume = Some(vision::checkpoint_path(&out));
+        let err = vision::train(
+            other,
+            &train,
+            &InMemorySamples::default(),
+            &out,
+            TrainHooks::default(),
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("cannot resume"), "{err}");
+        assert!(err.to_string().contains(what), "{err}");
+    };
     let mut other = config(2);
     other.architecture = Architecture::Compact(CompactConfig {
         widths: vec![8, 8],
         input_hw: [32, 32],
         ..Default::default()
     });
-    other.resume = Some(vision::checkpoint_path(&out));
-    let err = vision::train(
-        other,
-        &train,
-        &InMemorySamples::default(),
-        &out,
-        TrainHooks::default(),
-    )
-    .unwrap_err();
-    assert!(err.to_string().contains("cannot resume"), "{err}");
-    assert!(err.to_string().contains("architecture"), "{err}");
+    refused(other, "architecture");
     let mut other = config(2);
     other.normalisation = vision::Normalisation {
         mean: [0.5; 3],
         std: [0.5; 3],
     };
-    other.resume = Some(vision::checkpoint_path(&out));
-    let err = vision::train(
-        other,
-        &train,
-        &InMemorySamples::default(),
-        &out,
-        TrainHooks::default(),
-    )
-    .unwrap_err();
-    assert!(err.to_string().contains("cannot resume"), "{err}");
-    assert!(err.to_string().contains("normalisation"), "{err}");
+    refused(other, "normalisation");
     let err = vision::train(
         config(1),
         &InMemorySamples::default(),
