@@ -35,8 +35,7 @@ const POSE: Pose = Pose {
 /// kernel for any free port) before asking, so that none of them can take a port meant for the
 /// bridge between now and its bind.
 fn free_udp_ports<const N: usize>() -> [u16; N] {
-    let held: [UdpSocket; N] =
-        std::array::from_fn(|_| UdpSocket::bind("127.0.0.1:0").expect("free port"));
+    let held: [UdpSocket; N] = std::array::from_fn(|_| any_port_socket());
     held.map(|s| s.local_addr().expect("local addr").port())
 }
 
