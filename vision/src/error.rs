@@ -129,7 +129,7 @@ pub enum ModelFileProblem {
     NotAveragable {
         /// The first file of the average.
         first: PathBuf,
-        /// What differs (architecture and config, normalisation).
+        /// What differs: `"architecture"` (with its config) or `"normalisation"`.
         what: &'static str,
     },
     /// The input size in the metadata does not fit the tensors.

@@ -216,20 +216,12 @@ pub fn average(paths: &[&Path], device: &Device) -> Result<LocNet> {
         .collect::<candle_core::Result<_>>()?;
     for path in rest {
         let other = load(path, &Device::Cpu)?;
-        let differs = |what| {
-            VisionError::model_file(
+        if let Some(what) = other.spec().network_difference(net.spec()) {
+            let first = first.to_path_buf();
+            return Err(VisionError::model_file(
                 *path,
-                P::NotAveragable {
-                    first: first.to_path_buf(),
-                    what,
-                },
-            )
-        };
-        if other.spec().architecture != net.spec().architecture {
-            return Err(differs("architecture or config"));
-        }
-        if other.spec().normalisation != net.spec().normalisation {
-            return Err(differs("normalisation"));
+                P::NotAveragable { first, what },
+            ));
         }
         for ((name, sum), (other_name, var)) in sums.iter_mut().zip(other.named_vars()) {
             debug_assert_eq!(*name, other_name, "same architecture, same sorted names");

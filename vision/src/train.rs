@@ -412,23 +412,18 @@ fn check_same_network(
     wanted: &ModelSpec,
     verb: &str,
 ) -> Result<()> {
-    for (what, same) in [
-        ("architecture", found.architecture == wanted.architecture),
-        ("normalisation", found.normalisation == wanted.normalisation),
-    ] {
-        if !same {
-            return Err(VisionError::Config(format!(
-                "cannot {verb} from {}: its {what} is not the configuration's ({:?} / {:?} there, \
-                 {:?} / {:?} asked for)",
-                path.display(),
-                found.architecture,
-                found.normalisation,
-                wanted.architecture,
-                wanted.normalisation
-            )));
-        }
+    match found.network_difference(wanted) {
+        None => Ok(()),
+        Some(what) => Err(VisionError::Config(format!(
+            "cannot {verb} from {}: its {what} is not the configuration's ({:?} / {:?} there, \
+             {:?} / {:?} asked for)",
+            path.display(),
+            found.architecture,
+            found.normalisation,
+            wanted.architecture,
+            wanted.normalisation
+        ))),
     }
-    Ok(())
 }
 
 /// The network of model file (or checkpoint) `path`, which must be `spec`'s architecture and

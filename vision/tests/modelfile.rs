@@ -277,6 +277,6 @@ fn average_is_the_mean_of_each_weight_and_refuses_other_models() {
     });
     vision::save(&LocNet::new(wider, &Device::Cpu, 0).unwrap(), &odd).unwrap();
     let e = vision::average(&[&paths[0], &odd], &Device::Cpu).unwrap_err();
-    assert!(e.to_string().contains("architecture or config"), "{e}");
+    assert!(e.to_string().contains("its architecture differs"), "{e}");
     assert!(vision::average(&[], &Device::Cpu).is_err());
 }

@@ -111,6 +111,21 @@ pub struct ModelSpec {
     pub provenance: Provenance,
 }
 
+impl ModelSpec {
+    /// What keeps the weights of `self` and `other` from being interchangeable:
+    /// `"architecture"` (which includes its configuration and input size) or `"normalisation"`;
+    /// `None` when both are the same network. Provenance does not count.
+    pub(crate) fn network_difference(&self, other: &ModelSpec) -> Option<&'static str> {
+        if self.architecture != other.architecture {
+            Some("architecture")
+        } else if self.normalisation != other.normalisation {
+            Some("normalisation")
+        } else {
+            None
+        }
+    }
+}
+
 /// A horizontal pose: what the CNN estimates.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct Pose2 {
