@@ -14,7 +14,7 @@ use link::gondola::{GondolaClient, GondolaLinkConfig};
 use link::router::GcsLinks;
 use link::store::StateDir;
 use link::tlog::TlogWriter;
-use link::vehicle::{CameraHealth, StepInput, Vehicle, VehicleEvent, params};
+use link::vehicle::{CameraHealth, PersistRequest, StepInput, Vehicle, VehicleEvent, params};
 use mavlink::MavHeader;
 use missions::MissionType;
 
@@ -313,23 +313,27 @@ impl Bridge {
 
     fn drain_events(&mut self) {
         while let Some(ev) = self.vehicle.poll_event() {
-            self.persist(&ev);
+            if let VehicleEvent::Persist { token, request } = &ev {
+                let result = self.persist(request);
+                self.vehicle.persisted(*token, result);
+            }
             self.events.push(ev);
         }
     }
 
-    fn persist(&mut self, ev: &VehicleEvent) {
-        let Some(store) = &self.store else { return };
-        let result = match ev {
-            VehicleEvent::PlanChanged(t) => store.save_plan(*t, self.vehicle.missions().plan(*t)),
-            VehicleEvent::ParamsChanged => {
-                store.save_params(&params::snapshot(self.vehicle.settings()))
-            }
-            _ => Ok(()),
+    /// Writes a plan or the parameters to the state directory (none: nothing to write).
+    fn persist(&mut self, request: &PersistRequest) -> Result<(), String> {
+        let Some(store) = &self.store else {
+            return Ok(());
         };
-        if let Err(e) = result {
+        let result = match request {
+            PersistRequest::Plan { mission_type, plan } => store.save_plan(*mission_type, plan),
+            PersistRequest::Params(values) => store.save_params(values),
+        };
+        result.map_err(|e| {
             tracing::error!("state directory: {e}");
-        }
+            e.to_string()
+        })
     }
 
     /// Flushes the tlog.

@@ -48,7 +48,7 @@ impl MissionType {
     }
 
     /// Index 0, 1, 2 (the wire value), for per-type tables.
-    pub(crate) fn index(self) -> usize {
+    pub fn index(self) -> usize {
         match self {
             Self::Mission => 0,
             Self::Fence => 1,

@@ -6,6 +6,7 @@
 //! the driver: persistence, progress printing).
 
 mod commands;
+mod durable;
 pub mod failsafe;
 pub mod modes;
 pub mod params;
@@ -114,13 +115,32 @@ impl std::fmt::Display for CameraHealth {
     }
 }
 
+/// What a [`VehicleEvent::Persist`] asks the driver to write to the state directory.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PersistRequest {
+    /// A mission, fence or rally plan was replaced.
+    Plan {
+        /// Which plan.
+        mission_type: MissionType,
+        /// Its new content.
+        plan: missions::StoredPlan,
+    },
+    /// A parameter changed: every parameter's value by name.
+    Params(BTreeMap<String, f64>),
+}
+
 /// Things the driver may want to act on.
 #[derive(Clone, Debug, PartialEq)]
 pub enum VehicleEvent {
-    /// A mission, fence or rally plan was replaced (persist it).
-    PlanChanged(MissionType),
-    /// A parameter changed (persist the settings).
-    ParamsChanged,
+    /// Write this to the state directory, then call [`Vehicle::persisted`] with `token`: the
+    /// acknowledgement of the change (MISSION_ACK, PARAM_VALUE) is held until then. Tokens
+    /// increase; a driver without a state directory confirms at once.
+    Persist {
+        /// Names this request in [`Vehicle::persisted`].
+        token: u64,
+        /// What to write.
+        request: PersistRequest,
+    },
     /// The mode changed.
     ModeChanged(VehicleMode),
     /// Armed (true) or disarmed (false).
@@ -173,11 +193,13 @@ pub struct Vehicle {
     pending_before_command: usize,
     fence: Option<missions::Geofence>,
     fence_breached: bool,
+    durability: durable::Durability,
 }
 
 impl Vehicle {
     /// A disarmed vehicle in hold with no mission.
     pub fn new(config: VehicleConfig, settings: Settings) -> Self {
+        let durability = durable::Durability::new(&settings);
         let pose_interval = Duration::from_secs_f64(1.0 / settings.pose_rate_hz.clamp(1.0, 100.0));
         let missions = MissionServer::new(
             config.system_id,
@@ -213,6 +235,7 @@ impl Vehicle {
             pending_before_command: 0,
             fence: None,
             fence_breached: false,
+            durability,
         }
     }
 
@@ -264,6 +287,8 @@ impl Vehicle {
         plan: missions::StoredPlan,
     ) -> Result<(), (u16, MavMissionResult)> {
         self.missions.set_plan(mission_type, plan)?;
+        self.durability
+            .plan_loaded(mission_type, self.missions.plan(mission_type));
         self.apply_plan(mission_type);
         Ok(())
     }
@@ -372,8 +397,8 @@ impl Vehicle {
                     Ok(p) => {
                         self.settings = settings;
                         self.autopilot.set_config(self.settings.autopilot.clone());
-                        self.send_param(&p);
-                        self.events.push_back(VehicleEvent::ParamsChanged);
+                        let token = self.persist_params();
+                        self.hold(vec![token], param_value(&p));
                     }
                     Err(e) => {
                         // Answer with the current value so the GCS sees the set did not happen.
@@ -529,26 +554,52 @@ impl Vehicle {
     }
 
     fn send_param(&mut self, p: &params::ParamValue) {
-        self.outbox
-            .push_back(MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
-                param_value: p.wire_value,
-                param_count: params::count(),
-                param_index: p.index,
-                param_id: p.name.into(),
-                param_type: p.param_type,
-            }));
+        self.outbox.push_back(param_value(p));
+    }
+
+    /// A message for people from the driver (a link lost or back, a disk error): sent as
+    /// STATUSTEXT (in 50-character chunks) and as [`VehicleEvent::Text`].
+    pub fn announce(&mut self, severity: MavSeverity, text: impl Into<String>) {
+        self.text(severity, text.into());
     }
 
     fn drain_missions(&mut self) {
-        while let Some(out) = self.missions.poll_transmit() {
-            self.outbox.push_back(out.message);
+        let mut out: Vec<MavMessage> = Vec::new();
+        while let Some(o) = self.missions.poll_transmit() {
+            out.push(o.message);
         }
-        while let Some(ev) = self.missions.poll_event() {
+        // A changed plan is acknowledged only once it is on disk: its MISSION_ACK(ACCEPTED)
+        // waits for the write (all three for a MISSION_CLEAR_ALL of every type).
+        let mut tokens: Vec<(MissionType, u64)> = Vec::new();
+        let events: Vec<missions::Event> =
+            std::iter::from_fn(|| self.missions.poll_event()).collect();
+        for ev in &events {
+            if let missions::Event::PlanChanged { mission_type, .. } = ev {
+                tokens.push((*mission_type, self.persist_plan(*mission_type)));
+            }
+        }
+        for m in out {
+            let wait: Vec<u64> = match &m {
+                MavMessage::MISSION_ACK(a)
+                    if a.mavtype == MavMissionResult::MAV_MISSION_ACCEPTED =>
+                {
+                    tokens
+                        .iter()
+                        .filter(|(t, _)| {
+                            a.mission_type == MavMissionType::MAV_MISSION_TYPE_ALL
+                                || t.to_mav() == a.mission_type
+                        })
+                        .map(|(_, k)| *k)
+                        .collect()
+                }
+                _ => Vec::new(),
+            };
+            self.hold(wait, m);
+        }
+        for ev in events {
             match ev {
                 missions::Event::PlanChanged { mission_type, .. } => {
                     self.apply_plan(mission_type);
-                    self.events
-                        .push_back(VehicleEvent::PlanChanged(mission_type));
                     let n = self.missions.plan(mission_type).items.len();
                     self.text(
                         MavSeverity::MAV_SEVERITY_INFO,
@@ -1069,6 +1120,16 @@ impl Vehicle {
             rally_points_id: self.missions.plan(MissionType::Rally).opaque_id,
         })
     }
+}
+
+fn param_value(p: &params::ParamValue) -> MavMessage {
+    MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+        param_value: p.wire_value,
+        param_count: params::count(),
+        param_index: p.index,
+        param_id: p.name.into(),
+        param_type: p.param_type,
+    })
 }
 
 fn standard_mode(n: u8) -> MavStandardMode {
