@@ -46,8 +46,8 @@ pub use fence::{
 pub use geo::GeoOrigin;
 pub use raw::{MissionType, MissionTypeAll, RawItem, UnknownEnumValue, mav_cmd, mav_frame};
 pub use server::{
-    Direction, Event, MissionServer, Outgoing, StoredPlan, TransferConfig, TransferFailure,
-    check_item, plan_id, validate_plan,
+    Direction, Event, Feasibility, Infeasible, MissionServer, Outgoing, StoredPlan, TransferConfig,
+    TransferFailure, check_item, plan_id, validate_plan,
 };
 
 /// Re-exported so users name the same `MAV_MISSION_RESULT` type as the errors here.

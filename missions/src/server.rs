@@ -151,6 +151,26 @@ pub fn validate_plan(t: MissionType, items: &[RawItem]) -> Result<(), (u16, MavM
     }
 }
 
+/// Why the vehicle cannot fly a plan that is valid MAVLink (a target outside the room or the
+/// geofence, above the height limit, a speed above the limit).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Infeasible {
+    /// The item to blame.
+    pub seq: u16,
+    /// The MISSION_ACK code to answer with (e.g. `MAV_MISSION_DENIED`, `MAV_MISSION_INVALID_PARAM5_X`).
+    pub result: MavMissionResult,
+    /// Why, for people.
+    pub reason: String,
+}
+
+/// The vehicle's own check of an uploaded plan, run after the protocol checks and before the
+/// plan is accepted: an upload it refuses is answered with the refusal's code and leaves the
+/// stored plan as it was.
+pub trait Feasibility: std::fmt::Debug + Send + Sync {
+    /// Whether the vehicle can fly (or use) `items` as its plan of type `t`.
+    fn check(&self, t: MissionType, items: &[RawItem]) -> Result<(), Infeasible>;
+}
+
 /// A message for the driver to send.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Outgoing {
@@ -196,9 +216,19 @@ pub enum TransferFailure {
 }
 
 /// Something the vehicle should know about.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Event {
+    /// An upload was refused by the vehicle's [`Feasibility`] check (sent before the
+    /// [`Event::TransferFailed`] of the same upload): say `reason` to the operator.
+    Infeasible {
+        /// Which plan.
+        mission_type: MissionType,
+        /// The item to blame.
+        seq: u16,
+        /// Why, for people (e.g. "waypoint 1.50 m outside the geofence").
+        reason: String,
+    },
     /// A stored plan was replaced (upload accepted, `count = 0`, or `MISSION_CLEAR_ALL`).
     /// Persist it and reload it into the executor.
     PlanChanged {
@@ -268,6 +298,7 @@ pub struct MissionServer {
     completed: Option<Completed>,
     transmit: VecDeque<Outgoing>,
     events: VecDeque<Event>,
+    feasibility: Option<std::sync::Arc<dyn Feasibility>>,
 }
 
 /// The mission-protocol messages this server handles, with their addressing.
@@ -299,7 +330,13 @@ impl MissionServer {
             completed: None,
             transmit: VecDeque::new(),
             events: VecDeque::new(),
+            feasibility: None,
         }
+    }
+
+    /// Installs (or removes) the vehicle's feasibility check of uploads.
+    pub fn set_feasibility(&mut self, check: Option<std::sync::Arc<dyn Feasibility>>) {
+        self.feasibility = check;
     }
 
     /// The transfer configuration.
@@ -560,6 +597,15 @@ impl MissionServer {
         self.transfer = Transfer::Idle;
         if let Err((seq, result)) = validate_plan(t, &items) {
             self.reject(gcs, t, Some(seq), result);
+            return;
+        }
+        if let Some(Err(e)) = self.feasibility.as_ref().map(|f| f.check(t, &items)) {
+            self.events.push_back(Event::Infeasible {
+                mission_type: t,
+                seq: e.seq,
+                reason: e.reason,
+            });
+            self.reject(gcs, t, Some(e.seq), e.result);
             return;
         }
         let id = self.replace_plan(t, items);

@@ -137,6 +137,10 @@ impl Vehicle {
             }
             MavCmd::MAV_CMD_MISSION_START => {
                 let first = (p[0] > 0.0 && p[0].is_finite()).then_some(p[0] as u16);
+                // The fence or the limits may have changed since the upload.
+                let plan = self.missions.plan(MissionType::Mission).items.clone();
+                missions::Feasibility::check(&self.plan_feasibility(), MissionType::Mission, &plan)
+                    .map_err(|e| Refuse::Denied(format!("mission not flyable: {}", e.reason)))?;
                 self.manual = false;
                 self.autopilot
                     .start_mission(first)
@@ -157,12 +161,20 @@ impl Vehicle {
                     return Err(Refuse::Denied("not armed".into()));
                 }
                 let target = self.command_position(p, xy)?;
-                if !self.fence_allows(target) {
-                    return Err(Refuse::Denied("target outside the geofence".into()));
+                let check = self.target_check();
+                check
+                    .position(target)
+                    .map_err(|e| Refuse::Denied(e.to_string()))?;
+                // Speed: -1 (or 0, NaN) keeps the current one.
+                let speed = f64::from(p[0]);
+                if speed > 0.0 {
+                    check
+                        .speed(speed)
+                        .map_err(|e| Refuse::Invalid(e.to_string()))?;
                 }
                 let yaw = p[3].is_finite().then(|| f64::from(p[3]).to_radians());
-                if p[0] > 0.0 && p[0].is_finite() {
-                    self.autopilot.set_speed(Some(f64::from(p[0])));
+                if speed > 0.0 {
+                    self.autopilot.set_speed(Some(speed));
                 }
                 self.manual = false;
                 self.guided_streaming = false;
@@ -187,9 +199,9 @@ impl Vehicle {
                     self.autopilot.set_speed(None);
                     return Ok(());
                 }
-                if !(speed.is_finite() && speed > 0.0 && speed <= 2.0) {
-                    return Err(Refuse::Invalid(format!("speed {speed} m/s outside (0, 2]")));
-                }
+                self.target_check()
+                    .speed(f64::from(speed))
+                    .map_err(|e| Refuse::Invalid(e.to_string()))?;
                 self.autopilot.set_speed(Some(f64::from(speed)));
                 Ok(())
             }
@@ -218,10 +230,10 @@ impl Vehicle {
                 if !(id.is_finite() && us.is_finite()) {
                     return Err(Refuse::Invalid("bad arguments".into()));
                 }
-                if self.schedule.set_interval(id as u32, us as i64, now) {
-                    Ok(())
-                } else {
-                    Err(Refuse::Unsupported)
+                match self.schedule.set_interval(id as u32, us as i64, now) {
+                    Ok(_) => Ok(()),
+                    Err(super::telemetry::IntervalError::Unknown(_)) => Err(Refuse::Unsupported),
+                    Err(e) => Err(Refuse::Denied(e.to_string())),
                 }
             }
             MavCmd::MAV_CMD_GET_MESSAGE_INTERVAL => {
@@ -247,11 +259,14 @@ impl Vehicle {
         }
         let pose = self.last_input.pose;
         let h = height_m.unwrap_or(self.settings.autopilot.guidance.takeoff_height_m);
-        if !(0.1..=3.0).contains(&h) {
+        if h < 0.1 {
             return Err(Refuse::Invalid(format!(
-                "takeoff height {h:.2} m outside [0.1, 3]"
+                "takeoff height {h:.2} m below 0.1 m"
             )));
         }
+        self.target_check()
+            .position([pose.position_ned_m[0], pose.position_ned_m[1], -h])
+            .map_err(|e| Refuse::Invalid(format!("takeoff: {e}")))?;
         self.manual = false;
         self.guided_streaming = false;
         let p = pose.position_ned_m;
@@ -336,12 +351,6 @@ impl Vehicle {
                 0 | 5 => self.config.origin.alt_amsl_m - a,
                 _ => -a,
             };
-        }
-        if -target[2] < 0.0 || -target[2] > 3.0 {
-            return Err(Refuse::Invalid(format!(
-                "target height {:.2} m outside the room",
-                -target[2]
-            )));
         }
         Ok(target)
     }

@@ -8,6 +8,7 @@
 mod commands;
 mod durable;
 pub mod failsafe;
+pub mod limits;
 pub mod modes;
 pub mod params;
 pub mod steps;
@@ -40,6 +41,8 @@ pub struct VehicleConfig {
     pub origin: GeoOrigin,
     /// Largest mission accepted, items.
     pub max_mission_items: u16,
+    /// The room's walls and ceiling: every target keeps inside them.
+    pub room: limits::RoomBounds,
 }
 
 impl Default for VehicleConfig {
@@ -49,6 +52,7 @@ impl Default for VehicleConfig {
             component_id: 1,
             origin: GeoOrigin::default(),
             max_mission_items: 1000,
+            room: limits::RoomBounds::default(),
         }
     }
 }
@@ -157,6 +161,20 @@ pub enum VehicleEvent {
     Text(MavSeverity, String),
 }
 
+/// Spacing of the parameter stream that answers PARAM_REQUEST_LIST (500 parameters/s).
+pub const PARAM_STREAM_INTERVAL: Duration = Duration::from_millis(2);
+/// Most parameters one call of [`Vehicle::handle_timeout`] sends.
+pub const PARAM_STREAM_BURST: usize = 8;
+/// Most messages the outbox holds: past it, input is shed (counted in
+/// [`Vehicle::shed_messages`]) until the driver drains [`Vehicle::poll_transmit`].
+pub const OUTBOX_LIMIT: usize = 2048;
+
+#[derive(Clone, Copy, Debug)]
+struct ParamStream {
+    next_index: u16,
+    next_at: Duration,
+}
+
 #[derive(Clone, Copy, Debug)]
 struct ManualInput {
     x: f64,
@@ -194,6 +212,8 @@ pub struct Vehicle {
     fence: Option<missions::Geofence>,
     fence_breached: bool,
     durability: durable::Durability,
+    param_stream: Option<ParamStream>,
+    shed_messages: u64,
 }
 
 impl Vehicle {
@@ -236,6 +256,8 @@ impl Vehicle {
             fence: None,
             fence_breached: false,
             durability,
+            param_stream: None,
+            shed_messages: 0,
         }
     }
 
@@ -309,6 +331,12 @@ impl Vehicle {
         Ok(())
     }
 
+    /// Messages from ground stations not handled because the outbox was full
+    /// ([`OUTBOX_LIMIT`]).
+    pub fn shed_messages(&self) -> u64 {
+        self.shed_messages
+    }
+
     /// Next message for the ground stations.
     pub fn poll_transmit(&mut self) -> Option<MavMessage> {
         self.outbox.pop_front()
@@ -322,7 +350,23 @@ impl Vehicle {
     /// Takes one message from a ground station (or any MAVLink peer).
     pub fn handle_message(&mut self, now: Duration, header: &MavHeader, msg: &MavMessage) {
         self.now = self.now.max(now);
+        if self.outbox.len() >= OUTBOX_LIMIT {
+            // The driver is not draining: answering more would only grow memory.
+            self.shed_messages += 1;
+            return;
+        }
         let from = (header.system_id as u8, header.component_id);
+        #[allow(deprecated)] // legacy MISSION_ITEM uploads are checked the same way
+        let upload_item = matches!(
+            msg,
+            MavMessage::MISSION_ITEM_INT(_) | MavMessage::MISSION_ITEM(_)
+        );
+        if upload_item {
+            // The upload's last item runs the feasibility check: give it today's limits.
+            let check = self.plan_feasibility();
+            self.missions
+                .set_feasibility(Some(std::sync::Arc::new(check)));
+        }
         if self.missions.handle_message(now, header, msg) {
             self.drain_missions();
             return;
@@ -358,12 +402,13 @@ impl Vehicle {
                 let xy = Some((c.frame as u8, c.x, c.y));
                 self.handle_command(now, from, c.command, params, xy, 0);
             }
+            // Streamed at a paced rate from handle_timeout, as PX4 does; a repeated request
+            // restarts the stream instead of adding another.
             MavMessage::PARAM_REQUEST_LIST(_) => {
-                for i in 0..params::count() {
-                    if let Some(p) = params::by_index(&self.settings, i) {
-                        self.send_param(&p);
-                    }
-                }
+                self.param_stream = Some(ParamStream {
+                    next_index: 0,
+                    next_at: now,
+                });
             }
             MavMessage::PARAM_REQUEST_READ(r) => {
                 let name = r
@@ -439,6 +484,39 @@ impl Vehicle {
         self.now = self.now.max(now);
         self.missions.handle_timeout(now);
         self.drain_missions();
+        self.stream_params(now);
+    }
+
+    /// Sends the parameters that are due from a PARAM_REQUEST_LIST: one every
+    /// [`PARAM_STREAM_INTERVAL`], at most [`PARAM_STREAM_BURST`] per call.
+    fn stream_params(&mut self, now: Duration) {
+        let Some(mut stream) = self.param_stream.take() else {
+            return;
+        };
+        let mut sent = 0;
+        while stream.next_at <= now && sent < PARAM_STREAM_BURST {
+            let Some(p) = params::by_index(&self.settings, stream.next_index) else {
+                return; // all sent: the stream ends
+            };
+            self.send_param(&p);
+            sent += 1;
+            stream.next_index += 1;
+            stream.next_at += PARAM_STREAM_INTERVAL;
+        }
+        if stream.next_at + PARAM_STREAM_INTERVAL < now {
+            // After a gap (a slow caller) go on from now instead of bursting.
+            stream.next_at = now;
+        }
+        self.param_stream = Some(stream);
+    }
+
+    /// When the next message of a parameter stream is due (for a caller that sleeps).
+    pub fn poll_timeout(&self) -> Option<Duration> {
+        let params = self.param_stream.map(|s| s.next_at);
+        match (params, self.missions.poll_timeout()) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        }
     }
 
     /// One control step: failsafes, autopilot (or manual), telemetry. Returns the motor
@@ -604,6 +682,16 @@ impl Vehicle {
                     self.text(
                         MavSeverity::MAV_SEVERITY_INFO,
                         format!("{mission_type:?} plan accepted: {n} items"),
+                    );
+                }
+                missions::Event::Infeasible {
+                    mission_type,
+                    reason,
+                    ..
+                } => {
+                    self.text(
+                        MavSeverity::MAV_SEVERITY_WARNING,
+                        format!("{mission_type:?} refused: {reason}"),
                     );
                 }
                 missions::Event::TransferFailed {
@@ -813,11 +901,38 @@ impl Vehicle {
         }
     }
 
-    /// A guided target outside the geofence is refused.
-    pub(super) fn fence_allows(&self, target_ned_m: [f64; 3]) -> bool {
-        self.fence
-            .as_ref()
-            .is_none_or(|f| f.contains(&self.config.origin, target_ned_m))
+    /// What every target is checked against now (room, limits, geofence).
+    pub fn target_check(&self) -> limits::TargetCheck {
+        limits::TargetCheck {
+            room: self.config.room,
+            limits: self.settings.limits,
+            fence: self.fence.clone(),
+            origin: self.config.origin,
+        }
+    }
+
+    /// The check of uploads, as of now (where relative items start, the fence, the limits).
+    fn plan_feasibility(&self) -> limits::PlanFeasibility {
+        limits::PlanFeasibility {
+            check: self.target_check(),
+            start_ned_m: self.last_input.pose.position_ned_m,
+            takeoff_height_m: self.settings.autopilot.guidance.takeoff_height_m,
+            home_ned_m: self.autopilot.home_ned_m(),
+        }
+    }
+
+    /// Refuses (with a STATUSTEXT) a target the validator does not allow.
+    pub(super) fn checked_target(&mut self, what: &str, ned_m: [f64; 3]) -> bool {
+        match self.target_check().position(ned_m) {
+            Ok(()) => true,
+            Err(e) => {
+                self.text(
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    format!("{what} refused: {e}"),
+                );
+                false
+            }
+        }
     }
 
     fn handle_setpoint_local(&mut self, now: Duration, sp: &SET_POSITION_TARGET_LOCAL_NED_DATA) {
@@ -850,11 +965,7 @@ impl Vehicle {
                 return;
             }
         };
-        if !self.fence_allows([x, y, z]) {
-            self.text(
-                MavSeverity::MAV_SEVERITY_WARNING,
-                "setpoint outside the geofence refused".into(),
-            );
+        if !self.checked_target("setpoint", [x, y, z]) {
             return;
         }
         let yaw_ignored = sp.type_mask.bits() & (1 << 10) != 0;

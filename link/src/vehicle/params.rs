@@ -11,6 +11,7 @@ use mavlink::dialects::common::MavParamType;
 use serde::{Deserialize, Serialize};
 
 use super::failsafe::{FailsafeAction, FailsafeConfig};
+use super::limits::FlightLimits;
 
 /// Everything the parameter protocol can change.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -20,6 +21,8 @@ pub struct Settings {
     pub autopilot: AutopilotConfig,
     /// Failsafes.
     pub failsafe: FailsafeConfig,
+    /// Limits on targets (height, wall margin, speed).
+    pub limits: FlightLimits,
     /// Position telemetry rate (LOCAL_POSITION_NED, ATTITUDE cap), Hz.
     pub pose_rate_hz: f64,
 }
@@ -29,6 +32,7 @@ impl Default for Settings {
         Self {
             autopilot: AutopilotConfig::default(),
             failsafe: FailsafeConfig::default(),
+            limits: FlightLimits::default(),
             pose_rate_hz: 30.0,
         }
     }
@@ -155,6 +159,9 @@ const TABLE: &[ParamDef] = &[
     real!("FS_SETPT_TIMEOUT", 0.1, 60.0, failsafe.setpoint_timeout_s),
     action!("FS_FENCE_ACTION", fence_action),
     real!("TEL_POSE_HZ", 1.0, 100.0, pose_rate_hz),
+    real!("GF_MAX_HGT", 0.2, 10.0, limits.max_height_m),
+    real!("GF_MARGIN", 0.0, 1.5, limits.wall_margin_m),
+    real!("NAV_SPD_MAX", 0.05, 2.0, limits.max_speed_mps),
 ];
 
 /// Why a PARAM_SET was refused.

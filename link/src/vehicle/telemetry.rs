@@ -43,6 +43,32 @@ struct Entry {
     default: Option<Duration>,
     interval: Option<Duration>,
     next: Duration,
+    /// The longest interval a request may set (HEARTBEAT: 1 s, and it cannot be turned off).
+    slowest: Option<Duration>,
+}
+
+/// The shortest interval any message is streamed at: the control period (30 Hz). Telemetry is
+/// produced once per control step, so a faster request is granted at this rate and
+/// MAV_CMD_GET_MESSAGE_INTERVAL says so.
+pub const FASTEST_INTERVAL: Duration = Duration::from_nanos(33_333_333);
+
+/// Why MAV_CMD_SET_MESSAGE_INTERVAL was refused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum IntervalError {
+    /// Not a message this vehicle streams.
+    #[error("message {0} is not streamed")]
+    Unknown(u32),
+    /// HEARTBEAT cannot be turned off or slowed below 1 Hz.
+    #[error("message {id} cannot be slower than {slowest_us} us")]
+    TooSlow {
+        /// The message.
+        id: u32,
+        /// The longest interval allowed, us.
+        slowest_us: u64,
+    },
+    /// A negative interval other than -1.
+    #[error("interval {0} us is not valid")]
+    Invalid(i64),
 }
 
 /// Per-message intervals and due times.
@@ -66,6 +92,7 @@ impl Schedule {
                     default: every,
                     interval: every,
                     next: Duration::ZERO,
+                    slowest: (id == ids::HEARTBEAT).then_some(Duration::from_secs(1)),
                 },
             );
         };
@@ -123,19 +150,36 @@ impl Schedule {
     }
 
     /// MAV_CMD_SET_MESSAGE_INTERVAL: `interval_us` -1 disables, 0 restores the default,
-    /// otherwise the interval in microseconds. Returns false for a message we cannot stream.
-    pub fn set_interval(&mut self, id: u32, interval_us: i64, now: Duration) -> bool {
-        let Some(e) = self.entries.get_mut(&id) else {
-            return false;
-        };
-        e.interval = match interval_us {
+    /// otherwise the interval in microseconds, raised to [`FASTEST_INTERVAL`]. Returns the
+    /// interval granted (`None`: disabled). HEARTBEAT cannot be disabled or set slower than
+    /// 1 s.
+    pub fn set_interval(
+        &mut self,
+        id: u32,
+        interval_us: i64,
+        now: Duration,
+    ) -> Result<Option<Duration>, IntervalError> {
+        let e = self
+            .entries
+            .get_mut(&id)
+            .ok_or(IntervalError::Unknown(id))?;
+        let interval = match interval_us {
             -1 => None,
             0 => e.default,
-            us if us > 0 => Some(Duration::from_micros(us as u64)),
-            _ => return false,
+            us if us > 0 => Some(Duration::from_micros(us as u64).max(FASTEST_INTERVAL)),
+            us => return Err(IntervalError::Invalid(us)),
         };
+        if let Some(slowest) = e.slowest
+            && interval.is_none_or(|i| i > slowest)
+        {
+            return Err(IntervalError::TooSlow {
+                id,
+                slowest_us: slowest.as_micros() as u64,
+            });
+        }
+        e.interval = interval;
         e.next = now;
-        true
+        Ok(interval)
     }
 
     /// The current interval of `id` (MAV_CMD_GET_MESSAGE_INTERVAL), `None` if disabled/unknown.
@@ -165,7 +209,10 @@ mod tests {
             }
         }
         assert_eq!(sent, 10);
-        assert!(s.set_interval(ids::HEARTBEAT, 200_000, Duration::from_secs(10)));
+        assert!(
+            s.set_interval(ids::HEARTBEAT, 200_000, Duration::from_secs(10))
+                .is_ok()
+        );
         let mut sent = 0;
         for ms in (10_000..11_000).step_by(10) {
             if s.take_due(ids::HEARTBEAT, Duration::from_millis(ms)) {
@@ -173,8 +220,29 @@ mod tests {
             }
         }
         assert_eq!(sent, 5);
-        assert!(s.set_interval(ids::HEARTBEAT, -1, Duration::from_secs(11)));
-        assert!(!s.take_due(ids::HEARTBEAT, Duration::from_secs(20)));
-        assert!(!s.set_interval(9999, 1000, Duration::ZERO));
+        // HEARTBEAT can be neither turned off nor slowed below 1 Hz.
+        assert!(matches!(
+            s.set_interval(ids::HEARTBEAT, -1, Duration::from_secs(11)),
+            Err(IntervalError::TooSlow { .. })
+        ));
+        assert!(
+            s.set_interval(ids::HEARTBEAT, 5_000_000, Duration::from_secs(11))
+                .is_err()
+        );
+        assert_eq!(s.interval(ids::HEARTBEAT), Some(Duration::from_millis(200)));
+        // Others can; a faster rate than the control step is granted at the control rate.
+        assert_eq!(
+            s.set_interval(ids::SYS_STATUS, -1, Duration::ZERO),
+            Ok(None)
+        );
+        assert!(!s.take_due(ids::SYS_STATUS, Duration::from_secs(20)));
+        assert_eq!(
+            s.set_interval(ids::ATTITUDE, 1_000, Duration::ZERO),
+            Ok(Some(FASTEST_INTERVAL))
+        );
+        assert_eq!(
+            s.set_interval(9999, 1000, Duration::ZERO),
+            Err(IntervalError::Unknown(9999))
+        );
     }
 }
