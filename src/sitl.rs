@@ -73,6 +73,16 @@ pub struct SitlOptions {
     pub zenoh: Option<link::mirror::MirrorConfig>,
 }
 
+/// Faults injected into a run (tests of the failsafes): each models a real failure.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Faults {
+    /// The gondola link is cut both ways (a dead radio or serial cable): the bridge hears
+    /// nothing and the gondola gets no commands (its watchdog stops the motors after 0.5 s).
+    pub gondola_link_cut: bool,
+    /// The camera sees nothing usable (lens covered, receiver lost): no localization fixes.
+    pub camera_blackout: bool,
+}
+
 /// The wired-up simulation. Drive it with [`Sitl::tick`].
 pub struct Sitl {
     gondola: sim::Gondola,
@@ -82,6 +92,7 @@ pub struct Sitl {
     localizer: Box<dyn Localizer + Send>,
     tick: u64,
     dt: Duration,
+    faults: Faults,
     /// Flight record for the report.
     pub log: FlightLog,
     /// Events since the caller last drained them.
@@ -127,6 +138,7 @@ impl Sitl {
                 }
             },
             tick: 0,
+            faults: Faults::default(),
             dt: Duration::from_secs_f64(1.0 / CONTROL_RATE_HZ),
             log: FlightLog::default(),
             events: Vec::new(),
@@ -163,6 +175,11 @@ impl Sitl {
         self.bridge.gcs()
     }
 
+    /// Injects (or clears) faults from the next tick on.
+    pub fn set_faults(&mut self, faults: Faults) {
+        self.faults = faults;
+    }
+
     /// One control period (1/30 s of simulated time).
     pub fn tick(&mut self) -> anyhow::Result<()> {
         self.tick += 1;
@@ -170,14 +187,20 @@ impl Sitl {
         self.gondola.step(self.dt);
         let now = self.gondola.now();
         while let Some((header, msg)) = self.gondola.poll_transmit() {
-            self.pipe_to_bridge.push(&encode(header, &msg));
+            if !self.faults.gondola_link_cut {
+                self.pipe_to_bridge.push(&encode(header, &msg));
+            }
         }
         while let Some(frame) = self.pipe_to_bridge.next_frame() {
             self.bridge.handle_gondola_frame(now, &frame);
         }
         // 2. Localization fix, then one bridge step (estimator, GCS traffic, control).
         let truth = *self.gondola.truth();
-        let fix = self.localizer.locate(&truth);
+        let fix = if self.faults.camera_blackout {
+            None
+        } else {
+            self.localizer.locate(&truth)
+        };
         let out = self.bridge.step(
             now,
             LocalizationInput {
@@ -188,7 +211,9 @@ impl Sitl {
         )?;
         self.events.append(&mut self.bridge.events);
         // 3. The motor command over the byte pipe.
-        self.pipe_to_gondola.push(&out.command_frame);
+        if !self.faults.gondola_link_cut {
+            self.pipe_to_gondola.push(&out.command_frame);
+        }
         while let Some(frame) = self.pipe_to_gondola.next_frame() {
             if let Ok((h, m)) = frame.decode() {
                 self.gondola.handle_message(&h, &m);

@@ -188,6 +188,9 @@ pub struct WindConfig {
     pub torque_std_yaw_nm: f64,
     /// Correlation time of all components, s. Default 5.0, *estimate*.
     pub correlation_time_s: f64,
+    /// A steady horizontal force on top of the gusts (a draught from a door or a fan),
+    /// `[north, east]`, N. Default `[0, 0]`. Acts while `enabled`.
+    pub steady_force_ne_n: [f64; 2],
 }
 
 impl Default for WindConfig {
@@ -198,6 +201,7 @@ impl Default for WindConfig {
             force_std_z_n: 0.0005,
             torque_std_yaw_nm: 0.00005,
             correlation_time_s: 5.0,
+            steady_force_ne_n: [0.0, 0.0],
         }
     }
 }
@@ -357,6 +361,11 @@ impl Plant {
         let [t_left, t_right, t_v1, t_v2] = self.thrust_n;
 
         self.update_wind(h);
+        let steady = if self.wind_config.enabled {
+            self.wind_config.steady_force_ne_n
+        } else {
+            [0.0, 0.0]
+        };
         let c = &self.config;
         let s = &mut self.state;
 
@@ -366,8 +375,8 @@ impl Plant {
         let forward_n = t_left + t_right;
         let (sin_yaw, cos_yaw) = s.yaw_rad.sin_cos();
         let f_ext = [
-            forward_n * cos_yaw + self.wind[0],
-            forward_n * sin_yaw + self.wind[1],
+            forward_n * cos_yaw + self.wind[0] + steady[0],
+            forward_n * sin_yaw + self.wind[1] + steady[1],
             -(t_v1 + t_v2) + c.net_weight_n + self.wind[2],
         ];
         let v_old = s.velocity_ned_mps;

@@ -35,11 +35,23 @@ impl FailsafeAction {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FailsafeConfig {
-    /// Seconds without a GCS heartbeat before the GCS failsafe triggers (in guided modes only;
-    /// a mission continues in auto).
+    /// Seconds without a GCS heartbeat before the GCS failsafe triggers (armed, in every mode
+    /// but a landing or return; in auto only with `gcs_in_auto`).
     pub gcs_timeout_s: f64,
     /// GCS failsafe action.
     pub gcs_action: FailsafeAction,
+    /// The GCS failsafe acts in auto (a mission) too; off: a mission goes on without a GCS
+    /// (ArduPilot's FS_OPTIONS bit 0 "continue if in auto", inverted).
+    pub gcs_in_auto: bool,
+    /// Battery remaining at or below which a warning goes out, percent (0 = no warning).
+    pub battery_warn_pct: f64,
+    /// Battery remaining at or below which the battery action runs, percent (0 = never).
+    pub battery_critical_pct: f64,
+    /// Low-battery action (at `battery_critical_pct`).
+    pub battery_action: FailsafeAction,
+    /// What to do when the gondola talks again after it fell silent while armed (its own
+    /// watchdog stopped the motors meanwhile).
+    pub gondola_action: FailsafeAction,
     /// Seconds without a valid localization fix before the localization failsafe triggers.
     pub localization_timeout_s: f64,
     /// Localization failsafe action.
@@ -56,6 +68,11 @@ impl Default for FailsafeConfig {
         Self {
             gcs_timeout_s: 5.0,
             gcs_action: FailsafeAction::Hold,
+            gcs_in_auto: false,
+            battery_warn_pct: 30.0,
+            battery_critical_pct: 15.0,
+            battery_action: FailsafeAction::Return,
+            gondola_action: FailsafeAction::Land,
             localization_timeout_s: 1.0,
             localization_action: FailsafeAction::HoldHeight,
             setpoint_timeout_s: 3.0,

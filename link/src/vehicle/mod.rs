@@ -11,6 +11,7 @@ pub mod failsafe;
 pub mod limits;
 pub mod modes;
 pub mod params;
+mod setpoints;
 pub mod steps;
 pub mod telemetry;
 
@@ -214,6 +215,17 @@ pub struct Vehicle {
     durability: durable::Durability,
     param_stream: Option<ParamStream>,
     shed_messages: u64,
+    battery_level: BatteryLevel,
+    gondola_heard: bool,
+    gondola_silent: bool,
+}
+
+/// How far the battery failsafe has gone this flight.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum BatteryLevel {
+    Ok,
+    Warned,
+    Critical,
 }
 
 impl Vehicle {
@@ -258,6 +270,9 @@ impl Vehicle {
             durability,
             param_stream: None,
             shed_messages: 0,
+            battery_level: BatteryLevel::Ok,
+            gondola_heard: false,
+            gondola_silent: false,
         }
     }
 
@@ -458,6 +473,7 @@ impl Vehicle {
                 }
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => self.handle_setpoint_local(now, sp),
+            MavMessage::SET_POSITION_TARGET_GLOBAL_INT(sp) => self.handle_setpoint_global(now, sp),
             MavMessage::MANUAL_CONTROL(m) => {
                 self.manual_input = Some(ManualInput {
                     x: f64::from(m.x) / 1000.0,
@@ -787,20 +803,29 @@ impl Vehicle {
         if i.laser_range_m.is_none() {
             return Some("no laser height".into());
         }
+        let critical = self.settings.failsafe.battery_critical_pct;
+        if let Some(pct) = i.battery.remaining_pct
+            && critical > 0.0
+            && f64::from(pct) <= critical
+        {
+            return Some(format!("battery critical ({pct} %)"));
+        }
         None
     }
 
     fn failsafes(&mut self, now: Duration, input: &StepInput) {
         let fs = self.settings.failsafe;
-        // GCS link loss: only in guided (a mission continues in auto).
+        // GCS link loss: armed, in every mode but a landing or a return (those already end the
+        // flight); in auto only with FS_GCS_AUTO.
         let last_gcs = self.gcs_heartbeats.values().max().copied();
         if let Some(last) = last_gcs {
             let lost = now.saturating_sub(last).as_secs_f64() > fs.gcs_timeout_s;
-            if lost
-                && !self.gcs_failsafe_active
-                && self.autopilot.armed()
-                && self.mode() == VehicleMode::Auto(Mode::Guided)
-            {
+            let acts_in_mode = match self.mode() {
+                VehicleMode::Auto(Mode::Land | Mode::Return) => false,
+                VehicleMode::Auto(Mode::Auto) => fs.gcs_in_auto,
+                _ => true,
+            };
+            if lost && !self.gcs_failsafe_active && self.autopilot.armed() && acts_in_mode {
                 self.gcs_failsafe_active = true;
                 self.text(
                     MavSeverity::MAV_SEVERITY_CRITICAL,
@@ -812,6 +837,8 @@ impl Vehicle {
                 self.failsafe_action(fs.gcs_action);
             }
         }
+        self.battery_failsafe(input);
+        self.gondola_failsafe(input);
         // Geofence: a breach while armed triggers the fence action once; back inside re-arms it.
         if let Some(fence) = &self.fence {
             let inside = fence.contains(&self.config.origin, input.pose.position_ned_m);
@@ -873,6 +900,76 @@ impl Vehicle {
         }
     }
 
+    /// Low battery: a warning at FS_BATT_WARN, the action at FS_BATT_CRIT (each once per
+    /// flight; the warning again when disarmed and re-armed).
+    fn battery_failsafe(&mut self, input: &StepInput) {
+        let fs = self.settings.failsafe;
+        let Some(pct) = input.battery.remaining_pct.map(f64::from) else {
+            return;
+        };
+        if !self.autopilot.armed() {
+            self.battery_level = BatteryLevel::Ok;
+            return;
+        }
+        if self.battery_level == BatteryLevel::Ok
+            && fs.battery_warn_pct > 0.0
+            && pct <= fs.battery_warn_pct
+        {
+            self.battery_level = BatteryLevel::Warned;
+            self.text(
+                MavSeverity::MAV_SEVERITY_WARNING,
+                format!("battery low: {pct:.0} % remaining"),
+            );
+        }
+        if self.battery_level != BatteryLevel::Critical
+            && fs.battery_critical_pct > 0.0
+            && pct <= fs.battery_critical_pct
+        {
+            self.battery_level = BatteryLevel::Critical;
+            self.text(
+                MavSeverity::MAV_SEVERITY_CRITICAL,
+                format!(
+                    "battery critical: {pct:.0} % remaining: failsafe {:?}",
+                    fs.battery_action
+                ),
+            );
+            self.failsafe_action(fs.battery_action);
+        }
+    }
+
+    /// The gondola fell silent (its own watchdog stops the motors after 0.5 s without a
+    /// command): say so; once it talks again while armed, run FS_GNDL_ACTION.
+    fn gondola_failsafe(&mut self, input: &StepInput) {
+        match (self.gondola_silent, input.gondola_online) {
+            (false, false) if self.boot.is_some_and(|b| self.now > b) && self.gondola_heard => {
+                self.gondola_silent = true;
+                self.text(
+                    MavSeverity::MAV_SEVERITY_CRITICAL,
+                    if self.autopilot.armed() {
+                        "gondola silent: motors stopped by its watchdog".to_string()
+                    } else {
+                        "gondola silent".to_string()
+                    },
+                );
+            }
+            (true, true) => {
+                self.gondola_silent = false;
+                let action = self.settings.failsafe.gondola_action;
+                if self.autopilot.armed() {
+                    self.text(
+                        MavSeverity::MAV_SEVERITY_WARNING,
+                        format!("gondola back: failsafe {action:?}"),
+                    );
+                    self.failsafe_action(action);
+                } else {
+                    self.text(MavSeverity::MAV_SEVERITY_INFO, "gondola back".into());
+                }
+            }
+            _ => {}
+        }
+        self.gondola_heard |= input.gondola_online;
+    }
+
     fn failsafe_action(&mut self, action: FailsafeAction) {
         let pose = self.last_input.pose;
         match action {
@@ -932,51 +1029,6 @@ impl Vehicle {
                 );
                 false
             }
-        }
-    }
-
-    fn handle_setpoint_local(&mut self, now: Duration, sp: &SET_POSITION_TARGET_LOCAL_NED_DATA) {
-        // Position bits must be set (type_mask bits 0..2 clear); velocity/acceleration-only
-        // setpoints are not supported by the three PIDs.
-        let ignore_pos = sp.type_mask.bits() & 0b111 != 0;
-        if ignore_pos || !(sp.x.is_finite() && sp.y.is_finite() && sp.z.is_finite()) {
-            self.text(
-                MavSeverity::MAV_SEVERITY_WARNING,
-                "SET_POSITION_TARGET_LOCAL_NED needs a position".into(),
-            );
-            return;
-        }
-        let (x, y, z) = match sp.coordinate_frame {
-            MavFrame::MAV_FRAME_LOCAL_NED => (f64::from(sp.x), f64::from(sp.y), f64::from(sp.z)),
-            MavFrame::MAV_FRAME_LOCAL_ENU => (f64::from(sp.y), f64::from(sp.x), -f64::from(sp.z)),
-            MavFrame::MAV_FRAME_LOCAL_OFFSET_NED => {
-                let p = self.last_input.pose.position_ned_m;
-                (
-                    p[0] + f64::from(sp.x),
-                    p[1] + f64::from(sp.y),
-                    p[2] + f64::from(sp.z),
-                )
-            }
-            f => {
-                self.text(
-                    MavSeverity::MAV_SEVERITY_WARNING,
-                    format!("setpoint frame {f:?} not supported"),
-                );
-                return;
-            }
-        };
-        if !self.checked_target("setpoint", [x, y, z]) {
-            return;
-        }
-        let yaw_ignored = sp.type_mask.bits() & (1 << 10) != 0;
-        let yaw = (!yaw_ignored && sp.yaw.is_finite()).then_some(f64::from(sp.yaw));
-        let was = self.mode();
-        self.manual = false;
-        self.autopilot.set_guided_target([x, y, z], yaw);
-        self.guided_setpoint_at = Some(now);
-        self.guided_streaming = true;
-        if was != self.mode() {
-            self.mode_changed();
         }
     }
 
@@ -1094,7 +1146,11 @@ impl Vehicle {
         if armed {
             base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
         }
-        let system_status = if self.gcs_failsafe_active || self.localization_failsafe_active {
+        let system_status = if self.gcs_failsafe_active
+            || self.localization_failsafe_active
+            || self.gondola_silent
+            || self.battery_level == BatteryLevel::Critical
+        {
             MavState::MAV_STATE_CRITICAL
         } else if armed {
             MavState::MAV_STATE_ACTIVE
