@@ -28,6 +28,8 @@ use crate::config::Config;
 use crate::experiment::{ExperimentOptions, square_corners};
 use crate::sitl::{SitlOptions, Speed};
 
+pub mod robustness;
+
 /// Which benchmark.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Which {
@@ -47,6 +49,9 @@ pub enum Which {
     Render,
     /// The shipped CNN: one-image inference.
     Cnn,
+    /// The control loop under attack (floods, bursts, many peers): worst and p99 control-step
+    /// lateness and pose-stream gaps per attack; memory growth per simulated hour of serving.
+    Robustness,
     /// The localization pipeline end to end: `blimp fly` with a 30 Hz replayed camera and the
     /// gondola emulator on UDP (frame capture -> pose used and published), and `blimp sim`
     /// with the CNN in the loop (real-time factor).
@@ -193,6 +198,36 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             "500-item mission over loopback UDP: upload median {:.0} ms, download median {:.0} ms ({runs} runs)",
             median(&mut up),
             median(&mut down)
+        );
+    }
+    if all || args.which == Which::Robustness {
+        println!(
+            "robustness (blimp sim --serve in real time, udpin loopback, a heartbeat GCS receiving; 3 s of each attack; medians of {} runs):",
+            runs.min(3)
+        );
+        println!("| attack | worst step ms | p99 step ms | worst pose gap ms | p99 pose gap ms |");
+        println!("|---|---|---|---|---|---|");
+        for name in robustness::ATTACKS {
+            let mut f: Vec<robustness::AttackFigures> = Vec::new();
+            for i in 0..runs.min(3) {
+                f.push(robustness::attack(name, 3.0, i as u64 + 1)?);
+            }
+            let col = |g: fn(&robustness::AttackFigures) -> f64| {
+                let mut v: Vec<f64> = f.iter().map(g).collect();
+                median(&mut v)
+            };
+            println!(
+                "| {name} | {:.0} | {:.1} | {:.1} | {:.0} | {:.0} |",
+                col(|a| a.steps as f64),
+                col(|a| a.worst_step_ms),
+                col(|a| a.p99_step_ms),
+                col(|a| a.worst_pose_gap_ms),
+                col(|a| a.p99_pose_gap_ms)
+            );
+        }
+        let kb = robustness::memory_kb_per_hour(20.0)?;
+        println!(
+            "memory while serving: {kb:.0} kB per simulated hour (20 simulated minutes at full speed)"
         );
     }
     if all || args.which == Which::Throughput {
