@@ -134,6 +134,11 @@ pub fn describe(plan: &PlanFile, origin: &GeoOrigin) -> anyhow::Result<String> {
                     angle_rad.to_degrees()
                 )
             }
+            Command::Delay { time_s } => format!("wait {time_s:.1} s"),
+            Command::RegionOfInterest { position: Some(p) } => {
+                format!("face {}", at(p, origin))
+            }
+            Command::RegionOfInterest { position: None } => "clear the region of interest".into(),
         };
         let _ = writeln!(s, "  {:3}  {what}", it.seq);
     }

@@ -21,7 +21,11 @@ pub(crate) mod cmd {
     pub const NAV_RETURN_TO_LAUNCH: u16 = 20;
     pub const NAV_LAND: u16 = 21;
     pub const NAV_TAKEOFF: u16 = 22;
+    pub const NAV_DELAY: u16 = 93;
     pub const CONDITION_YAW: u16 = 115;
+    pub const DO_SET_ROI_LOCATION: u16 = 195;
+    pub const DO_SET_ROI_NONE: u16 = 197;
+    pub const DO_SET_ROI: u16 = 201;
     pub const DO_JUMP: u16 = 177;
     pub const DO_CHANGE_SPEED: u16 = 178;
     pub const NAV_FENCE_POLYGON_VERTEX_INCLUSION: u16 = 5001;
@@ -275,6 +279,21 @@ pub enum Command {
         /// shortest way.
         clockwise: Option<bool>,
     },
+    /// `MAV_CMD_NAV_DELAY` (93): stay where the previous item left the blimp for a time (what
+    /// MAVSDK sends for a mission item's `loiter_time_s`). Only a delay in seconds (param1 >=
+    /// 0); a time of day (param1 = -1, params 2-4) is refused.
+    Delay {
+        /// How long, seconds (param1).
+        time_s: f32,
+    },
+    /// `MAV_CMD_DO_SET_ROI_LOCATION` (195), `MAV_CMD_DO_SET_ROI` (201) with `MAV_ROI_LOCATION`,
+    /// `MAV_CMD_DO_SET_ROI_NONE` (197): the blimp has no gimbal, so it turns to face the point
+    /// (from where the previous item left it) before it goes on; `None` clears it (nothing to
+    /// do).
+    RegionOfInterest {
+        /// The point to face; `None` for ROI none.
+        position: Option<Position>,
+    },
 }
 
 /// One decoded item of a `MissionType::Mission` plan.
@@ -440,6 +459,33 @@ pub fn decode_item(raw: &RawItem) -> Result<MissionItem, MavMissionResult> {
                 clockwise,
             }
         }
+        cmd::NAV_DELAY => {
+            non_positional_frame()?;
+            if !p1.is_finite() || p1 < 0.0 {
+                // -1 asks for a time of day (params 2-4): no clock indoors to wait for.
+                return Err(MAV_MISSION_INVALID_PARAM1);
+            }
+            Command::Delay { time_s: p1 }
+        }
+        cmd::DO_SET_ROI_LOCATION => Command::RegionOfInterest {
+            position: Some(position(false)?),
+        },
+        cmd::DO_SET_ROI_NONE => {
+            non_positional_frame()?;
+            Command::RegionOfInterest { position: None }
+        }
+        // Deprecated DO_SET_ROI: param1 is the ROI mode; 0 none, 3 location (waypoint,
+        // target and the rest need a vehicle we do not have).
+        cmd::DO_SET_ROI => match p1 {
+            m if m == 0.0 || m.is_nan() => {
+                non_positional_frame()?;
+                Command::RegionOfInterest { position: None }
+            }
+            3.0 => Command::RegionOfInterest {
+                position: Some(position(false)?),
+            },
+            _ => return Err(MAV_MISSION_INVALID_PARAM1),
+        },
         _ => return Err(MAV_MISSION_UNSUPPORTED),
     };
     Ok(MissionItem {
@@ -548,6 +594,11 @@ impl MissionItem {
                     None,
                 )
             }
+            Command::Delay { time_s } => (cmd::NAV_DELAY, [time_s, -1.0, -1.0, -1.0], None),
+            Command::RegionOfInterest { position: Some(p) } => {
+                (cmd::DO_SET_ROI_LOCATION, [0.0; 4], Some(p))
+            }
+            Command::RegionOfInterest { position: None } => (cmd::DO_SET_ROI_NONE, [0.0; 4], None),
         };
         let (frame, x, y, z) = pos.map_or((FRAME_MISSION, 0, 0, 0.0), |p| p.encode());
         RawItem {

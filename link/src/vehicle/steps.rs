@@ -104,6 +104,27 @@ pub fn to_steps(
                     relative: *relative,
                 }
             }
+            Command::Delay { time_s } => Step::LoiterTime {
+                seq,
+                target_ned_m: at,
+                time_s: f64::from(*time_s).max(0.0),
+            },
+            Command::RegionOfInterest { position } => match position {
+                Some(p) => {
+                    let roi = resolve(p, at);
+                    Step::Yaw {
+                        seq,
+                        angle_rad: (roi[1] - at[1]).atan2(roi[0] - at[0]),
+                        relative: false,
+                    }
+                }
+                // Nothing to clear: a zero turn relative to the current heading goes on at once.
+                None => Step::Yaw {
+                    seq,
+                    angle_rad: 0.0,
+                    relative: true,
+                },
+            },
         };
         steps.push(step);
     }
