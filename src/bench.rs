@@ -398,7 +398,7 @@ pub fn pose_latency_us(n: usize) -> anyhow::Result<(f64, f64)> {
         input.pose.position_ned_m = [0.001 * i as f64, 0.0, -1.8];
         let t0 = Instant::now();
         vehicle.step(now, &input);
-        gcs.flush_vehicle(&mut vehicle)?;
+        gcs.flush_vehicle(&mut vehicle);
         // Read until this step's LOCAL_POSITION_NED.
         let mut dec = FrameDecoder::new();
         'recv: loop {
@@ -453,7 +453,7 @@ fn serve_in_thread() -> anyhow::Result<(
         let _ = tx.send(port);
         let pacer = crate::sitl::Pacer::new(opts.speed, sitl.now());
         while !s.load(std::sync::atomic::Ordering::Relaxed) {
-            sitl.tick()?;
+            sitl.tick();
             sitl.events.clear();
             let now = sitl.now();
             pacer.wait(now, &s, || sitl.service_gcs());

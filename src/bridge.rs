@@ -236,11 +236,9 @@ impl Bridge {
 
     /// One control period: the fix (if any) and the laser height into the estimator, ground
     /// station traffic, one vehicle step, telemetry out. Returns the motor command to send.
-    pub fn step(
-        &mut self,
-        now: Duration,
-        localization: LocalizationInput,
-    ) -> anyhow::Result<StepOutput> {
+    /// Cannot fail: endpoint errors are counted and logged by the links (see
+    /// [`link::router`]), and ground-station work is bounded per call.
+    pub fn step(&mut self, now: Duration, localization: LocalizationInput) -> StepOutput {
         let fix = localization.fix;
         let height = self.client.laser_height_m(now);
         let accepted = self.estimator.update(
@@ -276,9 +274,7 @@ impl Bridge {
             camera: localization.camera,
             localization_latency_ms: localization.latency_ms.map(|ms| ms as f32),
         };
-        self.gcs
-            .poll(now, &mut self.vehicle)
-            .context("reading MAVLink endpoints")?;
+        self.gcs.poll(now, &mut self.vehicle);
         let controls = self.vehicle.step(now, &input);
         let cmd = self.client.command(now, controls);
         let header = MavHeader {
@@ -287,27 +283,21 @@ impl Bridge {
             sequence: self.seq,
         };
         self.seq = self.seq.wrapping_add(1);
-        if let Err(e) = self.gcs.flush_vehicle(&mut self.vehicle) {
-            tracing::debug!("sending telemetry: {e}");
-        }
+        self.gcs.flush_vehicle(&mut self.vehicle);
         self.drain_events();
-        Ok(StepOutput {
+        StepOutput {
             pose,
             controls,
             command_frame: encode(header, &cmd),
-        })
+        }
     }
 
     /// Serves the ground stations between control steps: reads every endpoint, runs protocol
     /// timeouts and sends the answers.
     pub fn service_gcs(&mut self, now: Duration) {
-        if let Err(e) = self.gcs.poll(now, &mut self.vehicle) {
-            tracing::warn!("reading MAVLink endpoints: {e}");
-        }
+        self.gcs.poll(now, &mut self.vehicle);
         self.vehicle.handle_timeout(now);
-        if let Err(e) = self.gcs.flush_vehicle(&mut self.vehicle) {
-            tracing::debug!("sending: {e}");
-        }
+        self.gcs.flush_vehicle(&mut self.vehicle);
         self.drain_events();
     }
 

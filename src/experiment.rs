@@ -148,7 +148,7 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
     let mut last_refusal = String::new();
     let mut lap = 0u32;
     while !stop.load(Ordering::Relaxed) {
-        sitl.tick()?;
+        sitl.tick();
         let now = sitl.now();
         if !started {
             match sitl.vehicle_mut().arm_and_start() {
@@ -270,7 +270,7 @@ pub fn serve(opts: &SitlOptions, stop: &Arc<AtomicBool>, progress: bool) -> anyh
     let mut sitl = Sitl::new(opts)?;
     let pacer = Pacer::new(opts.speed, sitl.now());
     while !stop.load(Ordering::Relaxed) {
-        sitl.tick()?;
+        sitl.tick();
         let now = sitl.now();
         for ev in std::mem::take(&mut sitl.events) {
             if progress {

@@ -348,7 +348,7 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
                 camera,
                 latency_ms: latency.or_else(|| latency_ms.last().copied()),
             },
-        )?;
+        );
         if let Err(e) = gondola.send(&out.command_frame) {
             tracing::warn!("gondola link: {e}");
         }

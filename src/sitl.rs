@@ -163,8 +163,8 @@ impl Sitl {
         self.bridge.gcs()
     }
 
-    /// One control period (1/30 s of simulated time).
-    pub fn tick(&mut self) -> anyhow::Result<()> {
+    /// One control period (1/30 s of simulated time). Cannot fail: see [`Bridge::step`].
+    pub fn tick(&mut self) {
         self.tick += 1;
         // 1. The plant moves; the gondola reports over the byte pipe.
         self.gondola.step(self.dt);
@@ -185,7 +185,7 @@ impl Sitl {
                 camera: CameraHealth::Ok,
                 latency_ms: self.localizer.last_latency_ms(),
             },
-        )?;
+        );
         self.events.append(&mut self.bridge.events);
         // 3. The motor command over the byte pipe.
         self.pipe_to_gondola.push(&out.command_frame);
@@ -204,7 +204,6 @@ impl Sitl {
             armed: self.bridge.vehicle().autopilot().armed(),
             controls: out.controls,
         });
-        Ok(())
     }
 
     /// Serves the ground stations between control steps: reads every endpoint, runs protocol

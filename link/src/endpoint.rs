@@ -13,22 +13,37 @@
 //! | `udpin:HOST:PORT` (binds; port 0 picks one) | anyone | every peer heard from in the last [`UDP_PEER_TIMEOUT`] (10 s); none yet: nothing, not an error |
 //! | `tcpin:HOST:PORT` (binds; port 0 picks one) | every client | every connected client; dead clients are dropped |
 //! | `tcpout:HOST:PORT` | the server | the server; while disconnected frames are dropped and counted, and the connection is retried with backoff (100 ms doubling to 5 s) |
-//! | `serial:DEVICE:BAUD` | the line | the line |
+//! | `serial:DEVICE:BAUD` | the line | the line; while the device is gone frames are dropped and counted, and it is reopened with backoff ([`SERIAL_RETRY_MIN`] doubling to [`SERIAL_RETRY_MAX`]) |
 //!
-//! Limits, so that a busy or stuck peer cannot stall the caller or grow memory without bound:
-//! one `poll_recv` performs at most [`MAX_READS_PER_POLL`] reads per socket or stream; stream
-//! transports queue at most [`TCP_TX_QUEUE`] (TCP) or [`SERIAL_TX_QUEUE`] (serial) bytes that
-//! the OS could not take yet, and drop whole frames beyond that (counted in
-//! [`EndpointStats::dropped_out`]); UDP endpoints track at most [`MAX_PEERS`] peers and TCP
-//! listeners at most [`MAX_PEERS`] clients.
+//! Limits, so that a busy, stuck or hostile peer cannot stall the caller or grow memory without
+//! bound:
+//! - one receive call decodes at most [`MAX_FRAMES_PER_POLL`] frames and stops once
+//!   [`POLL_BUDGET`] of wall-clock time has passed ([`RecvLimits`]); what is left waits in the
+//!   socket buffer or the peer's decoder for the next call, nothing is dropped for it;
+//! - every source (UDP peer, TCP connection, serial line) has a token bucket of
+//!   [`PEER_BURST_FRAMES`] frames refilled at [`PEER_RATE_HZ`] frames/s; frames beyond it are
+//!   dropped and counted in [`EndpointStats::rate_limited`];
+//! - stream transports queue at most [`TCP_TX_QUEUE`] (TCP) or [`SERIAL_TX_QUEUE`] (serial)
+//!   bytes that the OS could not take yet, and drop whole frames beyond that (counted in
+//!   [`EndpointStats::dropped_out`]); UDP has no queue (a datagram is sent or dropped);
+//! - UDP endpoints track at most [`MAX_PEERS`] peers and TCP listeners at most [`MAX_PEERS`]
+//!   clients. A peer the caller has vouched for with [`Endpoint::confirm_heartbeat`] (it sent
+//!   a valid HEARTBEAT) is never evicted: it leaves only by silence ([`UDP_PEER_TIMEOUT`]) or by
+//!   hanging up. A new sender takes a free slot or evicts the longest-silent peer that is not a
+//!   heartbeat peer; when every slot holds a heartbeat peer it is refused (counted in
+//!   [`EndpointStats::peers_refused`]).
 //!
-//! Errors: failures of the endpoint itself (bind, open, a socket read) are returned as
-//! [`LinkError`]s naming the endpoint. A single TCP client that hangs up or resets is a
-//! disconnect, not an endpoint failure: it is logged, dropped and counted in
-//! [`EndpointStats::disconnects`]. Frames with a bad CRC or an unknown message id are skipped and
+//! Errors: failures to open the endpoint (bind, resolve, open the device) are returned by
+//! [`Endpoint::open`] as [`LinkError`]s naming the endpoint. Once open, an endpoint survives
+//! every failure: a TCP client that hangs up is dropped and counted in
+//! [`EndpointStats::disconnects`]; a `tcpout` server or a serial device that goes away is
+//! retried with backoff and reported as a [`LinkEvent`]; a socket error is returned as a
+//! [`LinkError`] and counted in [`EndpointStats::errors`], and the next call tries again.
+//! ICMP-driven `ConnectionRefused`/`ConnectionReset` on UDP (nobody listening yet) are not errors:
+//! the frame counts as dropped. Frames with a bad CRC or an unknown message id are skipped and
 //! counted, never returned as errors.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::fmt;
 use std::io::{self, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpSocket};
@@ -41,10 +56,32 @@ use crate::frame::{DecoderStats, FrameDecoder, RawFrame};
 
 /// A UDP peer that has been silent this long no longer receives `udpin` traffic (10 s).
 pub const UDP_PEER_TIMEOUT: Duration = Duration::from_secs(10);
-/// Most UDP peers (or TCP clients) one endpoint tracks; the longest-silent peer is forgotten.
+/// Most UDP peers (or TCP clients) one endpoint tracks; see the [module docs](self) for who is
+/// evicted when a new one arrives.
 pub const MAX_PEERS: usize = 64;
-/// Most reads (datagrams or stream reads) per socket in one [`Endpoint::poll_recv`].
+/// Most reads (datagrams or stream reads) per socket in one receive call.
 pub const MAX_READS_PER_POLL: usize = 256;
+/// Most frames one receive call decodes (returned or rate-limited), per endpoint.
+pub const MAX_FRAMES_PER_POLL: usize = 256;
+/// Wall-clock time after which a receive call stops reading (2 ms), per endpoint: the control
+/// period is 33 ms.
+pub const POLL_BUDGET: Duration = Duration::from_millis(2);
+/// Most TCP clients a `tcpin` endpoint accepts in one receive call.
+pub const MAX_ACCEPTS_PER_POLL: usize = 16;
+/// Sustained frames per second one source (UDP peer, TCP connection, serial line) may send.
+/// A real ground station stays far below: 50 Hz setpoints, a 1 Hz heartbeat, a parameter list
+/// (one request) and a mission upload or download (one frame per item, each on request).
+pub const PEER_RATE_HZ: f64 = 2000.0;
+/// Frames one source may send at once before [`PEER_RATE_HZ`] applies: a whole 1000-item
+/// mission answered back to back fits twice.
+pub const PEER_BURST_FRAMES: f64 = 2000.0;
+/// First delay before a lost serial device is reopened; it doubles up to [`SERIAL_RETRY_MAX`].
+pub const SERIAL_RETRY_MIN: Duration = Duration::from_millis(500);
+/// Longest delay between attempts to reopen a serial device. A line that stayed up this long
+/// before it was lost starts again at [`SERIAL_RETRY_MIN`].
+pub const SERIAL_RETRY_MAX: Duration = Duration::from_secs(5);
+/// Most [`LinkEvent`]s an endpoint keeps for [`Endpoint::poll_event`]; older ones are dropped.
+pub const MAX_LINK_EVENTS: usize = 32;
 /// Bytes a TCP connection queues when the socket buffer is full (64 KiB).
 pub const TCP_TX_QUEUE: usize = 64 * 1024;
 /// Bytes the serial line queues when the UART buffer is full (1 KiB, about 90 ms at 115200
@@ -380,9 +417,83 @@ pub struct EndpointStats {
     pub disconnects: u64,
     /// Failed `tcpout` connection attempts.
     pub connect_failures: u64,
+    /// Failed `tcpout` reconnections after a loss that succeeded, and serial devices reopened.
+    pub reconnects: u64,
+    /// Socket or device errors survived (returned as [`LinkError`]s, the endpoint kept going).
+    pub errors: u64,
+    /// Frames (CRC-valid, counted in `frames_in`) dropped because their source exceeded its
+    /// token bucket ([`PEER_RATE_HZ`], [`PEER_BURST_FRAMES`]).
+    pub rate_limited: u64,
+    /// New senders or TCP clients turned away because every slot held a heartbeat peer.
+    pub peers_refused: u64,
+    /// Peers or TCP clients forgotten to make room for a new one (never heartbeat peers).
+    pub peers_evicted: u64,
     /// Destinations a send reaches now: `udpout` 1, `udpin` peers heard in the last 10 s,
-    /// `tcpin` connected clients, `tcpout` 1 when connected else 0, serial 1.
+    /// `tcpin` connected clients, `tcpout` 1 when connected else 0, serial 1 when open else 0.
     pub peers: usize,
+    /// Of the tracked peers or clients, those confirmed by [`Endpoint::confirm_heartbeat`].
+    pub heartbeat_peers: usize,
+}
+
+/// Where a received frame came from, within its endpoint.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Source {
+    /// A UDP peer, by its address.
+    Udp(SocketAddr),
+    /// A TCP connection, by the peer's address.
+    Tcp(SocketAddr),
+    /// The serial line.
+    Serial,
+}
+
+impl fmt::Display for Source {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Udp(addr) => write!(f, "udp {addr}"),
+            Self::Tcp(addr) => write!(f, "tcp {addr}"),
+            Self::Serial => f.write_str("serial line"),
+        }
+    }
+}
+
+/// A received frame and its source.
+#[derive(Clone, Debug)]
+pub struct Received {
+    /// Who sent it (pass to [`Endpoint::confirm_heartbeat`] when it is a valid HEARTBEAT).
+    pub source: Source,
+    /// The CRC-valid frame.
+    pub frame: RawFrame,
+}
+
+/// How much one [`Endpoint::recv`] may do.
+#[derive(Clone, Copy, Debug)]
+pub struct RecvLimits {
+    /// Most frames to decode (returned or rate-limited).
+    pub max_frames: usize,
+    /// Stop reading once the wall clock passes this.
+    pub deadline: Instant,
+}
+
+impl RecvLimits {
+    /// [`MAX_FRAMES_PER_POLL`] frames and [`POLL_BUDGET`] from `now`.
+    pub fn per_poll(now: Instant) -> Self {
+        Self {
+            max_frames: MAX_FRAMES_PER_POLL,
+            deadline: now + POLL_BUDGET,
+        }
+    }
+}
+
+/// A change of an endpoint's connection that people should hear about.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum LinkEvent {
+    /// The serial device or the `tcpout` server went away; the endpoint keeps retrying.
+    Lost {
+        /// Why, as the operating system said it.
+        error: String,
+    },
+    /// The device was reopened, or the server reconnected, after a [`LinkEvent::Lost`].
+    Restored,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -395,13 +506,7 @@ struct Failure {
     source: io::Error,
 }
 
-impl Failure {
-    fn new(operation: Operation) -> impl FnOnce(io::Error) -> Self {
-        move |source| Self { operation, source }
-    }
-}
-
-/// The part of the stats that transports update directly.
+/// The part of the stats that transports update directly, and the events they raise.
 #[derive(Debug, Default)]
 struct Counters {
     frames_in: u64,
@@ -411,16 +516,106 @@ struct Counters {
     dropped_out: u64,
     disconnects: u64,
     connect_failures: u64,
+    reconnects: u64,
+    errors: u64,
+    rate_limited: u64,
+    peers_refused: u64,
+    peers_evicted: u64,
+    events: VecDeque<LinkEvent>,
+}
+
+impl Counters {
+    fn event(&mut self, event: LinkEvent) {
+        if self.events.len() >= MAX_LINK_EVENTS {
+            self.events.pop_front();
+        }
+        self.events.push_back(event);
+    }
+}
+
+/// A per-source token bucket: [`PEER_BURST_FRAMES`] tokens, refilled at [`PEER_RATE_HZ`].
+#[derive(Debug)]
+struct TokenBucket {
+    tokens: f64,
+    refilled_at: Instant,
+}
+
+impl TokenBucket {
+    fn new(now: Instant) -> Self {
+        Self {
+            tokens: PEER_BURST_FRAMES,
+            refilled_at: now,
+        }
+    }
+
+    /// Takes one token; `false` when there is none.
+    fn take(&mut self, now: Instant) -> bool {
+        let dt_s = now
+            .saturating_duration_since(self.refilled_at)
+            .as_secs_f64();
+        self.tokens = (self.tokens + dt_s * PEER_RATE_HZ).min(PEER_BURST_FRAMES);
+        self.refilled_at = now;
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
+}
+
+/// Where one receive call puts its frames, and how much room and time it has left.
+struct Inbox<'a> {
+    out: &'a mut Vec<Received>,
+    room: usize,
+    deadline: Instant,
+    now: Instant,
+}
+
+impl Inbox<'_> {
+    /// No more frames or time for this call.
+    fn full(&self) -> bool {
+        self.room == 0 || Instant::now() >= self.deadline
+    }
+
+    /// Moves complete frames from `decoder` to the inbox while there is room; frames over the
+    /// source's rate are dropped (and use room too). The rest stays in the decoder.
+    fn drain(
+        &mut self,
+        source: Source,
+        decoder: &mut FrameDecoder,
+        bucket: &mut TokenBucket,
+        c: &mut Counters,
+    ) {
+        while self.room > 0 {
+            let Some(frame) = decoder.next_frame() else {
+                return;
+            };
+            self.room -= 1;
+            c.frames_in += 1;
+            if bucket.take(self.now) {
+                self.out.push(Received { source, frame });
+            } else {
+                c.rate_limited += 1;
+            }
+        }
+    }
 }
 
 /// One kind of transport; [`Endpoint`] adds the spec to errors and owns the counters.
 trait Transport: fmt::Debug + Send {
     fn local_addr(&self) -> Option<SocketAddr>;
-    fn poll_recv(&mut self, out: &mut Vec<RawFrame>, c: &mut Counters) -> Result<(), Failure>;
+    fn poll_recv(&mut self, inbox: &mut Inbox<'_>, c: &mut Counters) -> Result<(), Failure>;
     fn send(&mut self, frame: &[u8], c: &mut Counters) -> Result<(), Failure>;
     fn peers(&self) -> usize;
     /// Decoder counters, including those of peers already forgotten.
     fn decoder_stats(&self) -> DecoderStats;
+    /// Marks `source` as a heartbeat peer (no effect where there is no peer table).
+    fn confirm_heartbeat(&mut self, _source: Source) {}
+    /// Tracked peers marked by [`Transport::confirm_heartbeat`].
+    fn heartbeat_peers(&self) -> usize {
+        0
+    }
 }
 
 /// A live, non-blocking MAVLink endpoint; see the [module docs](self).
@@ -429,6 +624,8 @@ pub struct Endpoint {
     spec: EndpointSpec,
     transport: Box<dyn Transport>,
     counters: Counters,
+    /// Scratch space of [`Endpoint::poll_recv`].
+    received: Vec<Received>,
 }
 
 impl Endpoint {
@@ -455,21 +652,13 @@ impl Endpoint {
                 Box::new(TcpOut::new(addrs))
             }
             EndpointSpec::Serial { path, baud } => {
-                let port = serialport::new(path, *baud)
-                    .timeout(Duration::ZERO)
-                    .open()
-                    .map_err(|source| LinkError::OpenSerial {
-                        endpoint: spec.clone(),
-                        path: path.clone(),
-                        baud: *baud,
-                        source,
-                    })?;
-                Box::new(Serial {
-                    port: ZeroTimeoutPort(port),
-                    decoder: FrameDecoder::new(),
-                    tx: TxQueue::new(SERIAL_TX_QUEUE),
-                    buf: vec![0; STREAM_RECV_BUFFER],
-                })
+                let port = open_serial(path, *baud).map_err(|source| LinkError::OpenSerial {
+                    endpoint: spec.clone(),
+                    path: path.clone(),
+                    baud: *baud,
+                    source,
+                })?;
+                Box::new(Serial::new(path.clone(), *baud, port))
             }
         };
         tracing::debug!(endpoint = %spec, local = ?transport.local_addr(), "endpoint open");
@@ -477,6 +666,7 @@ impl Endpoint {
             spec: spec.clone(),
             transport,
             counters: Counters::default(),
+            received: Vec::new(),
         })
     }
 
@@ -491,14 +681,44 @@ impl Endpoint {
         self.transport.local_addr()
     }
 
-    /// Reads everything available now (bounded by [`MAX_READS_PER_POLL`]) without blocking and
-    /// appends the decoded frames to `out`, in arrival order per stream.
-    ///
-    /// Frames decoded before an error are still appended.
+    /// Reads what is available now, within [`RecvLimits::per_poll`], without blocking and
+    /// appends the decoded frames to `out`, in arrival order per source. See [`Endpoint::recv`].
     pub fn poll_recv(&mut self, out: &mut Vec<RawFrame>) -> Result<(), LinkError> {
-        self.transport
-            .poll_recv(out, &mut self.counters)
-            .map_err(|f| self.error(f))
+        let mut received = std::mem::take(&mut self.received);
+        let result = self.recv(&mut received, RecvLimits::per_poll(Instant::now()));
+        out.extend(received.drain(..).map(|r| r.frame));
+        self.received = received;
+        result
+    }
+
+    /// Reads what is available now without blocking, up to `limits`, and appends each frame
+    /// with its source to `out`, in arrival order per source. Frames not read yet stay in the
+    /// socket buffer or the source's decoder for the next call.
+    ///
+    /// Also drives reconnection (`tcpout`, serial). An `Err` is a socket error, counted in
+    /// [`EndpointStats::errors`]; the endpoint stays usable, and frames decoded before the
+    /// error are still appended.
+    pub fn recv(&mut self, out: &mut Vec<Received>, limits: RecvLimits) -> Result<(), LinkError> {
+        let mut inbox = Inbox {
+            out,
+            room: limits.max_frames,
+            deadline: limits.deadline,
+            now: Instant::now(),
+        };
+        let result = self.transport.poll_recv(&mut inbox, &mut self.counters);
+        result.map_err(|f| self.error(f))
+    }
+
+    /// Tells the endpoint that `source` sent a valid (CRC-checked, decoded) HEARTBEAT: from now
+    /// on it keeps its slot in the peer table until it falls silent or hangs up. Unknown
+    /// sources are ignored.
+    pub fn confirm_heartbeat(&mut self, source: Source) {
+        self.transport.confirm_heartbeat(source);
+    }
+
+    /// The oldest connection change not yet taken (at most [`MAX_LINK_EVENTS`] are kept).
+    pub fn poll_event(&mut self) -> Option<LinkEvent> {
+        self.counters.events.pop_front()
     }
 
     /// Sends one wire frame to this endpoint's destinations (see the table in the
@@ -523,11 +743,18 @@ impl Endpoint {
             unknown_messages: d.unknown_messages,
             disconnects: c.disconnects,
             connect_failures: c.connect_failures,
+            reconnects: c.reconnects,
+            errors: c.errors,
+            rate_limited: c.rate_limited,
+            peers_refused: c.peers_refused,
+            peers_evicted: c.peers_evicted,
             peers: self.transport.peers(),
+            heartbeat_peers: self.transport.heartbeat_peers(),
         }
     }
 
-    fn error(&self, failure: Failure) -> LinkError {
+    fn error(&mut self, failure: Failure) -> LinkError {
+        self.counters.errors += 1;
         LinkError::Io {
             endpoint: self.spec.clone(),
             operation: failure.operation,
@@ -558,26 +785,21 @@ fn resolve(spec: &EndpointSpec, address: &str) -> Result<SocketAddr, LinkError> 
     resolve_all(spec, address).map(|addrs| addrs[0])
 }
 
-/// Feeds `bytes` to `decoder` and appends every complete frame to `out`.
-fn decode_into(
-    decoder: &mut FrameDecoder,
-    bytes: &[u8],
-    out: &mut Vec<RawFrame>,
-    c: &mut Counters,
-) {
-    c.bytes_in += bytes.len() as u64;
-    decoder.push(bytes);
-    while let Some(frame) = decoder.next_frame() {
-        c.frames_in += 1;
-        out.push(frame);
-    }
-}
-
 /// The error that means "nothing more right now" on a non-blocking socket. (A TCP `TimedOut`
 /// is a dead connection, not this; the serial port's zero-timeout `TimedOut` is translated by
 /// [`ZeroTimeoutPort`].)
 fn is_would_block(e: &io::Error) -> bool {
     e.kind() == io::ErrorKind::WouldBlock
+}
+
+/// A UDP error that an ICMP message from the destination caused (nobody listens there yet):
+/// the datagram is lost, the socket is fine. Linux reports none on unconnected sockets; other
+/// systems report them on the next send or receive.
+fn is_icmp_error(e: &io::Error) -> bool {
+    matches!(
+        e.kind(),
+        io::ErrorKind::ConnectionRefused | io::ErrorKind::ConnectionReset
+    )
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -587,7 +809,10 @@ fn is_would_block(e: &io::Error) -> bool {
 #[derive(Debug)]
 struct UdpPeer {
     decoder: FrameDecoder,
+    bucket: TokenBucket,
     last_heard: Instant,
+    /// Sent a valid HEARTBEAT: never evicted for a newcomer.
+    heartbeat: bool,
 }
 
 /// `udpout` (with a `target`) and `udpin` (replying to recent peers).
@@ -638,26 +863,34 @@ impl Udp {
         });
     }
 
-    fn peer(&mut self, from: SocketAddr, now: Instant) -> &mut UdpPeer {
+    /// The table entry of `from`, making room for a newcomer by evicting the longest-silent
+    /// peer that is not a heartbeat peer; `None` when every slot holds a heartbeat peer.
+    fn admit(&mut self, from: SocketAddr, now: Instant, c: &mut Counters) -> Option<&mut UdpPeer> {
         if !self.peers.contains_key(&from) && self.peers.len() >= MAX_PEERS {
             let oldest = self
                 .peers
                 .iter()
+                .filter(|(_, peer)| !peer.heartbeat)
                 .min_by_key(|(_, peer)| peer.last_heard)
                 .map(|(addr, _)| *addr);
-            if let Some(peer) = oldest.and_then(|addr| self.peers.remove(&addr)) {
-                self.retired += peer.decoder.stats();
-            }
+            let Some(peer) = oldest.and_then(|addr| self.peers.remove(&addr)) else {
+                c.peers_refused += 1;
+                return None;
+            };
+            self.retired += peer.decoder.stats();
+            c.peers_evicted += 1;
         }
         let peer = self.peers.entry(from).or_insert_with(|| {
             tracing::debug!(peer = %from, "new UDP peer");
             UdpPeer {
                 decoder: FrameDecoder::new(),
+                bucket: TokenBucket::new(now),
                 last_heard: now,
+                heartbeat: false,
             }
         });
         peer.last_heard = now;
-        peer
+        Some(peer)
     }
 
     fn send_to(&self, frame: &[u8], to: SocketAddr, c: &mut Counters) -> Result<(), Failure> {
@@ -672,14 +905,17 @@ impl Udp {
                 c.dropped_out += 1;
                 Ok(())
             }
-            Err(e) if is_would_block(&e) => {
+            Err(e) if is_would_block(&e) || is_icmp_error(&e) => {
                 c.dropped_out += 1;
                 Ok(())
             }
-            Err(source) => Err(Failure {
-                operation: Operation::SendTo(to),
-                source,
-            }),
+            Err(source) => {
+                c.dropped_out += 1;
+                Err(Failure {
+                    operation: Operation::SendTo(to),
+                    source,
+                })
+            }
         }
     }
 }
@@ -689,20 +925,35 @@ impl Transport for Udp {
         self.socket.local_addr().ok()
     }
 
-    fn poll_recv(&mut self, out: &mut Vec<RawFrame>, c: &mut Counters) -> Result<(), Failure> {
-        let now = Instant::now();
+    fn poll_recv(&mut self, inbox: &mut Inbox<'_>, c: &mut Counters) -> Result<(), Failure> {
+        let now = inbox.now;
         self.forget_silent_peers(now);
+        // First what earlier calls left in the decoders.
+        for (&addr, peer) in &mut self.peers {
+            if inbox.full() {
+                return Ok(());
+            }
+            if peer.decoder.buffered() > 0 {
+                inbox.drain(Source::Udp(addr), &mut peer.decoder, &mut peer.bucket, c);
+            }
+        }
         for _ in 0..MAX_READS_PER_POLL {
+            if inbox.full() {
+                break;
+            }
             let mut buf = std::mem::take(&mut self.buf);
             let received = self.socket.recv_from(&mut buf);
             let result = match received {
                 Ok((n, from)) => {
-                    let peer = self.peer(from, now);
-                    decode_into(&mut peer.decoder, &buf[..n], out, c);
+                    c.bytes_in += n as u64;
+                    if let Some(peer) = self.admit(from, now, c) {
+                        peer.decoder.push(&buf[..n]);
+                        inbox.drain(Source::Udp(from), &mut peer.decoder, &mut peer.bucket, c);
+                    }
                     Ok(true)
                 }
                 Err(e) if is_would_block(&e) => Ok(false),
-                Err(e) if e.kind() == io::ErrorKind::Interrupted => Ok(true),
+                Err(e) if e.kind() == io::ErrorKind::Interrupted || is_icmp_error(&e) => Ok(true),
                 Err(source) => Err(Failure {
                     operation: Operation::Receive,
                     source,
@@ -749,6 +1000,18 @@ impl Transport for Udp {
             stats += peer.decoder.stats();
         }
         stats
+    }
+
+    fn confirm_heartbeat(&mut self, source: Source) {
+        if let Source::Udp(addr) = source
+            && let Some(peer) = self.peers.get_mut(&addr)
+        {
+            peer.heartbeat = true;
+        }
+    }
+
+    fn heartbeat_peers(&self) -> usize {
+        self.peers.values().filter(|peer| peer.heartbeat).count()
     }
 }
 
@@ -812,24 +1075,56 @@ enum StreamState {
     Closed,
 }
 
-/// Reads what `r` has now (bounded) and decodes it.
-fn read_stream(
-    r: &mut impl Read,
-    buf: &mut [u8],
-    decoder: &mut FrameDecoder,
-    out: &mut Vec<RawFrame>,
-    c: &mut Counters,
-) -> io::Result<StreamState> {
-    for _ in 0..MAX_READS_PER_POLL {
-        match r.read(buf) {
-            Ok(0) => return Ok(StreamState::Closed),
-            Ok(n) => decode_into(decoder, &buf[..n], out, c),
-            Err(e) if is_would_block(&e) => break,
-            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(e),
+/// One byte stream's receiving side: its decoder and its sender's token bucket.
+#[derive(Debug)]
+struct StreamRx {
+    source: Source,
+    decoder: FrameDecoder,
+    bucket: TokenBucket,
+    /// When a read last returned bytes.
+    last_heard: Instant,
+}
+
+impl StreamRx {
+    fn new(source: Source) -> Self {
+        let now = Instant::now();
+        Self {
+            source,
+            decoder: FrameDecoder::new(),
+            bucket: TokenBucket::new(now),
+            last_heard: now,
         }
     }
-    Ok(StreamState::Open)
+
+    /// Hands on what the decoder still holds, then reads what `r` has now and decodes it, until
+    /// the inbox is full: what is not read stays in the OS buffer.
+    fn read(
+        &mut self,
+        r: &mut impl Read,
+        buf: &mut [u8],
+        inbox: &mut Inbox<'_>,
+        c: &mut Counters,
+    ) -> io::Result<StreamState> {
+        inbox.drain(self.source, &mut self.decoder, &mut self.bucket, c);
+        for _ in 0..MAX_READS_PER_POLL {
+            if inbox.full() {
+                break;
+            }
+            match r.read(buf) {
+                Ok(0) => return Ok(StreamState::Closed),
+                Ok(n) => {
+                    c.bytes_in += n as u64;
+                    self.last_heard = inbox.now;
+                    self.decoder.push(&buf[..n]);
+                    inbox.drain(self.source, &mut self.decoder, &mut self.bucket, c);
+                }
+                Err(e) if is_would_block(&e) => break,
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(StreamState::Open)
+    }
 }
 
 /// One TCP connection with its own decoder and send queue.
@@ -837,8 +1132,10 @@ fn read_stream(
 struct TcpConn {
     stream: TcpStream,
     peer: SocketAddr,
-    decoder: FrameDecoder,
+    rx: StreamRx,
     tx: TxQueue,
+    /// Sent a valid HEARTBEAT: never evicted for a newcomer.
+    heartbeat: bool,
 }
 
 impl TcpConn {
@@ -849,8 +1146,9 @@ impl TcpConn {
         Ok(Self {
             stream,
             peer,
-            decoder: FrameDecoder::new(),
+            rx: StreamRx::new(Source::Tcp(peer)),
             tx: TxQueue::new(TCP_TX_QUEUE),
+            heartbeat: false,
         })
     }
 
@@ -858,10 +1156,10 @@ impl TcpConn {
     fn poll(
         &mut self,
         buf: &mut [u8],
-        out: &mut Vec<RawFrame>,
+        inbox: &mut Inbox<'_>,
         c: &mut Counters,
     ) -> io::Result<StreamState> {
-        let state = read_stream(&mut self.stream, buf, &mut self.decoder, out, c)?;
+        let state = self.rx.read(&mut self.stream, buf, inbox, c)?;
         self.tx.flush(&mut self.stream, c)?;
         Ok(state)
     }
@@ -901,13 +1199,23 @@ impl TcpIn {
         })
     }
 
-    fn accept(&mut self) -> Result<(), Failure> {
-        loop {
+    /// Accepts up to [`MAX_ACCEPTS_PER_POLL`] clients; with the table full, a newcomer evicts
+    /// the longest-silent client that is not a heartbeat peer, or is refused.
+    fn accept(&mut self, c: &mut Counters) -> Result<(), Failure> {
+        for _ in 0..MAX_ACCEPTS_PER_POLL {
             match self.listener.accept() {
                 Ok((stream, peer)) => {
                     if self.clients.len() >= MAX_PEERS {
-                        tracing::warn!(%peer, max = MAX_PEERS, "tcpin: too many clients, refusing");
-                        continue;
+                        let oldest = (0..self.clients.len())
+                            .filter(|&i| !self.clients[i].heartbeat)
+                            .min_by_key(|&i| self.clients[i].rx.last_heard);
+                        let Some(index) = oldest else {
+                            tracing::debug!(%peer, max = MAX_PEERS, "tcpin: every client is a heartbeat peer, refusing");
+                            c.peers_refused += 1;
+                            continue;
+                        };
+                        self.drop_client(index, &"evicted for a new client", c);
+                        c.peers_evicted += 1;
                     }
                     match TcpConn::new(stream, peer) {
                         Ok(conn) => {
@@ -934,12 +1242,13 @@ impl TcpIn {
                 }
             }
         }
+        Ok(())
     }
 
     fn drop_client(&mut self, index: usize, reason: &dyn fmt::Display, c: &mut Counters) {
         let conn = self.clients.swap_remove(index);
         tracing::info!(peer = %conn.peer, %reason, "tcpin: client gone");
-        self.retired += conn.decoder.stats();
+        self.retired += conn.rx.decoder.stats();
         c.disconnects += 1;
     }
 }
@@ -949,17 +1258,18 @@ impl Transport for TcpIn {
         self.listener.local_addr().ok()
     }
 
-    fn poll_recv(&mut self, out: &mut Vec<RawFrame>, c: &mut Counters) -> Result<(), Failure> {
-        self.accept()?;
+    fn poll_recv(&mut self, inbox: &mut Inbox<'_>, c: &mut Counters) -> Result<(), Failure> {
+        // A failed accept (out of file descriptors) leaves the clients to be served.
+        let accepted = self.accept(c);
         let mut i = 0;
         while i < self.clients.len() {
-            match self.clients[i].poll(&mut self.buf, out, c) {
+            match self.clients[i].poll(&mut self.buf, inbox, c) {
                 Ok(StreamState::Open) => i += 1,
                 Ok(StreamState::Closed) => self.drop_client(i, &"closed by peer", c),
                 Err(e) => self.drop_client(i, &e, c),
             }
         }
-        Ok(())
+        accepted
     }
 
     fn send(&mut self, frame: &[u8], c: &mut Counters) -> Result<(), Failure> {
@@ -981,9 +1291,21 @@ impl Transport for TcpIn {
     fn decoder_stats(&self) -> DecoderStats {
         let mut stats = self.retired;
         for conn in &self.clients {
-            stats += conn.decoder.stats();
+            stats += conn.rx.decoder.stats();
         }
         stats
+    }
+
+    fn confirm_heartbeat(&mut self, source: Source) {
+        if let Source::Tcp(addr) = source
+            && let Some(conn) = self.clients.iter_mut().find(|conn| conn.peer == addr)
+        {
+            conn.heartbeat = true;
+        }
+    }
+
+    fn heartbeat_peers(&self) -> usize {
+        self.clients.iter().filter(|conn| conn.heartbeat).count()
     }
 }
 
@@ -1007,6 +1329,8 @@ struct TcpOut {
     addrs: Vec<SocketAddr>,
     state: TcpOutState,
     backoff: Duration,
+    /// Lost a connection and not yet back: the next connection is a [`LinkEvent::Restored`].
+    lost: bool,
     retired: DecoderStats,
     buf: Vec<u8>,
 }
@@ -1031,6 +1355,7 @@ impl TcpOut {
                 retry_at: Instant::now(),
             },
             backoff: TCP_RETRY_MIN,
+            lost: false,
             retired: DecoderStats::default(),
             buf: vec![0; STREAM_RECV_BUFFER],
         };
@@ -1084,6 +1409,10 @@ impl TcpOut {
                         tracing::info!(%peer, "tcpout: connected");
                         self.backoff = TCP_RETRY_MIN;
                         self.state = TcpOutState::Connected(conn);
+                        if std::mem::take(&mut self.lost) {
+                            c.reconnects += 1;
+                            c.event(LinkEvent::Restored);
+                        }
                     }
                     Err(e) => self.schedule_retry(c, &e),
                 },
@@ -1098,9 +1427,15 @@ impl TcpOut {
     fn lose_connection(&mut self, c: &mut Counters, reason: &dyn fmt::Display) {
         if let TcpOutState::Connected(conn) = &self.state {
             tracing::warn!(peer = %conn.peer, %reason, "tcpout: connection lost, reconnecting");
-            self.retired += conn.decoder.stats();
+            self.retired += conn.rx.decoder.stats();
         }
         c.disconnects += 1;
+        if !self.lost {
+            self.lost = true;
+            c.event(LinkEvent::Lost {
+                error: reason.to_string(),
+            });
+        }
         self.start_attempt();
     }
 }
@@ -1113,10 +1448,10 @@ impl Transport for TcpOut {
         }
     }
 
-    fn poll_recv(&mut self, out: &mut Vec<RawFrame>, c: &mut Counters) -> Result<(), Failure> {
+    fn poll_recv(&mut self, inbox: &mut Inbox<'_>, c: &mut Counters) -> Result<(), Failure> {
         self.advance(c);
         if let TcpOutState::Connected(conn) = &mut self.state {
-            match conn.poll(&mut self.buf, out, c) {
+            match conn.poll(&mut self.buf, inbox, c) {
                 Ok(StreamState::Open) => {}
                 Ok(StreamState::Closed) => self.lose_connection(c, &"closed by peer"),
                 Err(e) => self.lose_connection(c, &e),
@@ -1144,7 +1479,7 @@ impl Transport for TcpOut {
     fn decoder_stats(&self) -> DecoderStats {
         let mut stats = self.retired;
         if let TcpOutState::Connected(conn) = &self.state {
-            stats += conn.decoder.stats();
+            stats += conn.rx.decoder.stats();
         }
         stats
     }
@@ -1182,20 +1517,107 @@ impl Write for ZeroTimeoutPort {
     }
 }
 
-struct Serial {
+fn open_serial(path: &str, baud: u32) -> Result<ZeroTimeoutPort, serialport::Error> {
+    serialport::new(path, baud)
+        .timeout(Duration::ZERO)
+        .open()
+        .map(ZeroTimeoutPort)
+}
+
+/// An open serial device.
+struct SerialLine {
     port: ZeroTimeoutPort,
-    decoder: FrameDecoder,
+    rx: StreamRx,
     tx: TxQueue,
+    opened_at: Instant,
+}
+
+impl SerialLine {
+    fn new(port: ZeroTimeoutPort) -> Self {
+        Self {
+            port,
+            rx: StreamRx::new(Source::Serial),
+            tx: TxQueue::new(SERIAL_TX_QUEUE),
+            opened_at: Instant::now(),
+        }
+    }
+}
+
+/// A serial device that is reopened with backoff when it goes away.
+struct Serial {
+    path: String,
+    baud: u32,
+    /// `None` while the device is gone.
+    line: Option<SerialLine>,
+    /// When to try reopening (while `line` is `None`).
+    retry_at: Instant,
+    /// The delay after the next failure.
+    backoff: Duration,
+    retired: DecoderStats,
     buf: Vec<u8>,
 }
 
 impl fmt::Debug for Serial {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("Serial")
-            .field("port", &self.port.0.name())
-            .field("decoder", &self.decoder)
-            .field("tx", &self.tx)
+            .field("path", &self.path)
+            .field("baud", &self.baud)
+            .field("open", &self.line.is_some())
+            .field("backoff", &self.backoff)
             .finish_non_exhaustive()
+    }
+}
+
+impl Serial {
+    fn new(path: String, baud: u32, port: ZeroTimeoutPort) -> Self {
+        Self {
+            path,
+            baud,
+            line: Some(SerialLine::new(port)),
+            retry_at: Instant::now(),
+            backoff: SERIAL_RETRY_MIN,
+            retired: DecoderStats::default(),
+            buf: vec![0; STREAM_RECV_BUFFER],
+        }
+    }
+
+    /// Closes the device after `error` and schedules the reopening.
+    fn lose(&mut self, error: &io::Error, c: &mut Counters) {
+        let Some(line) = self.line.take() else {
+            return;
+        };
+        self.retired += line.rx.decoder.stats();
+        if line.opened_at.elapsed() >= SERIAL_RETRY_MAX {
+            self.backoff = SERIAL_RETRY_MIN;
+        }
+        tracing::warn!(path = %self.path, %error, retry_in = ?self.backoff, "serial: device lost, reopening");
+        c.disconnects += 1;
+        c.event(LinkEvent::Lost {
+            error: error.to_string(),
+        });
+        self.retry_at = Instant::now() + self.backoff;
+        self.backoff = (self.backoff * 2).min(SERIAL_RETRY_MAX);
+    }
+
+    /// Reopens the device when the backoff has passed.
+    fn advance(&mut self, c: &mut Counters) {
+        if self.line.is_some() || Instant::now() < self.retry_at {
+            return;
+        }
+        match open_serial(&self.path, self.baud) {
+            Ok(port) => {
+                tracing::info!(path = %self.path, "serial: device reopened");
+                self.line = Some(SerialLine::new(port));
+                c.reconnects += 1;
+                c.event(LinkEvent::Restored);
+            }
+            Err(error) => {
+                tracing::debug!(path = %self.path, %error, retry_in = ?self.backoff, "serial: cannot reopen yet");
+                c.connect_failures += 1;
+                self.retry_at = Instant::now() + self.backoff;
+                self.backoff = (self.backoff * 2).min(SERIAL_RETRY_MAX);
+            }
+        }
     }
 }
 
@@ -1204,27 +1626,44 @@ impl Transport for Serial {
         None
     }
 
-    fn poll_recv(&mut self, out: &mut Vec<RawFrame>, c: &mut Counters) -> Result<(), Failure> {
+    fn poll_recv(&mut self, inbox: &mut Inbox<'_>, c: &mut Counters) -> Result<(), Failure> {
+        self.advance(c);
+        let Some(line) = &mut self.line else {
+            return Ok(());
+        };
         // A serial line has no "closed by peer": a read of 0 bytes just means nothing more now,
-        // and a vanished device shows up as an error.
-        read_stream(&mut self.port, &mut self.buf, &mut self.decoder, out, c)
-            .map_err(Failure::new(Operation::Receive))?;
-        self.tx
-            .flush(&mut self.port, c)
-            .map_err(Failure::new(Operation::Write))
+        // and a vanished device (or a hung-up pty) shows up as an error.
+        let result = line
+            .rx
+            .read(&mut line.port, &mut self.buf, inbox, c)
+            .and_then(|_| line.tx.flush(&mut line.port, c));
+        if let Err(e) = result {
+            self.lose(&e, c);
+        }
+        Ok(())
     }
 
     fn send(&mut self, frame: &[u8], c: &mut Counters) -> Result<(), Failure> {
-        self.tx
-            .send(&mut self.port, frame, c)
-            .map_err(Failure::new(Operation::Write))
+        self.advance(c);
+        let Some(line) = &mut self.line else {
+            c.dropped_out += 1;
+            return Ok(());
+        };
+        if let Err(e) = line.tx.send(&mut line.port, frame, c) {
+            self.lose(&e, c);
+        }
+        Ok(())
     }
 
     fn peers(&self) -> usize {
-        1
+        usize::from(self.line.is_some())
     }
 
     fn decoder_stats(&self) -> DecoderStats {
-        self.decoder.stats()
+        let mut stats = self.retired;
+        if let Some(line) = &self.line {
+            stats += line.rx.decoder.stats();
+        }
+        stats
     }
 }

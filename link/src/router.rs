@@ -2,22 +2,40 @@
 //! Messages for the vehicle go to it; everything else a ground station sends is routed to the
 //! other endpoints (so two GCSes, or a GCS and a script, see each other). Every frame sent and
 //! received can be written to a tlog.
+//!
+//! No endpoint can end or stall the caller: [`GcsLinks::poll`], [`GcsLinks::send`] and
+//! [`GcsLinks::flush_vehicle`] return no endpoint errors. Each endpoint's errors are counted in
+//! its [`EndpointStats::errors`], logged at most once per [`FAULT_LOG_INTERVAL`] (with the
+//! number left out) and the endpoint is tried again on the next call; a serial device or
+//! `tcpout` server that goes away and comes back is announced to the ground stations
+//! (STATUSTEXT through [`Vehicle::announce`]). One `poll` handles at most
+//! [`MAX_FRAMES_PER_POLL`] frames per endpoint and stops reading and handling that endpoint
+//! after [`POLL_BUDGET`]; the rest waits for the next `poll`. A frame that decodes as a
+//! HEARTBEAT (any type) makes its sender a heartbeat peer of its endpoint
+//! ([`Endpoint::confirm_heartbeat`]), so that floods from new sources cannot push it out.
 
-use std::collections::BTreeMap;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::collections::{BTreeMap, VecDeque};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use mavlink::MavHeader;
-use mavlink::dialects::common::MavMessage;
+use mavlink::dialects::common::{MavMessage, MavSeverity};
 
-use crate::endpoint::{Endpoint, EndpointSpec, EndpointStats};
+use crate::endpoint::{
+    Endpoint, EndpointSpec, EndpointStats, LinkError, LinkEvent, MAX_FRAMES_PER_POLL, POLL_BUDGET,
+    Received, RecvLimits,
+};
 use crate::frame::{RawFrame, encode};
 use crate::tlog::TlogWriter;
 use crate::vehicle::Vehicle;
 
+/// An endpoint's errors are logged at most once per this interval (10 s); the lines left out
+/// are counted in the next one.
+pub const FAULT_LOG_INTERVAL: Duration = Duration::from_secs(10);
+
 /// Errors of the GCS links.
 #[derive(Debug, thiserror::Error)]
 pub enum RouterError {
-    /// An endpoint failed.
+    /// An endpoint could not be opened.
     #[error(transparent)]
     Link(#[from] crate::endpoint::LinkError),
     /// The tlog failed.
@@ -54,8 +72,40 @@ pub struct GcsLinks {
     sequence: u8,
     stats: RouterStats,
     gcs_seen: BTreeMap<(usize, u8), Duration>,
-    frames: Vec<RawFrame>,
+    /// Frames received but not handled yet, per endpoint (at most [`MAX_FRAMES_PER_POLL`]).
+    backlog: Vec<VecDeque<Received>>,
+    /// Error logging per endpoint.
+    faults: Vec<FaultLog>,
+    received: Vec<Received>,
     taps: Vec<Box<dyn Tap>>,
+}
+
+/// Rate-limited logging of one endpoint's errors.
+#[derive(Debug, Default)]
+struct FaultLog {
+    logged_at: Option<Instant>,
+    left_out: u64,
+}
+
+impl FaultLog {
+    /// Logs `error` unless one was logged less than [`FAULT_LOG_INTERVAL`] ago.
+    fn note(&mut self, error: &LinkError) {
+        let now = Instant::now();
+        if self
+            .logged_at
+            .is_some_and(|t| now.duration_since(t) < FAULT_LOG_INTERVAL)
+        {
+            self.left_out += 1;
+            return;
+        }
+        let cause = std::error::Error::source(error).map_or(String::new(), |s| format!(": {s}"));
+        tracing::warn!(
+            similar_errors_not_logged = self.left_out,
+            "{error}{cause}; the endpoint keeps running"
+        );
+        self.logged_at = Some(now);
+        self.left_out = 0;
+    }
 }
 
 impl GcsLinks {
@@ -70,6 +120,8 @@ impl GcsLinks {
             .map(Endpoint::open)
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
+            backlog: endpoints.iter().map(|_| VecDeque::new()).collect(),
+            faults: endpoints.iter().map(|_| FaultLog::default()).collect(),
             endpoints,
             tlog: None,
             system_id,
@@ -77,7 +129,7 @@ impl GcsLinks {
             sequence: 0,
             stats: RouterStats::default(),
             gcs_seen: BTreeMap::new(),
-            frames: Vec::new(),
+            received: Vec::new(),
             taps: Vec::new(),
         })
     }
@@ -112,73 +164,117 @@ impl GcsLinks {
         &self.gcs_seen
     }
 
-    /// Reads every endpoint, hands messages for us to `vehicle`, routes the rest.
-    pub fn poll(&mut self, now: Duration, vehicle: &mut Vehicle) -> Result<(), RouterError> {
+    /// Reads every endpoint, hands messages for us to `vehicle`, routes the rest; announces
+    /// lost and restored links through `vehicle`. Bounded per endpoint by
+    /// [`MAX_FRAMES_PER_POLL`] and [`POLL_BUDGET`]; endpoint errors are counted and logged,
+    /// never returned.
+    pub fn poll(&mut self, now: Duration, vehicle: &mut Vehicle) {
         for i in 0..self.endpoints.len() {
-            self.frames.clear();
-            let mut frames = std::mem::take(&mut self.frames);
-            let res = self.endpoints[i].poll_recv(&mut frames);
-            for frame in &frames {
-                self.log(&frame.bytes);
-                let for_us = match frame.target() {
-                    Some((sys, _)) => sys == self.system_id || sys == 0,
-                    None => true,
+            let deadline = Instant::now() + POLL_BUDGET;
+            if self.backlog[i].is_empty() {
+                let mut received = std::mem::take(&mut self.received);
+                let limits = RecvLimits {
+                    max_frames: MAX_FRAMES_PER_POLL,
+                    deadline,
                 };
-                let only_us = matches!(frame.target(), Some((sys, _)) if sys == self.system_id);
-                if !only_us {
-                    self.stats.routed += 1;
-                    for (j, e) in self.endpoints.iter_mut().enumerate() {
-                        if j != i {
-                            let _ = e.send(&frame.bytes);
-                        }
-                    }
+                if let Err(e) = self.endpoints[i].recv(&mut received, limits) {
+                    self.faults[i].note(&e);
                 }
-                if !for_us {
-                    continue;
-                }
-                match frame.decode() {
-                    Ok((header, msg)) => {
-                        self.stats.to_vehicle += 1;
-                        if let MavMessage::HEARTBEAT(hb) = &msg
-                            && hb.mavtype == mavlink::dialects::common::MavType::MAV_TYPE_GCS
-                        {
-                            self.gcs_seen.insert((i, frame.system_id), now);
-                        }
-                        vehicle.handle_message(now, &header, &msg);
-                    }
-                    Err(_) => {
-                        self.stats.undecodable += 1;
-                        if let Some(ack) = unsupported_command_ack(
-                            frame,
-                            self.system_id,
-                            self.component_id,
-                            self.sequence,
-                        ) {
-                            self.sequence = self.sequence.wrapping_add(1);
-                            self.log(&ack);
-                            for e in &mut self.endpoints {
-                                let _ = e.send(&ack);
-                            }
-                        }
-                    }
+                self.backlog[i].extend(received.drain(..));
+                self.received = received;
+            }
+            while let Some(received) = self.backlog[i].pop_front() {
+                self.handle_frame(i, received, now, vehicle);
+                if Instant::now() >= deadline {
+                    break;
                 }
             }
-            self.frames = frames;
-            res?;
         }
-        Ok(())
+        self.announce_link_events(vehicle);
     }
 
-    /// Sends everything the vehicle has queued to every endpoint.
-    pub fn flush_vehicle(&mut self, vehicle: &mut Vehicle) -> Result<(), RouterError> {
+    /// One frame from endpoint `i`: to the vehicle, to the other endpoints, or both.
+    fn handle_frame(&mut self, i: usize, received: Received, now: Duration, vehicle: &mut Vehicle) {
+        let frame = &received.frame;
+        self.log(&frame.bytes);
+        let for_us = match frame.target() {
+            Some((sys, _)) => sys == self.system_id || sys == 0,
+            None => true,
+        };
+        let only_us = matches!(frame.target(), Some((sys, _)) if sys == self.system_id);
+        if !only_us {
+            self.stats.routed += 1;
+            let others = self.endpoints.iter_mut().zip(&mut self.faults);
+            for (j, (e, fault)) in others.enumerate() {
+                if j != i
+                    && let Err(err) = e.send(&frame.bytes)
+                {
+                    fault.note(&err);
+                }
+            }
+        }
+        if !for_us {
+            return;
+        }
+        match frame.decode() {
+            Ok((header, msg)) => {
+                self.stats.to_vehicle += 1;
+                if let MavMessage::HEARTBEAT(hb) = &msg {
+                    self.endpoints[i].confirm_heartbeat(received.source);
+                    if hb.mavtype == mavlink::dialects::common::MavType::MAV_TYPE_GCS {
+                        self.gcs_seen.insert((i, frame.system_id), now);
+                    }
+                }
+                vehicle.handle_message(now, &header, &msg);
+            }
+            Err(_) => {
+                self.stats.undecodable += 1;
+                if let Some(ack) =
+                    unsupported_command_ack(frame, self.system_id, self.component_id, self.sequence)
+                {
+                    self.sequence = self.sequence.wrapping_add(1);
+                    self.log(&ack);
+                    self.send_to_all(&ack);
+                }
+            }
+        }
+    }
+
+    /// Tells the ground stations (through `vehicle`) about serial devices and `tcpout` servers
+    /// lost and back.
+    fn announce_link_events(&mut self, vehicle: &mut Vehicle) {
+        for e in &mut self.endpoints {
+            let (retrying, back) = match e.spec() {
+                EndpointSpec::TcpOut(_) => ("reconnecting", "reconnected"),
+                _ => ("reopening", "reopened"),
+            };
+            while let Some(event) = e.poll_event() {
+                match event {
+                    LinkEvent::Lost { error } => vehicle.announce(
+                        MavSeverity::MAV_SEVERITY_WARNING,
+                        format!("{} lost: {error}; {retrying}", e.spec()),
+                    ),
+                    LinkEvent::Restored => vehicle.announce(
+                        MavSeverity::MAV_SEVERITY_NOTICE,
+                        format!("{} {back}", e.spec()),
+                    ),
+                }
+            }
+        }
+    }
+
+    /// Sends everything the vehicle has queued to every endpoint (announcing link events
+    /// first). Endpoint errors are counted and logged, never returned.
+    pub fn flush_vehicle(&mut self, vehicle: &mut Vehicle) {
+        self.announce_link_events(vehicle);
         while let Some(msg) = vehicle.poll_transmit() {
-            self.send(&msg)?;
+            self.send(&msg);
         }
-        Ok(())
     }
 
-    /// Sends one message from the vehicle to every endpoint.
-    pub fn send(&mut self, msg: &MavMessage) -> Result<(), RouterError> {
+    /// Sends one message from the vehicle to every endpoint. Endpoint errors are counted and
+    /// logged, never returned.
+    pub fn send(&mut self, msg: &MavMessage) {
         let header = MavHeader {
             system_id: u32::from(self.system_id),
             component_id: self.component_id,
@@ -191,15 +287,14 @@ impl GcsLinks {
             tap.sent(&header, msg, &bytes);
         }
         self.stats.sent += 1;
-        let mut first_err = None;
-        for e in &mut self.endpoints {
-            if let Err(err) = e.send(&bytes) {
-                first_err.get_or_insert(err);
+        self.send_to_all(&bytes);
+    }
+
+    fn send_to_all(&mut self, bytes: &[u8]) {
+        for (e, fault) in self.endpoints.iter_mut().zip(&mut self.faults) {
+            if let Err(err) = e.send(bytes) {
+                fault.note(&err);
             }
-        }
-        match first_err {
-            Some(e) => Err(e.into()),
-            None => Ok(()),
         }
     }
 

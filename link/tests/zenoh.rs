@@ -157,7 +157,7 @@ fn mirror_publishes_what_went_out_on_mavlink() {
 
     let sent = messages();
     for m in &sent {
-        links.send(m).expect("send");
+        links.send(m);
     }
     assert!(mirror.flush(Duration::from_secs(2)), "mirror drained");
 

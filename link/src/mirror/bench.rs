@@ -137,7 +137,7 @@ pub fn bench_mirror(
         for i in 0..cost_n {
             let msg = attitude(i as u32);
             let t = Instant::now();
-            let _ = links.send(&msg);
+            links.send(&msg);
             ns.push(t.elapsed().as_nanos() as f64);
             let until = t + Duration::from_millis(1);
             while Instant::now() < until {
