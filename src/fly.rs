@@ -278,6 +278,11 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         if let Err(e) = gondola.poll_recv(&mut frames) {
             tracing::warn!("gondola link: {e}");
         }
+        // A serial gondola link that goes away is reopened by the endpoint; say so.
+        while let Some(event) = gondola.poll_event() {
+            let (severity, text) = link::router::link_event_text(gondola.spec(), &event);
+            bridge.vehicle_mut().announce(severity, text);
+        }
         for f in &frames {
             bridge.handle_gondola_frame(now, f);
         }

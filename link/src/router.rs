@@ -244,21 +244,9 @@ impl GcsLinks {
     /// lost and back.
     fn announce_link_events(&mut self, vehicle: &mut Vehicle) {
         for e in &mut self.endpoints {
-            let (retrying, back) = match e.spec() {
-                EndpointSpec::TcpOut(_) => ("reconnecting", "reconnected"),
-                _ => ("reopening", "reopened"),
-            };
             while let Some(event) = e.poll_event() {
-                match event {
-                    LinkEvent::Lost { error } => vehicle.announce(
-                        MavSeverity::MAV_SEVERITY_WARNING,
-                        format!("{} lost: {error}; {retrying}", e.spec()),
-                    ),
-                    LinkEvent::Restored => vehicle.announce(
-                        MavSeverity::MAV_SEVERITY_NOTICE,
-                        format!("{} {back}", e.spec()),
-                    ),
-                }
+                let (severity, text) = link_event_text(e.spec(), &event);
+                vehicle.announce(severity, text);
             }
         }
     }
@@ -316,6 +304,22 @@ impl GcsLinks {
                 self.tlog = None;
             }
         }
+    }
+}
+
+/// What to tell people about `event` of endpoint `spec`, e.g. "serial:/dev/ttyUSB0:57600 lost:
+/// Broken pipe; reopening" (a warning) or "tcpout:10.0.0.2:5760 reconnected" (a notice).
+pub fn link_event_text(spec: &EndpointSpec, event: &LinkEvent) -> (MavSeverity, String) {
+    let (retrying, back) = match spec {
+        EndpointSpec::TcpOut(_) => ("reconnecting", "reconnected"),
+        _ => ("reopening", "reopened"),
+    };
+    match event {
+        LinkEvent::Lost { error } => (
+            MavSeverity::MAV_SEVERITY_WARNING,
+            format!("{spec} lost: {error}; {retrying}"),
+        ),
+        LinkEvent::Restored => (MavSeverity::MAV_SEVERITY_NOTICE, format!("{spec} {back}")),
     }
 }
 

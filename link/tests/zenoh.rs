@@ -357,12 +357,10 @@ fn acl_router_keeps_the_mirror_read_only() {
     block(&rt, intruder.put("blimp/1/cmd", "arm")).expect("put accepted locally");
     let mut links = GcsLinks::open(&[], 1, 1).expect("links");
     links.add_tap(Box::new(mirror.tap()));
-    links
-        .send(&MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
-            x: 0.5,
-            ..LOCAL_POSITION_NED_DATA::default()
-        }))
-        .expect("send");
+    links.send(&MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+        x: 0.5,
+        ..LOCAL_POSITION_NED_DATA::default()
+    }));
     assert!(mirror.flush(Duration::from_secs(2)));
     let mut keys = Vec::new();
     while let Some(s) = recv(&sub, Duration::from_millis(500)) {

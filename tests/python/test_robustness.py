@@ -1,0 +1,207 @@
+"""Links that survive (issue 16), against the release binary with real pymavlink clients:
+a serial ground station whose line goes away, a flood from 300 UDP source ports, and a 56 kB
+datagram of PARAM_REQUEST_LIST frames and garbage. Every test runs at real time (--speed 1), on
+loopback, and stops by itself."""
+
+import multiprocessing
+import os
+import socket
+import time
+
+import pytest
+
+# The vehicle streams the parameter list at a paced rate (issue 16, link/src/vehicle, the
+# integrator's part). Until that is on this branch, a PARAM_REQUEST_LIST storm queues the whole
+# list once per request and the 100 ms assertion below is skipped; set this to True with it.
+PACED_PARAMETER_LIST = False
+from conftest import free_udp_port
+from gcs import Gcs, mav, mavutil
+
+POSE = "LOCAL_POSITION_NED"
+
+
+def position_gaps(conn, seconds, heartbeat=None, texts=None):
+    """Reads `conn` for `seconds`; returns (number of LOCAL_POSITION_NED, worst gap in s between
+    two of them, or from the start to the first). `heartbeat()` is called about once a second;
+    STATUSTEXT texts are appended to `texts`."""
+    start = time.time()
+    last = start
+    worst = 0.0
+    count = 0
+    last_hb = 0.0
+    while time.time() - start < seconds:
+        if heartbeat is not None and time.time() - last_hb >= 1.0:
+            heartbeat()
+            last_hb = time.time()
+        msg = conn.recv_match(blocking=True, timeout=0.05)
+        if msg is None:
+            continue
+        if msg.get_type() == POSE:
+            now = time.time()
+            worst = max(worst, now - last)
+            last = now
+            count += 1
+        elif msg.get_type() == "STATUSTEXT" and texts is not None:
+            texts.append(msg.text)
+    return count, max(worst, time.time() - last)
+
+
+def gcs_udpout(port):
+    """A pymavlink GCS that sends to the bridge's `udpin` port (sysid 255, compid 190)."""
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+    conn.target_system, conn.target_component = 1, 1
+    return conn
+
+
+def gcs_heartbeat(conn):
+    conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+
+def wait_connected(conn, timeout=10.0):
+    """Heartbeats until the bridge answers (it learns our address from the first datagram)."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        gcs_heartbeat(conn)
+        if conn.recv_match(type=POSE, blocking=True, timeout=0.2) is not None:
+            return
+    raise AssertionError("the bridge never streamed to the udpin ground station")
+
+
+def frame_bytes(msg, seq=0):
+    """One MAVLink 2 frame of `msg` from system 200 (not a heartbeat: it earns no peer slot)."""
+    link = mav.MAVLink(None, srcSystem=200, srcComponent=1)
+    link.seq = seq
+    return bytes(msg.pack(link))
+
+
+def flood(port, seconds, rounds_per_s, n_ports=300):
+    """Child process: `n_ports` sockets each send one datagram per round to the bridge
+    (valid PARAM_REQUEST_READ frames and garbage), `rounds_per_s` rounds a second."""
+    socks = []
+    for _ in range(n_ports):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        socks.append(s)
+    frame = frame_bytes(mav.MAVLink_param_request_read_message(1, 1, b"BLIMP_NONE", -1))
+    garbage = bytes(range(7, 47))
+    end = time.time() + seconds
+    while time.time() < end:
+        t0 = time.time()
+        for i, s in enumerate(socks):
+            try:
+                s.sendto(frame if i % 2 else garbage, ("127.0.0.1", port))
+            except OSError:
+                pass
+        time.sleep(max(0.0, 1.0 / rounds_per_s - (time.time() - t0)))
+
+
+def start_bridge(bridge_factory, tmp_path, *mavlink):
+    args = ["sim", "--serve", "--speed", "1", "--state-dir", str(tmp_path / "state"), "-q"]
+    for m in mavlink:
+        args += ["--mavlink", m]
+    return bridge_factory(*args)
+
+
+def test_serial_gcs_line_closed_bridge_keeps_running_and_streaming(bridge_factory, tmp_path):
+    # GIVEN a bridge with a serial ground station on a pty and a UDP ground station
+    master, slave = os.openpty()
+    slave_path = os.ttyname(slave)
+    g = Gcs()
+    try:
+        bridge = start_bridge(bridge_factory, tmp_path, f"serial:{slave_path}:115200", f"udpout:127.0.0.1:{g.port}")
+        g.connect()
+        os.set_blocking(master, False)
+        deadline = time.time() + 5.0
+        heard = b""
+        while len(heard) < 20 and time.time() < deadline:
+            try:
+                heard += os.read(master, 4096)
+            except BlockingIOError:
+                time.sleep(0.02)
+        assert len(heard) >= 20, "the bridge sent nothing on the serial line"
+        mark = g.mark()
+
+        # WHEN the serial ground station's end of the line closes
+        os.close(master)
+        os.close(slave)
+        master = None
+
+        # THEN the bridge keeps running and keeps streaming on UDP, and says the line was lost
+        texts = g.statustexts(mark)
+        count, worst = position_gaps(g.m, 3.0, heartbeat=lambda: g.heartbeat(force=True), texts=texts)
+        assert bridge.proc.poll() is None, f"the bridge exited with {bridge.proc.returncode}"
+        assert count >= 30, f"only {count} {POSE} in 3 s after the line closed"
+        assert worst < 0.5, f"{POSE} stalled {worst:.3f} s after the line closed"
+        said = "".join(texts)
+        assert f"serial:{slave_path}:115200 lost: " in said and "; reopening" in said, texts
+    finally:
+        if master is not None:
+            os.close(master)
+            os.close(slave)
+        g.close()
+
+
+def test_heartbeat_gcs_keeps_its_telemetry_through_a_300_port_flood(bridge_factory, tmp_path):
+    port = free_udp_port()
+    start_bridge(bridge_factory, tmp_path, f"udpin:127.0.0.1:{port}")
+    conn = gcs_udpout(port)
+    try:
+        wait_connected(conn)
+        base_count, base_worst = position_gaps(conn, 1.0, heartbeat=lambda: gcs_heartbeat(conn))
+        assert base_count >= 10, base_count
+
+        # WHEN 300 other source ports send 10 datagrams a second each (3000/s) for 4 s
+        p = multiprocessing.get_context("spawn").Process(target=flood, args=(port, 4.0, 10.0))
+        p.start()
+        try:
+            time.sleep(0.5)  # the flood is under way
+            count, worst = position_gaps(conn, 3.0, heartbeat=lambda: gcs_heartbeat(conn))
+        finally:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+
+        # THEN the GCS, a heartbeat peer, keeps receiving at the pose rate
+        print(f"pose: {base_count}/s before, {count / 3.0:.1f}/s during the flood; worst gap {worst * 1e3:.0f} ms "
+              f"(before: {base_worst * 1e3:.0f} ms)")
+        assert count >= 0.8 * 3.0 * base_count, f"{count} in 3 s under the flood, {base_count} in 1 s before"
+        assert worst < 0.25, f"worst {POSE} gap {worst:.3f} s under the flood"
+    finally:
+        conn.close()
+
+
+def test_56kb_datagram_of_param_request_list_does_not_stall_telemetry(bridge_factory, tmp_path):
+    port = free_udp_port()
+    bridge = start_bridge(bridge_factory, tmp_path, f"udpin:127.0.0.1:{port}")
+    conn = gcs_udpout(port)
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        wait_connected(conn)
+        frame = frame_bytes(mav.MAVLink_param_request_list_message(1, 1))
+        garbage = bytes(range(256)) * 2
+        datagram = b""
+        while len(datagram) + len(frame) + len(garbage) <= 56_000:
+            datagram += frame * 50 + garbage
+        assert len(datagram) > 50_000
+
+        # WHEN one 56 kB datagram of PARAM_REQUEST_LIST frames and garbage arrives each second
+        gaps, counts = [], []
+        for _ in range(3):
+            attacker.sendto(datagram, ("127.0.0.1", port))
+            count, worst = position_gaps(conn, 1.0, heartbeat=lambda: gcs_heartbeat(conn))
+            gaps.append(worst)
+            counts.append(count)
+        print(f"worst {POSE} gaps after each 56 kB datagram: {[round(g * 1e3) for g in gaps]} ms, "
+              f"{counts} per second")
+        # THEN the bridge survives and telemetry keeps coming every second ...
+        assert bridge.proc.poll() is None, f"the bridge exited with {bridge.proc.returncode}"
+        assert min(counts) >= 10, counts
+        # ... and never stalls beyond 100 ms (needs the vehicle-side pacing as well)
+        if not PACED_PARAMETER_LIST:
+            pytest.skip(f"worst gap {max(gaps) * 1e3:.0f} ms not asserted (< 100 ms): the vehicle does "
+                        "not stream the parameter list paced on this branch yet (issue 16, integrator)")
+        assert max(gaps) < 0.1, gaps
+    finally:
+        attacker.close()
+        conn.close()
