@@ -78,7 +78,7 @@ pub fn bench_mirror(
     let mut next = Instant::now();
     for (i, at) in sent_us.iter_mut().enumerate() {
         *at = unix_us();
-        let _ = tapped.send(&attitude(i as u32));
+        tapped.send(&attitude(i as u32));
         next += period;
         while Instant::now() < next {
             drain(&observer, &mut decoder, &mut got_us);
@@ -110,7 +110,7 @@ pub fn bench_mirror(
             while Instant::now() < due {
                 drain(&observer, &mut decoder, &mut got);
             }
-            let _ = tapped.send(&attitude(i as u32));
+            tapped.send(&attitude(i as u32));
         }
         mirror.flush(Duration::from_secs(2));
         let end = Instant::now() + Duration::from_secs(1);
