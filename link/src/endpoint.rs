@@ -417,7 +417,7 @@ pub struct EndpointStats {
     pub disconnects: u64,
     /// Failed `tcpout` connection attempts.
     pub connect_failures: u64,
-    /// Failed `tcpout` reconnections after a loss that succeeded, and serial devices reopened.
+    /// `tcpout` connections made again after a loss, and serial devices reopened.
     pub reconnects: u64,
     /// Socket or device errors survived (returned as [`LinkError`]s, the endpoint kept going).
     pub errors: u64,
