@@ -71,7 +71,7 @@ fn run(s: &mut Sitl, seconds: f64, mut each: impl FnMut(&mut Sitl)) {
     let ticks = (seconds * blimp::sitl::CONTROL_RATE_HZ).round() as usize;
     for _ in 0..ticks {
         each(s);
-        s.tick().expect("tick");
+        s.tick();
     }
 }
 

@@ -111,7 +111,7 @@ pub fn attack(name: &'static str, seconds: f64, seed: u64) -> anyhow::Result<Att
         let mut late_ms = Vec::new();
         while !s.load(Ordering::Relaxed) {
             let due = start_wall + sitl.now().saturating_sub(start_sim);
-            sitl.tick()?;
+            sitl.tick();
             sitl.events.clear();
             let ended = Instant::now();
             late_ms.push((ended.saturating_duration_since(due)).as_secs_f64() * 1e3);
@@ -353,13 +353,13 @@ pub fn memory_kb_per_hour(minutes: f64) -> anyhow::Result<f64> {
     let mut sitl = Sitl::new(&opts)?;
     let ticks_per_min = (60.0 * CONTROL_RATE_HZ) as usize;
     for _ in 0..ticks_per_min {
-        sitl.tick()?;
+        sitl.tick();
         sitl.events.clear();
     }
     let before = rss_kb().unwrap_or(0);
     let n = ((minutes - 1.0).max(1.0) * ticks_per_min as f64) as usize;
     for _ in 0..n {
-        sitl.tick()?;
+        sitl.tick();
         sitl.events.clear();
         sitl.service_gcs();
         if stop.load(Ordering::Relaxed) {
