@@ -416,7 +416,7 @@ struct Counters {
 /// One kind of transport; [`Endpoint`] adds the spec to errors and owns the counters.
 trait Transport: fmt::Debug + Send {
     fn local_addr(&self) -> Option<SocketAddr>;
-    fn poll_recv(&mut self, out: &mut Vec<RawFrame>, c: &mut Counters) -> Result<(), Failure>;
+    fn poll_recv(&mut self, out: &mut Vec<Received>, c: &mut Counters) -> Result<(), Failure>;
     fn send(&mut self, frame: &[u8], c: &mut Counters) -> Result<(), Failure>;
     fn peers(&self) -> usize;
     /// Decoder counters, including those of peers already forgotten.
@@ -429,7 +429,29 @@ pub struct Endpoint {
     spec: EndpointSpec,
     transport: Box<dyn Transport>,
     counters: Counters,
+    /// Reused by [`Endpoint::poll_recv`], which drops the sources.
+    scratch: Vec<Received>,
 }
+
+/// Where a received frame came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FrameSource {
+    /// A UDP datagram from, or a TCP connection with, this address.
+    Net(SocketAddr),
+    /// The serial line.
+    Serial,
+}
+
+impl FrameSource {
+    /// Whether the frame came from this machine: 127.0.0.0/8, `::1` or an IPv4-mapped loopback
+    /// address. A serial line is not loopback.
+    pub fn is_loopback(&self) -> bool {
+        matches!(self, Self::Net(addr) if addr.ip().to_canonical().is_loopback())
+    }
+}
+
+/// A received frame and where it came from.
+pub type Received = (RawFrame, FrameSource);
 
 impl Endpoint {
     /// Opens the endpoint without blocking on the network: `udpin`/`tcpin` bind (port 0 picks a
@@ -477,6 +499,7 @@ impl Endpoint {
             spec: spec.clone(),
             transport,
             counters: Counters::default(),
+            scratch: Vec::new(),
         })
     }
 
@@ -496,6 +519,17 @@ impl Endpoint {
     ///
     /// Frames decoded before an error are still appended.
     pub fn poll_recv(&mut self, out: &mut Vec<RawFrame>) -> Result<(), LinkError> {
+        let mut scratch = std::mem::take(&mut self.scratch);
+        scratch.clear();
+        let result = self.poll_recv_from(&mut scratch);
+        out.extend(scratch.drain(..).map(|(frame, _)| frame));
+        self.scratch = scratch;
+        result
+    }
+
+    /// As [`poll_recv`](Self::poll_recv), with the source of every frame (for the router's
+    /// loopback and serial checks).
+    pub fn poll_recv_from(&mut self, out: &mut Vec<Received>) -> Result<(), LinkError> {
         self.transport
             .poll_recv(out, &mut self.counters)
             .map_err(|f| self.error(f))
@@ -562,14 +596,15 @@ fn resolve(spec: &EndpointSpec, address: &str) -> Result<SocketAddr, LinkError> 
 fn decode_into(
     decoder: &mut FrameDecoder,
     bytes: &[u8],
-    out: &mut Vec<RawFrame>,
+    from: FrameSource,
+    out: &mut Vec<Received>,
     c: &mut Counters,
 ) {
     c.bytes_in += bytes.len() as u64;
     decoder.push(bytes);
     while let Some(frame) = decoder.next_frame() {
         c.frames_in += 1;
-        out.push(frame);
+        out.push((frame, from));
     }
 }
 
@@ -689,7 +724,7 @@ impl Transport for Udp {
         self.socket.local_addr().ok()
     }
 
-    fn poll_recv(&mut self, out: &mut Vec<RawFrame>, c: &mut Counters) -> Result<(), Failure> {
+    fn poll_recv(&mut self, out: &mut Vec<Received>, c: &mut Counters) -> Result<(), Failure> {
         let now = Instant::now();
         self.forget_silent_peers(now);
         for _ in 0..MAX_READS_PER_POLL {
@@ -698,7 +733,7 @@ impl Transport for Udp {
             let result = match received {
                 Ok((n, from)) => {
                     let peer = self.peer(from, now);
-                    decode_into(&mut peer.decoder, &buf[..n], out, c);
+                    decode_into(&mut peer.decoder, &buf[..n], FrameSource::Net(from), out, c);
                     Ok(true)
                 }
                 Err(e) if is_would_block(&e) => Ok(false),
@@ -817,13 +852,14 @@ fn read_stream(
     r: &mut impl Read,
     buf: &mut [u8],
     decoder: &mut FrameDecoder,
-    out: &mut Vec<RawFrame>,
+    from: FrameSource,
+    out: &mut Vec<Received>,
     c: &mut Counters,
 ) -> io::Result<StreamState> {
     for _ in 0..MAX_READS_PER_POLL {
         match r.read(buf) {
             Ok(0) => return Ok(StreamState::Closed),
-            Ok(n) => decode_into(decoder, &buf[..n], out, c),
+            Ok(n) => decode_into(decoder, &buf[..n], from, out, c),
             Err(e) if is_would_block(&e) => break,
             Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
             Err(e) => return Err(e),
@@ -858,10 +894,11 @@ impl TcpConn {
     fn poll(
         &mut self,
         buf: &mut [u8],
-        out: &mut Vec<RawFrame>,
+        out: &mut Vec<Received>,
         c: &mut Counters,
     ) -> io::Result<StreamState> {
-        let state = read_stream(&mut self.stream, buf, &mut self.decoder, out, c)?;
+        let from = FrameSource::Net(self.peer);
+        let state = read_stream(&mut self.stream, buf, &mut self.decoder, from, out, c)?;
         self.tx.flush(&mut self.stream, c)?;
         Ok(state)
     }
@@ -949,7 +986,7 @@ impl Transport for TcpIn {
         self.listener.local_addr().ok()
     }
 
-    fn poll_recv(&mut self, out: &mut Vec<RawFrame>, c: &mut Counters) -> Result<(), Failure> {
+    fn poll_recv(&mut self, out: &mut Vec<Received>, c: &mut Counters) -> Result<(), Failure> {
         self.accept()?;
         let mut i = 0;
         while i < self.clients.len() {
@@ -1113,7 +1150,7 @@ impl Transport for TcpOut {
         }
     }
 
-    fn poll_recv(&mut self, out: &mut Vec<RawFrame>, c: &mut Counters) -> Result<(), Failure> {
+    fn poll_recv(&mut self, out: &mut Vec<Received>, c: &mut Counters) -> Result<(), Failure> {
         self.advance(c);
         if let TcpOutState::Connected(conn) = &mut self.state {
             match conn.poll(&mut self.buf, out, c) {
@@ -1204,11 +1241,18 @@ impl Transport for Serial {
         None
     }
 
-    fn poll_recv(&mut self, out: &mut Vec<RawFrame>, c: &mut Counters) -> Result<(), Failure> {
+    fn poll_recv(&mut self, out: &mut Vec<Received>, c: &mut Counters) -> Result<(), Failure> {
         // A serial line has no "closed by peer": a read of 0 bytes just means nothing more now,
         // and a vanished device shows up as an error.
-        read_stream(&mut self.port, &mut self.buf, &mut self.decoder, out, c)
-            .map_err(Failure::new(Operation::Receive))?;
+        read_stream(
+            &mut self.port,
+            &mut self.buf,
+            &mut self.decoder,
+            FrameSource::Serial,
+            out,
+            c,
+        )
+        .map_err(Failure::new(Operation::Receive))?;
         self.tx
             .flush(&mut self.port, c)
             .map_err(Failure::new(Operation::Write))

@@ -19,8 +19,8 @@
 //! false start is never lost. The buffer holds at most [`MAX_BUFFERED`] bytes (64 KiB); beyond
 //! that the oldest bytes are dropped and counted in [`DecoderStats::bytes_discarded`].
 //!
-//! Known limitations (intentional): signatures are carried along unchanged but not verified (no
-//! signing keys are configured anywhere in the bridge), and [`encode`] always writes MAVLink 2.
+//! Signatures are carried along unchanged; [`crate::signing`] signs and verifies them. [`encode`]
+//! always writes unsigned MAVLink 2.
 //!
 //! ```
 //! use link::frame::{encode, FrameDecoder};
@@ -57,8 +57,8 @@ pub const MAX_BUFFERED: usize = 64 * 1024;
 /// STX + len + seq + sysid + compid + msgid.
 const V1_HEADER_LEN: usize = 6;
 /// STX + len + incompat + compat + seq + sysid + compid + 3-byte msgid.
-const V2_HEADER_LEN: usize = 10;
-const CRC_LEN: usize = 2;
+pub(crate) const V2_HEADER_LEN: usize = 10;
+pub(crate) const CRC_LEN: usize = 2;
 
 /// Why a frame could not be framed or decoded.
 #[derive(Debug, thiserror::Error)]

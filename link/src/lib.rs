@@ -5,6 +5,7 @@
 //! - [`gondola::GondolaClient`]: the bridge's side of the gondola link, sans-IO.
 //! - [`endpoint::Endpoint`]: MAVLink over UDP, TCP and serial (non-blocking), with
 //!   [`frame::FrameDecoder`] framing; [`router::GcsLinks`] routes between ground stations.
+//! - [`signing`]: MAVLink 2 message signing (keys, signer, verifier, the router's policy).
 //! - [`tlog`]: the .tlog telemetry log format; [`store`]: the state directory (atomic writes).
 #![warn(missing_docs)]
 
@@ -13,6 +14,7 @@ pub mod frame;
 pub mod gondola;
 pub mod mirror;
 pub mod router;
+pub mod signing;
 pub mod store;
 pub mod tlog;
 pub mod vehicle;

@@ -2,15 +2,23 @@
 //! Messages for the vehicle go to it; everything else a ground station sends is routed to the
 //! other endpoints (so two GCSes, or a GCS and a script, see each other). Every frame sent and
 //! received can be written to a tlog.
+//!
+//! With a signing key ([`GcsLinks::enable_signing`], policy in [`crate::signing::GcsSigning`]):
+//! every frame the vehicle sends is signed, and every frame received must verify before it
+//! reaches the vehicle or another endpoint; rejected frames are counted in
+//! [`RouterStats::signing`] and go nowhere. Routed frames keep their sender's signature.
+//! SETUP_SIGNING addressed to us is handled here, not by the vehicle.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use mavlink::MavHeader;
-use mavlink::dialects::common::MavMessage;
+use mavlink::dialects::common::{MavMessage, MavSeverity};
 
-use crate::endpoint::{Endpoint, EndpointSpec, EndpointStats};
+use crate::endpoint::{Endpoint, EndpointSpec, EndpointStats, FrameSource, Received};
 use crate::frame::{RawFrame, encode};
+use crate::signing::{GcsSigning, SigningOptions, SigningStore, SigningStoreError};
+use crate::store::StateDir;
 use crate::tlog::TlogWriter;
 use crate::vehicle::Vehicle;
 
@@ -36,6 +44,9 @@ pub struct RouterStats {
     pub routed: u64,
     /// Frames sent by the vehicle (per endpoint send counted once).
     pub sent: u64,
+    /// Message signing: frames accepted and rejected (by reason), SETUP_SIGNING obeyed and
+    /// refused.
+    pub signing: crate::signing::SigningStats,
 }
 
 /// Sees every message the vehicle sends (after framing), e.g. to mirror it elsewhere. Called
@@ -54,8 +65,10 @@ pub struct GcsLinks {
     sequence: u8,
     stats: RouterStats,
     gcs_seen: BTreeMap<(usize, u8), Duration>,
-    frames: Vec<RawFrame>,
+    frames: Vec<Received>,
     taps: Vec<Box<dyn Tap>>,
+    signing: GcsSigning,
+    signing_store: Option<SigningStore>,
 }
 
 impl GcsLinks {
@@ -79,7 +92,33 @@ impl GcsLinks {
             gcs_seen: BTreeMap::new(),
             frames: Vec::new(),
             taps: Vec::new(),
+            signing: GcsSigning::default(),
+            signing_store: None,
         })
+    }
+
+    /// Signs and verifies with `options.key` from now on, or with the key SETUP_SIGNING left in
+    /// `state_dir` (see [`GcsSigning::new`]); the signing state (key set by SETUP_SIGNING,
+    /// timestamp) is kept in `state_dir` if given. Without a key signing stays off until a
+    /// SETUP_SIGNING over serial turns it on.
+    pub fn enable_signing(
+        &mut self,
+        options: &SigningOptions,
+        state_dir: Option<&StateDir>,
+    ) -> Result<(), SigningStoreError> {
+        let store = state_dir.map(|d| SigningStore::new(d.clone()));
+        let stored = match &store {
+            Some(s) => s.load()?,
+            None => None,
+        };
+        self.signing = GcsSigning::new(options, stored, store.is_some(), 0);
+        self.signing_store = store;
+        Ok(())
+    }
+
+    /// The signing key in use; `None`: signing is off.
+    pub fn signing_key(&self) -> Option<&crate::signing::SigningKey> {
+        self.signing.key()
     }
 
     /// Writes every frame sent and received to `tlog` from now on.
@@ -104,7 +143,10 @@ impl GcsLinks {
 
     /// Router counters.
     pub fn stats(&self) -> RouterStats {
-        self.stats
+        RouterStats {
+            signing: self.signing.stats(),
+            ..self.stats
+        }
     }
 
     /// Last GCS heartbeat time per (endpoint index, GCS system id).
@@ -114,12 +156,29 @@ impl GcsLinks {
 
     /// Reads every endpoint, hands messages for us to `vehicle`, routes the rest.
     pub fn poll(&mut self, now: Duration, vehicle: &mut Vehicle) -> Result<(), RouterError> {
+        let unix_now = unix_now();
         for i in 0..self.endpoints.len() {
             self.frames.clear();
             let mut frames = std::mem::take(&mut self.frames);
-            let res = self.endpoints[i].poll_recv(&mut frames);
-            for frame in &frames {
-                self.log(&frame.bytes);
+            let res = self.endpoints[i].poll_recv_from(&mut frames);
+            for (frame, source) in &frames {
+                // SETUP_SIGNING carries a secret key in the clear: never into the tlog.
+                if frame.message_id != SETUP_SIGNING_ID {
+                    self.log(&frame.bytes);
+                }
+                let admission = self.signing.admit(frame, *source, unix_now);
+                if self.setup_signing(frame, admission, *source, vehicle) {
+                    continue;
+                }
+                if let Err(why) = admission {
+                    tracing::debug!(
+                        "frame {} from {}/{} via {source:?} rejected: {why}",
+                        frame.message_id,
+                        frame.system_id,
+                        frame.component_id
+                    );
+                    continue;
+                }
                 let for_us = match frame.target() {
                     Some((sys, _)) => sys == self.system_id || sys == 0,
                     None => true,
@@ -155,6 +214,9 @@ impl GcsLinks {
                             self.sequence,
                         ) {
                             self.sequence = self.sequence.wrapping_add(1);
+                            let Some(ack) = self.sign(ack, unix_now) else {
+                                continue;
+                            };
                             self.log(&ack);
                             for e in &mut self.endpoints {
                                 let _ = e.send(&ack);
@@ -185,7 +247,9 @@ impl GcsLinks {
             sequence: self.sequence,
         };
         self.sequence = self.sequence.wrapping_add(1);
-        let bytes = encode(header, msg);
+        let Some(bytes) = self.sign(encode(header, msg), unix_now()) else {
+            return Ok(());
+        };
         self.log(&bytes);
         for tap in &mut self.taps {
             tap.sent(&header, msg, &bytes);
@@ -211,6 +275,77 @@ impl GcsLinks {
         Ok(())
     }
 
+    /// Signs one of our frames if there is a key (and first writes the timestamp reservation
+    /// if it ran out); `None` if it could not be signed (counted, logged).
+    fn sign(&mut self, frame: Vec<u8>, unix_now: Duration) -> Option<Vec<u8>> {
+        let signed = self.signing.sign(frame, unix_now);
+        self.persist_signing();
+        signed
+            .map_err(|e| tracing::error!("outgoing frame dropped: {e}"))
+            .ok()
+    }
+
+    /// Obeys or refuses a SETUP_SIGNING addressed to us; `false` if `frame` is not one.
+    fn setup_signing(
+        &mut self,
+        frame: &RawFrame,
+        admission: Result<crate::signing::Admission, crate::signing::Rejection>,
+        source: FrameSource,
+        vehicle: &mut Vehicle,
+    ) -> bool {
+        if frame.message_id != SETUP_SIGNING_ID {
+            return false;
+        }
+        let Ok((_, MavMessage::SETUP_SIGNING(setup))) = frame.decode() else {
+            return false;
+        };
+        if setup.target_system != self.system_id
+            || (setup.target_component != 0 && setup.target_component != self.component_id)
+        {
+            return false;
+        }
+        let from = format!("{}/{}", frame.system_id, frame.component_id);
+        match self.signing.setup(&setup, admission, source) {
+            Ok(key) => {
+                tracing::warn!(
+                    "SETUP_SIGNING from {from} via {source:?}: new signing key {}",
+                    key.fingerprint()
+                );
+                if self.signing_store.is_none() {
+                    tracing::warn!("no state directory: the new signing key lasts until exit");
+                }
+                self.persist_signing();
+                vehicle.announce(
+                    MavSeverity::MAV_SEVERITY_NOTICE,
+                    format!("signing key changed to {}", key.fingerprint()),
+                );
+            }
+            // Refusals of unauthenticated frames get no answer: a reply would only help an
+            // attacker (and amplify a flood).
+            Err(e) if admission.is_err() => {
+                tracing::debug!("SETUP_SIGNING from {from} via {source:?}: {e}");
+            }
+            Err(e) => {
+                tracing::warn!("SETUP_SIGNING from {from} via {source:?}: {e}");
+                vehicle.announce(MavSeverity::MAV_SEVERITY_WARNING, e.to_string());
+            }
+        }
+        true
+    }
+
+    /// Writes the signing state if it changed. A failure is logged; signing carries on (the
+    /// next write is tried when the next reservation runs out).
+    fn persist_signing(&mut self) {
+        let Some(state) = self.signing.take_persist() else {
+            return;
+        };
+        if let Some(store) = &self.signing_store
+            && let Err(e) = store.save(&state)
+        {
+            tracing::error!("signing state not saved: {e}");
+        }
+    }
+
     fn log(&mut self, bytes: &[u8]) {
         if let Some(t) = &mut self.tlog {
             let us = SystemTime::now()
@@ -222,6 +357,16 @@ impl GcsLinks {
             }
         }
     }
+}
+
+/// SETUP_SIGNING's message id.
+const SETUP_SIGNING_ID: u32 = 256;
+
+/// The wall clock as time since the Unix epoch (signing timestamps); 0 if it is before 1970.
+fn unix_now() -> Duration {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or(Duration::ZERO)
 }
 
 /// A COMMAND_LONG or COMMAND_INT whose command the dialect does not know cannot be decoded,

@@ -96,6 +96,40 @@ impl StateDir {
         Ok(())
     }
 
+    /// As [`write_atomic`](Self::write_atomic), for secrets: the file is created readable and
+    /// writable by its owner only (mode 0600) before anything is written to it.
+    pub fn write_atomic_private(&self, name: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        use std::os::unix::fs::OpenOptionsExt;
+        let path = self.root.join(name);
+        let tmp = self
+            .root
+            .join(format!(".{name}.tmp-{}", std::process::id()));
+        let err = |action: &'static str, p: &Path| {
+            let p = p.to_path_buf();
+            move |source| StoreError::Io {
+                action,
+                path: p,
+                source,
+            }
+        };
+        // A temporary file left by a crash may be readable by others: never write into it.
+        let _ = fs::remove_file(&tmp);
+        let mut f = fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(&tmp)
+            .map_err(err("creating", &tmp))?;
+        f.write_all(bytes).map_err(err("writing", &tmp))?;
+        f.sync_all().map_err(err("syncing", &tmp))?;
+        drop(f);
+        fs::rename(&tmp, &path).map_err(err("renaming into", &path))?;
+        if let Ok(dir) = fs::File::open(&self.root) {
+            let _ = dir.sync_all();
+        }
+        Ok(())
+    }
+
     fn read_json<T: serde::de::DeserializeOwned>(
         &self,
         name: &str,
