@@ -348,6 +348,7 @@ pub fn fly_pipeline(seconds: f64, seed: u64) -> anyhow::Result<crate::fly::FlyRe
             seed,
             &s,
             Duration::from_millis(2),
+            None,
         )
     });
     let opts = crate::fly::FlyOptions {

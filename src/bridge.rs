@@ -159,6 +159,8 @@ impl Bridge {
             cfg.vehicle.component_id,
         )
         .context("opening MAVLink endpoints")?;
+        gcs.enable_signing(&cfg.security.signing_options()?, store.as_ref())
+            .context("message signing")?;
         if let Some(path) = &opts.tlog {
             gcs.set_tlog(
                 TlogWriter::create(path)

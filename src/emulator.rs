@@ -1,6 +1,10 @@
 //! The gondola microcontroller emulator on a real link (serial device or UDP), in real time:
 //! what `blimp gondola` runs, so a bridge (`blimp fly`) or any MAVLink tool can drive the
 //! simulated gondola exactly as it would drive the real one.
+//!
+//! With a signing key (`blimp gondola --signing-key FILE`, the same key as `blimp fly`'s), every
+//! frame it sends is signed and only frames signed with the key reach the simulated gondola:
+//! an unsigned or forged motor command changes nothing.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -9,18 +13,23 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use link::endpoint::{Endpoint, EndpointSpec};
 use link::frame::{RawFrame, encode};
+use link::signing::{Session, SigningKey};
+
+/// The link id the emulator signs with.
+const LINK_ID: u8 = 0;
 
 /// Runs the emulator on `spec` until `stop` is set. `tick` is the loop period (the physics
-/// itself runs at its fixed step inside).
+/// itself runs at its fixed step inside). With `key`, the link is signed.
 pub fn run(
     spec: &EndpointSpec,
     config: sim::SimConfig,
     seed: u64,
     stop: &Arc<AtomicBool>,
     tick: Duration,
+    key: Option<SigningKey>,
 ) -> anyhow::Result<()> {
     let endpoint = Endpoint::open(spec).with_context(|| format!("opening gondola link {spec}"))?;
-    run_on(endpoint, config, seed, stop, tick)
+    run_on(endpoint, config, seed, stop, tick, key)
 }
 
 /// As [`run`], on any byte stream (for example the master side of a pseudo-terminal whose
@@ -31,6 +40,7 @@ pub fn run_stream<S: std::io::Read + std::io::Write>(
     seed: u64,
     stop: &Arc<AtomicBool>,
     tick: Duration,
+    key: Option<SigningKey>,
 ) -> anyhow::Result<()> {
     let stream = std::cell::RefCell::new(stream);
     let mut decoder = link::frame::FrameDecoder::new();
@@ -59,7 +69,7 @@ pub fn run_stream<S: std::io::Read + std::io::Write>(
             tracing::debug!("gondola stream: {e}");
         }
     };
-    run_loop(config, seed, stop, tick, recv, send)
+    run_loop(config, seed, stop, tick, key, recv, send)
 }
 
 /// As [`run`], on an endpoint that is already open (tests bind port 0 and read the address).
@@ -69,6 +79,7 @@ pub fn run_on(
     seed: u64,
     stop: &Arc<AtomicBool>,
     tick: Duration,
+    key: Option<SigningKey>,
 ) -> anyhow::Result<()> {
     let endpoint = std::cell::RefCell::new(endpoint);
     let recv = |frames: &mut Vec<RawFrame>| {
@@ -81,7 +92,7 @@ pub fn run_on(
             tracing::warn!("gondola link: {e}");
         }
     };
-    run_loop(config, seed, stop, tick, recv, send)
+    run_loop(config, seed, stop, tick, key, recv, send)
 }
 
 /// The emulator loop in real time: frames in, physics to the wall clock, reports out.
@@ -90,17 +101,25 @@ fn run_loop(
     seed: u64,
     stop: &Arc<AtomicBool>,
     tick: Duration,
+    key: Option<SigningKey>,
     mut recv: impl FnMut(&mut Vec<RawFrame>),
     mut send: impl FnMut(&[u8]),
 ) -> anyhow::Result<()> {
     config.validate().context("simulator configuration")?;
     let mut gondola = sim::Gondola::new(config, seed, sim::BlimpState::on_floor(0.0, 0.0, 0.0));
+    let mut signing = key.map(|k| Session::new(k, LINK_ID, 0));
     let start = Instant::now();
     let mut frames: Vec<RawFrame> = Vec::new();
     while !stop.load(Ordering::Relaxed) {
         frames.clear();
         recv(&mut frames);
         for f in &frames {
+            if let Some(s) = &mut signing
+                && let Err(why) = s.verify(f, link::signing::unix_now())
+            {
+                tracing::debug!("gondola link: frame {} rejected: {why}", f.message_id);
+                continue;
+            }
             match f.decode() {
                 Ok((h, m)) => gondola.handle_message(&h, &m),
                 Err(e) => tracing::debug!("gondola link: undecodable frame: {e}"),
@@ -111,9 +130,28 @@ fn run_loop(
             gondola.step(target - gondola.now());
         }
         while let Some((h, m)) = gondola.poll_transmit() {
-            send(&encode(h, &m));
+            let bytes = encode(h, &m);
+            match &mut signing {
+                None => send(&bytes),
+                Some(s) => match s.sign(&bytes, link::signing::unix_now()) {
+                    Ok(signed) => send(&signed),
+                    Err(e) => tracing::error!("gondola link: {e}"),
+                },
+            }
         }
         std::thread::sleep(tick);
+    }
+    if let Some(s) = &signing {
+        let v = s.stats();
+        if v.rejected() > 0 {
+            tracing::warn!(
+                "gondola link: {} frames rejected (unsigned {}, bad signature {}, replayed {})",
+                v.rejected(),
+                v.unsigned,
+                v.bad_signature,
+                v.replayed + v.stale + v.too_far_ahead
+            );
+        }
     }
     Ok(())
 }

@@ -12,6 +12,10 @@
 //! With a motion-capture endpoint (`--truth`: ATT_POS_MOCAP or VISION_POSITION_ESTIMATE), every
 //! published estimate is paired with the truth interpolated to its time, and the errors while
 //! armed are reported like the paper's Table II.
+//!
+//! With a signing key (`--signing-key`, `[security]`), the gondola link is signed too: motor
+//! commands go out signed and only gondola frames signed with the same key are used (the
+//! gondola, or `blimp gondola`, needs the key).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -31,6 +35,9 @@ use crate::localization::LocalizationFix;
 use crate::record::{Pairing, TruthTrack};
 use crate::report::{FlightLog, Sample, Stat, TableII};
 use crate::sitl::CONTROL_RATE_HZ;
+
+/// The link id of the bridge's signatures on the gondola link (0 on the GCS links).
+const GONDOLA_LINK_ID: u8 = 1;
 
 /// Everything `blimp fly` needs.
 #[derive(Clone, Debug)]
@@ -206,6 +213,12 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
     let model_px = [mw as u32, mh as u32];
     let mut gondola = Endpoint::open(&opts.gondola)
         .with_context(|| format!("opening the gondola link {}", opts.gondola))?;
+    let mut gondola_signing = opts
+        .bridge
+        .config
+        .security
+        .signing_key()?
+        .map(|key| link::signing::Session::new(key, GONDOLA_LINK_ID, 0));
     let mut truth_link = match &opts.truth {
         Some(spec) => Some(
             Endpoint::open(spec)
@@ -279,6 +292,12 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
             tracing::warn!("gondola link: {e}");
         }
         for f in &frames {
+            if let Some(s) = &mut gondola_signing
+                && let Err(why) = s.verify(f, link::signing::unix_now())
+            {
+                tracing::debug!("gondola link: frame {} rejected: {why}", f.message_id);
+                continue;
+            }
             bridge.handle_gondola_frame(now, f);
         }
         if let Some(link) = &mut truth_link {
@@ -349,8 +368,14 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
                 latency_ms: latency.or_else(|| latency_ms.last().copied()),
             },
         )?;
-        if let Err(e) = gondola.send(&out.command_frame) {
-            tracing::warn!("gondola link: {e}");
+        let command = match &mut gondola_signing {
+            None => Ok(out.command_frame),
+            Some(s) => s.sign(&out.command_frame, link::signing::unix_now()),
+        };
+        match command.map(|c| gondola.send(&c)) {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => tracing::warn!("gondola link: {e}"),
+            Err(e) => tracing::error!("gondola link: {e}"),
         }
         let armed = bridge.vehicle().autopilot().armed();
         armed_ticks += u64::from(armed);

@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::Context;
-use blimp::config::Config;
+use blimp::config::{Config, SecurityConfig};
 use blimp::experiment::{self, ExperimentOptions};
 use blimp::sitl::{SitlOptions, Speed};
 use clap::{Parser, Subcommand};
@@ -118,6 +118,34 @@ struct SimArgs {
     mission: Option<PathBuf>,
     #[command(flatten)]
     zenoh: ZenohArgs,
+    #[command(flatten)]
+    signing: SigningArgs,
+}
+
+#[derive(clap::Args)]
+struct SigningArgs {
+    /// MAVLink 2 signing key: a file holding the 32-byte key as 64 hex characters (keep it
+    /// mode 0600; README "Message signing" says how to make one). With a key, every frame sent
+    /// is signed and frames received must be signed with it. Overrides [security]
+    /// signing_key_file.
+    #[arg(long, value_name = "FILE")]
+    signing_key: Option<PathBuf>,
+    /// With a signing key, still accept unsigned frames from this machine (127.0.0.0/8, ::1).
+    #[arg(long)]
+    allow_unsigned_loopback: bool,
+}
+
+impl SigningArgs {
+    /// The [security] section of the configuration, then the flags; the key file is read
+    /// here, so that a bad one stops the bridge before it starts.
+    fn apply(&self, mut security: SecurityConfig) -> anyhow::Result<SecurityConfig> {
+        if let Some(path) = &self.signing_key {
+            security.signing_key_file = Some(path.clone());
+        }
+        security.allow_unsigned_loopback |= self.allow_unsigned_loopback;
+        security.signing_key()?;
+        Ok(security)
+    }
 }
 
 #[derive(clap::Args)]
@@ -202,6 +230,8 @@ struct FlyArgs {
     quiet: bool,
     #[command(flatten)]
     zenoh: ZenohArgs,
+    #[command(flatten)]
+    signing: SigningArgs,
 }
 
 #[derive(clap::Args)]
@@ -212,6 +242,10 @@ struct GondolaArgs {
     /// Seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// MAVLink 2 signing key file (64 hex characters), the same as the bridge's: frames sent
+    /// are signed, frames received must be. Overrides [security] signing_key_file.
+    #[arg(long, value_name = "FILE")]
+    signing_key: Option<PathBuf>,
 }
 
 /// The GCS endpoints given, or the defaults (QGroundControl's 14550 and MAVSDK's 14540).
@@ -270,10 +304,11 @@ fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
 }
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
-    let config = Config::load(cli.config.as_deref())?;
+    let mut config = Config::load(cli.config.as_deref())?;
     config.sim.validate().context("[sim] configuration")?;
     match cli.command {
         Command::Sim(args) => {
+            config.security = args.signing.apply(config.security)?;
             let stop = stop_flag()?;
             let mavlink = if args.no_mavlink {
                 Vec::new()
@@ -349,6 +384,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             })
         }
         Command::Fly(args) => {
+            config.security = args.signing.apply(config.security)?;
             let stop = stop_flag()?;
             let localization = match args.localization {
                 blimp::localization::LocalizationMode::Truth => {
@@ -391,14 +427,23 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Gondola(args) => {
+            if let Some(path) = args.signing_key {
+                config.security.signing_key_file = Some(path);
+            }
+            let key = config.security.signing_key()?;
             let stop = stop_flag()?;
-            println!("gondola emulator on {} (Ctrl-C to stop)", args.link);
+            println!(
+                "gondola emulator on {}{} (Ctrl-C to stop)",
+                args.link,
+                if key.is_some() { ", signed" } else { "" }
+            );
             blimp::emulator::run(
                 &args.link,
                 config.sim,
                 args.seed,
                 &stop,
                 Duration::from_millis(2),
+                key,
             )?;
             Ok(ExitCode::SUCCESS)
         }

@@ -102,6 +102,7 @@ impl PtyGondola {
                     3,
                     &s,
                     Duration::from_millis(2),
+                    None,
                 )
             });
             (Some(handle), None)

@@ -59,6 +59,7 @@ fn emulator_over_udp_climbs_on_command_and_reports_at_its_rates() {
             5,
             &s,
             Duration::from_millis(1),
+            None,
         )
     });
     let spec: EndpointSpec = format!("udpout:{addr}").parse().expect("spec");
@@ -120,6 +121,7 @@ fn emulator_over_a_serial_pty_stops_motors_without_commands() {
             9,
             &s,
             Duration::from_millis(1),
+            None,
         )
     });
     // The bridge side is the pty master.

@@ -17,7 +17,7 @@ use mavlink::dialects::common::{MavMessage, MavSeverity};
 
 use crate::endpoint::{Endpoint, EndpointSpec, EndpointStats, FrameSource, Received};
 use crate::frame::{RawFrame, encode};
-use crate::signing::{GcsSigning, SigningOptions, SigningStore, SigningStoreError};
+use crate::signing::{GcsSigning, SigningOptions, SigningStore, SigningStoreError, unix_now};
 use crate::store::StateDir;
 use crate::tlog::TlogWriter;
 use crate::vehicle::Vehicle;
@@ -361,13 +361,6 @@ impl GcsLinks {
 
 /// SETUP_SIGNING's message id.
 const SETUP_SIGNING_ID: u32 = 256;
-
-/// The wall clock as time since the Unix epoch (signing timestamps); 0 if it is before 1970.
-fn unix_now() -> Duration {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .unwrap_or(Duration::ZERO)
-}
 
 /// A COMMAND_LONG or COMMAND_INT whose command the dialect does not know cannot be decoded,
 /// so its COMMAND_ACK (MAV_RESULT_UNSUPPORTED) is built from the raw payload here.

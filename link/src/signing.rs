@@ -76,6 +76,14 @@ pub const TIMESTAMP_RESERVE_TICKS: u64 = 10 * TICKS_PER_S;
 /// The state file of [`SigningStore`], in the state directory (mode 0600).
 pub const STATE_FILE: &str = "signing.json";
 
+/// The wall clock as time since the Unix epoch (0 if the clock is before 1970): the `unix_now`
+/// that drivers pass in.
+pub fn unix_now() -> Duration {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or(Duration::ZERO)
+}
+
 /// The signing timestamp (10 µs units since 2015-01-01 UTC) of a wall-clock time given as the
 /// time since the Unix epoch; 0 before 2015, [`MAX_TIMESTAMP`] after about 2104.
 pub fn timestamp_at(unix_now: Duration) -> u64 {
