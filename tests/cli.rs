@@ -370,3 +370,65 @@ fn train_keeps_each_epoch_average_writes_a_model_eval_loads_and_init_fine_tunes(
     ]);
     assert!(!ok && text.contains("is one of the inputs"), "{text}");
 }
+
+#[test]
+fn a_bad_signing_key_file_stops_every_command_before_it_starts_and_names_the_file() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let not_hex = dir.path().join("passphrase.key");
+    std::fs::write(&not_hex, "correct horse battery staple\n").expect("write");
+    let missing = dir.path().join("missing.key");
+    let config = dir.path().join("blimp.toml");
+    std::fs::write(
+        &config,
+        format!("[security]\nsigning_key_file = {:?}\n", not_hex),
+    )
+    .expect("write");
+    let state = dir.path().join("state");
+    let sim = |extra: &[&std::ffi::OsStr]| {
+        let mut c = blimp();
+        c.args([
+            "sim",
+            "--serve",
+            "--no-mavlink",
+            "--no-zenoh",
+            "--state-dir",
+        ])
+        .arg(&state)
+        .args(extra);
+        c
+    };
+    let mut with_config = blimp();
+    with_config
+        .arg("--config")
+        .arg(&config)
+        .args([
+            "sim",
+            "--serve",
+            "--no-mavlink",
+            "--no-zenoh",
+            "--state-dir",
+        ])
+        .arg(&state);
+    let mut gondola = blimp();
+    gondola
+        .args(["gondola", "--link", "udpin:127.0.0.1:0", "--signing-key"])
+        .arg(&missing);
+    let cases = [
+        (
+            sim(&["--signing-key".as_ref(), not_hex.as_os_str()]),
+            &not_hex,
+            "64 hex characters",
+        ),
+        (with_config, &not_hex, "64 hex characters"),
+        (gondola, &missing, "cannot read signing key file"),
+    ];
+    for (mut cmd, path, reason) in cases {
+        let out = cmd.output().expect("run");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{cmd:?}: {stderr}");
+        assert!(
+            stderr.contains(&path.display().to_string()) && stderr.contains(reason),
+            "{cmd:?}: {stderr}"
+        );
+    }
+}

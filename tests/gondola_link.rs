@@ -181,3 +181,84 @@ fn emulator_over_a_serial_pty_stops_motors_without_commands() {
         "motors must be off after the 0.5 s command timeout: {busy} A -> {idle} A"
     );
 }
+
+/// Drives the emulator (signing with `key`) over UDP for `seconds` at full climb, the
+/// commands signed with `command_key` (`None`: unsigned). Returns what the bridge side heard
+/// (only frames that verify with `key`) and how many frames failed to verify.
+fn climb_against_signed_emulator(
+    key: &link::signing::SigningKey,
+    command_key: Option<&link::signing::SigningKey>,
+    seconds: f64,
+) -> (Heard, u64) {
+    use link::signing::{Session, unix_now};
+    let gondola_end = Endpoint::open(&"udpin:127.0.0.1:0".parse().expect("spec")).expect("bind");
+    let addr = gondola_end.local_addr().expect("addr");
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    let emulator_key = key.clone();
+    let emu = std::thread::spawn(move || {
+        blimp::emulator::run_on(
+            gondola_end,
+            sim::SimConfig::default(),
+            5,
+            &s,
+            Duration::from_millis(1),
+            Some(emulator_key),
+        )
+    });
+    let spec: EndpointSpec = format!("udpout:{addr}").parse().expect("spec");
+    let mut bridge = Endpoint::open(&spec).expect("bridge");
+    let mut verify = Session::new(key.clone(), 1, 0);
+    let mut sign = command_key.map(|k| Session::new(k.clone(), 1, 0));
+    let mut client = GondolaClient::new(GondolaLinkConfig::default());
+    let mut heard = Heard::default();
+    let start = Instant::now();
+    let mut frames = Vec::new();
+    let mut next_cmd = Duration::ZERO;
+    while start.elapsed().as_secs_f64() < seconds {
+        let now = start.elapsed();
+        if now >= next_cmd {
+            let cmd = encode(BRIDGE, &client.command(now, [0.0, 0.0, 1.0, 1.0]));
+            let cmd = match &mut sign {
+                Some(s) => s.sign(&cmd, unix_now()).expect("sign"),
+                None => cmd,
+            };
+            bridge.send(&cmd).expect("send");
+            next_cmd += Duration::from_millis(50);
+        }
+        frames.clear();
+        bridge.poll_recv(&mut frames).expect("recv");
+        for f in &frames {
+            if verify.verify(f, unix_now()).is_ok() {
+                handle(&mut client, &mut heard, now, f);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    stop.store(true, Ordering::Relaxed);
+    emu.join().expect("join").expect("emulator");
+    (heard, verify.stats().rejected())
+}
+
+#[test]
+fn a_signed_emulator_obeys_only_signed_commands_and_signs_its_reports() {
+    let key = link::signing::SigningKey::from_passphrase("gondola link");
+    let (heard, rejected) = climb_against_signed_emulator(&key, Some(&key), 2.0);
+    assert_eq!(rejected, 0, "every report verifies with the key");
+    assert!(heard.ranges >= 60, "{heard:?}");
+    assert!(
+        heard.max_height_m > 0.2,
+        "signed commands lift it: {heard:?}"
+    );
+    for bad in [
+        None,
+        Some(link::signing::SigningKey::from_passphrase("other")),
+    ] {
+        let (heard, _) = climb_against_signed_emulator(&key, bad.as_ref(), 2.0);
+        assert!(heard.ranges >= 60, "{heard:?}");
+        assert!(
+            heard.max_height_m < 0.05,
+            "unsigned or wrongly signed commands moved the motors ({bad:?}): {heard:?}"
+        );
+    }
+}

@@ -425,3 +425,30 @@ fn setup_signing_over_a_signed_link_changes_the_key_and_persists_it() {
     let (rig, _) = Rig::new(&with_key(), Some(&state));
     assert_eq!(rig.links.signing_key(), Some(&new));
 }
+
+#[test]
+fn endpoints_say_where_each_frame_came_from() {
+    use link::endpoint::{Endpoint, FrameSource};
+    let mut ep = Endpoint::open(&"udpin:127.0.0.1:0".parse().expect("spec")).expect("bind");
+    let to = ep.local_addr().expect("addr");
+    let a = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let b = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let mut gcs = Gcs::new(to, key());
+    a.send_to(&gcs.unsigned(&gcs_heartbeat()), to)
+        .expect("send");
+    b.send_to(&gcs.unsigned(&gcs_heartbeat()), to)
+        .expect("send");
+    std::thread::sleep(Duration::from_millis(50));
+    let mut got = Vec::new();
+    ep.poll_recv_from(&mut got).expect("poll");
+    let mut sources: Vec<FrameSource> = got.iter().map(|(_, s)| *s).collect();
+    sources.sort_by_key(|s| format!("{s:?}"));
+    let mut want = vec![
+        FrameSource::Net(a.local_addr().expect("addr")),
+        FrameSource::Net(b.local_addr().expect("addr")),
+    ];
+    want.sort_by_key(|s| format!("{s:?}"));
+    assert_eq!(sources, want);
+    assert!(sources.iter().all(FrameSource::is_loopback));
+    assert!(!FrameSource::Serial.is_loopback());
+}
