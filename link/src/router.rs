@@ -69,6 +69,8 @@ pub struct GcsLinks {
     taps: Vec<Box<dyn Tap>>,
     signing: GcsSigning,
     signing_store: Option<SigningStore>,
+    /// When the last warning about rejected frames was logged (wall clock).
+    rejection_warned: Option<Duration>,
 }
 
 impl GcsLinks {
@@ -94,6 +96,7 @@ impl GcsLinks {
             taps: Vec::new(),
             signing: GcsSigning::default(),
             signing_store: None,
+            rejection_warned: None,
         })
     }
 
@@ -177,6 +180,7 @@ impl GcsLinks {
                         frame.system_id,
                         frame.component_id
                     );
+                    self.warn_rejections(unix_now, *source, &why);
                     continue;
                 }
                 let for_us = match frame.target() {
@@ -285,6 +289,32 @@ impl GcsLinks {
             .ok()
     }
 
+    /// A warning about rejected frames, at most every [`REJECTION_WARNING_EVERY`]: one line
+    /// per frame would let a flood fill the log.
+    fn warn_rejections(
+        &mut self,
+        unix_now: Duration,
+        source: FrameSource,
+        why: &crate::signing::Rejection,
+    ) {
+        if self
+            .rejection_warned
+            .is_some_and(|t| unix_now.saturating_sub(t) < REJECTION_WARNING_EVERY)
+        {
+            return;
+        }
+        self.rejection_warned = Some(unix_now);
+        let v = self.signing.stats().verify;
+        tracing::warn!(
+            "message signing: rejected a frame from {source:?} ({why}); so far unsigned {}, bad signature {}, replayed {}, stale {}, too far ahead {} (details at --log link=debug)",
+            v.unsigned,
+            v.bad_signature,
+            v.replayed,
+            v.stale,
+            v.too_far_ahead
+        );
+    }
+
     /// Obeys or refuses a SETUP_SIGNING addressed to us; `false` if `frame` is not one.
     fn setup_signing(
         &mut self,
@@ -358,6 +388,9 @@ impl GcsLinks {
         }
     }
 }
+
+/// Rejected frames are reported in the log at most this often.
+const REJECTION_WARNING_EVERY: Duration = Duration::from_secs(10);
 
 /// SETUP_SIGNING's message id.
 const SETUP_SIGNING_ID: u32 = 256;
