@@ -805,7 +805,7 @@ pub struct GcsSigning {
     /// The timestamp persisted last: signing beyond it needs a new reservation first.
     reserved: u64,
     pending: Option<StoredSigning>,
-    /// Counts of sessions replaced by a key change are kept here.
+    /// The policy's own counters; the verification counters live in the session.
     stats: SigningStats,
 }
 
@@ -940,22 +940,14 @@ impl GcsSigning {
             return Err(SetupRefused::Disable);
         }
         let key = SigningKey::from_bytes(setup.secret_key);
-        match &mut self.session {
-            Some(session) => session.set_key(key.clone()),
-            None => {
-                self.session = Some(Session::new(key.clone(), self.link_id, self.reserved));
-            }
-        }
-        let replaces = self.file_fingerprint.clone();
-        self.installed = Some((key.clone(), replaces));
-        let at = match &mut self.session {
-            Some(session) => {
-                session.signer.observe(setup.initial_timestamp);
-                session.signer().last_timestamp()
-            }
-            None => self.reserved,
-        };
-        self.reserve(at.max(self.reserved));
+        let session = self
+            .session
+            .get_or_insert_with(|| Session::new(key.clone(), self.link_id, self.reserved));
+        session.set_key(key.clone());
+        session.signer.observe(setup.initial_timestamp);
+        let last = session.signer.last_timestamp();
+        self.installed = Some((key.clone(), self.file_fingerprint.clone()));
+        self.reserve(last.max(self.reserved));
         Ok(key)
     }
 
