@@ -98,8 +98,9 @@ def test_an_unsigned_gcs_changes_nothing(ground, key_file):
     bad.m.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
     bad.m.mav.param_set_send(1, 1, b"DIST_KP", before + 1.0, mav.MAV_PARAM_TYPE_REAL32)
     bad.m.mav.mission_count_send(1, 1, 3, mav.MAV_MISSION_TYPE_MISSION)
-    # Silence the HEARTBEAT.
-    bad.m.mav.command_long_send(1, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, -1, 0, 0, 0, 0, 0)
+    # Silence the HEARTBEAT and the position.
+    for msg_id in (mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+        bad.m.mav.command_long_send(1, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, -1, 0, 0, 0, 0, 0)
     bad.m.mav.setup_signing_send(1, 1, list(OTHER_KEY), 0)
     drain_all([good, bad], 2.0)
     later = bad.mark()
@@ -110,7 +111,8 @@ def test_an_unsigned_gcs_changes_nothing(ground, key_file):
     assert "MISSION_REQUEST_INT" not in types and "MISSION_REQUEST" not in types, "unsigned upload started"
     hbs = the_bridges(msgs, "HEARTBEAT")
     assert hbs and not any(armed(h) for h in hbs), "armed by an unsigned GCS"
-    assert the_bridges(bad.seen[later:], "HEARTBEAT"), "an unsigned SET_MESSAGE_INTERVAL silenced the HEARTBEAT"
+    for t in ("HEARTBEAT", "LOCAL_POSITION_NED"):
+        assert the_bridges(bad.seen[later:], t), f"an unsigned SET_MESSAGE_INTERVAL silenced {t}"
     # The unsigned GCS still sees everything, signed (its pymavlink has no key and ignores
     # signatures); the parameter did not change and the key did not either.
     assert all(m.get_msgbuf()[2] & 0x01 for m in msgs)
