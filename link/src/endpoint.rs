@@ -446,6 +446,14 @@ pub enum Source {
     Serial,
 }
 
+impl Source {
+    /// Whether the frame came from this machine: 127.0.0.0/8, `::1` or an IPv4-mapped loopback
+    /// address. A serial line is not loopback.
+    pub fn is_loopback(&self) -> bool {
+        matches!(self, Self::Udp(addr) | Self::Tcp(addr) if addr.ip().to_canonical().is_loopback())
+    }
+}
+
 impl fmt::Display for Source {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {

@@ -13,6 +13,12 @@
 //! after [`POLL_BUDGET`]; the rest waits for the next `poll`. A frame that decodes as a
 //! HEARTBEAT (any type) makes its sender a heartbeat peer of its endpoint
 //! ([`Endpoint::confirm_heartbeat`]), so that floods from new sources cannot push it out.
+//!
+//! With a signing key ([`GcsLinks::enable_signing`], policy in [`crate::signing::GcsSigning`]):
+//! every frame the vehicle sends is signed, and every frame received must verify before it
+//! reaches the vehicle or another endpoint; rejected frames are counted in
+//! [`RouterStats::signing`] and go nowhere. Routed frames keep their sender's signature.
+//! SETUP_SIGNING addressed to us is handled here, not by the vehicle.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -20,11 +26,14 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use mavlink::MavHeader;
 use mavlink::dialects::common::{MavMessage, MavSeverity};
 
+use crate::endpoint::Source;
 use crate::endpoint::{
     Endpoint, EndpointSpec, EndpointStats, LinkError, LinkEvent, MAX_FRAMES_PER_POLL, POLL_BUDGET,
     Received, RecvLimits,
 };
 use crate::frame::{RawFrame, encode};
+use crate::signing::{GcsSigning, SigningOptions, SigningStore, SigningStoreError, unix_now};
+use crate::store::StateDir;
 use crate::tlog::TlogWriter;
 use crate::vehicle::Vehicle;
 
@@ -54,6 +63,9 @@ pub struct RouterStats {
     pub routed: u64,
     /// Frames sent by the vehicle (per endpoint send counted once).
     pub sent: u64,
+    /// Message signing: frames accepted and rejected (by reason), SETUP_SIGNING obeyed and
+    /// refused.
+    pub signing: crate::signing::SigningStats,
 }
 
 /// Sees every message the vehicle sends (after framing), e.g. to mirror it elsewhere. Called
@@ -78,6 +90,10 @@ pub struct GcsLinks {
     faults: Vec<FaultLog>,
     received: Vec<Received>,
     taps: Vec<Box<dyn Tap>>,
+    signing: GcsSigning,
+    signing_store: Option<SigningStore>,
+    /// When the last warning about rejected frames was logged (wall clock).
+    rejection_warned: Option<Duration>,
 }
 
 /// Rate-limited logging of one endpoint's errors.
@@ -131,7 +147,34 @@ impl GcsLinks {
             gcs_seen: BTreeMap::new(),
             received: Vec::new(),
             taps: Vec::new(),
+            signing: GcsSigning::default(),
+            signing_store: None,
+            rejection_warned: None,
         })
+    }
+
+    /// Signs and verifies with `options.key` from now on, or with the key SETUP_SIGNING left in
+    /// `state_dir` (see [`GcsSigning::new`]); the signing state (key set by SETUP_SIGNING,
+    /// timestamp) is kept in `state_dir` if given. Without a key signing stays off until a
+    /// SETUP_SIGNING over serial turns it on.
+    pub fn enable_signing(
+        &mut self,
+        options: &SigningOptions,
+        state_dir: Option<&StateDir>,
+    ) -> Result<(), SigningStoreError> {
+        let store = state_dir.map(|d| SigningStore::new(d.clone()));
+        let stored = match &store {
+            Some(s) => s.load()?,
+            None => None,
+        };
+        self.signing = GcsSigning::new(options, stored, store.is_some(), 0);
+        self.signing_store = store;
+        Ok(())
+    }
+
+    /// The signing key in use; `None`: signing is off.
+    pub fn signing_key(&self) -> Option<&crate::signing::SigningKey> {
+        self.signing.key()
     }
 
     /// Writes every frame sent and received to `tlog` from now on.
@@ -156,7 +199,10 @@ impl GcsLinks {
 
     /// Router counters.
     pub fn stats(&self) -> RouterStats {
-        self.stats
+        RouterStats {
+            signing: self.signing.stats(),
+            ..self.stats
+        }
     }
 
     /// Last GCS heartbeat time per (endpoint index, GCS system id).
@@ -196,7 +242,26 @@ impl GcsLinks {
     /// One frame from endpoint `i`: to the vehicle, to the other endpoints, or both.
     fn handle_frame(&mut self, i: usize, received: Received, now: Duration, vehicle: &mut Vehicle) {
         let frame = &received.frame;
-        self.log(&frame.bytes);
+        let source = received.source;
+        // SETUP_SIGNING carries a secret key in the clear: never into the tlog.
+        if frame.message_id != SETUP_SIGNING_ID {
+            self.log(&frame.bytes);
+        }
+        let unix_now = unix_now();
+        let admission = self.signing.admit(frame, source, unix_now);
+        if self.setup_signing(frame, admission, source, vehicle) {
+            return;
+        }
+        if let Err(why) = admission {
+            tracing::debug!(
+                "frame {} from {}/{} via {source} rejected: {why}",
+                frame.message_id,
+                frame.system_id,
+                frame.component_id
+            );
+            self.warn_rejections(unix_now, source, &why);
+            return;
+        }
         let for_us = match frame.target() {
             Some((sys, _)) => sys == self.system_id || sys == 0,
             None => true,
@@ -233,6 +298,9 @@ impl GcsLinks {
                     unsupported_command_ack(frame, self.system_id, self.component_id, self.sequence)
                 {
                     self.sequence = self.sequence.wrapping_add(1);
+                    let Some(ack) = self.sign(ack, unix_now) else {
+                        return;
+                    };
                     self.log(&ack);
                     self.send_to_all(&ack);
                 }
@@ -269,7 +337,9 @@ impl GcsLinks {
             sequence: self.sequence,
         };
         self.sequence = self.sequence.wrapping_add(1);
-        let bytes = encode(header, msg);
+        let Some(bytes) = self.sign(encode(header, msg), unix_now()) else {
+            return;
+        };
         self.log(&bytes);
         for tap in &mut self.taps {
             tap.sent(&header, msg, &bytes);
@@ -292,6 +362,103 @@ impl GcsLinks {
             t.flush()?;
         }
         Ok(())
+    }
+
+    /// Signs one of our frames if there is a key (and first writes the timestamp reservation
+    /// if it ran out); `None` if it could not be signed (counted, logged).
+    fn sign(&mut self, frame: Vec<u8>, unix_now: Duration) -> Option<Vec<u8>> {
+        let signed = self.signing.sign(frame, unix_now);
+        self.persist_signing();
+        signed
+            .map_err(|e| tracing::error!("outgoing frame dropped: {e}"))
+            .ok()
+    }
+
+    /// A warning about rejected frames, at most every [`REJECTION_WARNING_EVERY`]: one line
+    /// per frame would let a flood fill the log.
+    fn warn_rejections(
+        &mut self,
+        unix_now: Duration,
+        source: Source,
+        why: &crate::signing::Rejection,
+    ) {
+        if self
+            .rejection_warned
+            .is_some_and(|t| unix_now.saturating_sub(t) < REJECTION_WARNING_EVERY)
+        {
+            return;
+        }
+        self.rejection_warned = Some(unix_now);
+        let v = self.signing.stats().verify;
+        tracing::warn!(
+            "message signing: rejected a frame from {source} ({why}); so far unsigned {}, bad signature {}, replayed {}, stale {}, too far ahead {} (details at --log link=debug)",
+            v.unsigned,
+            v.bad_signature,
+            v.replayed,
+            v.stale,
+            v.too_far_ahead
+        );
+    }
+
+    /// Obeys or refuses a SETUP_SIGNING addressed to us; `false` if `frame` is not one.
+    fn setup_signing(
+        &mut self,
+        frame: &RawFrame,
+        admission: Result<crate::signing::Admission, crate::signing::Rejection>,
+        source: Source,
+        vehicle: &mut Vehicle,
+    ) -> bool {
+        if frame.message_id != SETUP_SIGNING_ID {
+            return false;
+        }
+        let Ok((_, MavMessage::SETUP_SIGNING(setup))) = frame.decode() else {
+            return false;
+        };
+        if setup.target_system != self.system_id
+            || (setup.target_component != 0 && setup.target_component != self.component_id)
+        {
+            return false;
+        }
+        let from = format!("{}/{}", frame.system_id, frame.component_id);
+        match self.signing.setup(&setup, admission, source) {
+            Ok(key) => {
+                tracing::warn!(
+                    "SETUP_SIGNING from {from} via {source}: new signing key {}",
+                    key.fingerprint()
+                );
+                if self.signing_store.is_none() {
+                    tracing::warn!("no state directory: the new signing key lasts until exit");
+                }
+                self.persist_signing();
+                vehicle.announce(
+                    MavSeverity::MAV_SEVERITY_NOTICE,
+                    format!("signing key changed to {}", key.fingerprint()),
+                );
+            }
+            // Refusals of unauthenticated frames get no answer: a reply would only help an
+            // attacker (and amplify a flood).
+            Err(e) if admission.is_err() => {
+                tracing::debug!("SETUP_SIGNING from {from} via {source}: {e}");
+            }
+            Err(e) => {
+                tracing::warn!("SETUP_SIGNING from {from} via {source}: {e}");
+                vehicle.announce(MavSeverity::MAV_SEVERITY_WARNING, e.to_string());
+            }
+        }
+        true
+    }
+
+    /// Writes the signing state if it changed. A failure is logged; signing carries on (the
+    /// next write is tried when the next reservation runs out).
+    fn persist_signing(&mut self) {
+        let Some(state) = self.signing.take_persist() else {
+            return;
+        };
+        if let Some(store) = &self.signing_store
+            && let Err(e) = store.save(&state)
+        {
+            tracing::error!("signing state not saved: {e}");
+        }
     }
 
     fn log(&mut self, bytes: &[u8]) {
@@ -322,6 +489,12 @@ pub fn link_event_text(spec: &EndpointSpec, event: &LinkEvent) -> (MavSeverity, 
         LinkEvent::Restored => (MavSeverity::MAV_SEVERITY_NOTICE, format!("{spec} {back}")),
     }
 }
+
+/// Rejected frames are reported in the log at most this often.
+const REJECTION_WARNING_EVERY: Duration = Duration::from_secs(10);
+
+/// SETUP_SIGNING's message id.
+const SETUP_SIGNING_ID: u32 = 256;
 
 /// A COMMAND_LONG or COMMAND_INT whose command the dialect does not know cannot be decoded,
 /// so its COMMAND_ACK (MAV_RESULT_UNSUPPORTED) is built from the raw payload here.
