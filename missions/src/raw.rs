@@ -99,47 +99,140 @@ pub struct RawItem {
     /// Continue to the next item when this one completes.
     pub autocontinue: bool,
     /// `param1`..`param4`, command specific; NaN is a meaningful value for some commands
-    /// (serialized as `null`, as in QGroundControl's `.plan`).
-    #[serde(with = "nan_as_null::array")]
+    /// (serialized exactly: `null` for NaN, `"inf"`/`"-inf"` for infinities).
+    #[serde(with = "exact_f32::array")]
     pub params: [f32; 4],
     /// `param5`: latitude degE7, local x metres x 1e4, or a raw integer.
     pub x: i32,
     /// `param6`: longitude degE7, local y metres x 1e4, or a raw integer.
     pub y: i32,
-    /// `param7`: altitude or local z, metres (NaN serialized as `null`).
-    #[serde(with = "nan_as_null::scalar")]
+    /// `param7`: altitude or local z, metres.
+    #[serde(with = "exact_f32::scalar")]
     pub z: f32,
     /// The plan this item belongs to.
     pub mission_type: MissionType,
 }
 
-/// Serde helpers: JSON has no NaN, so NaN travels as `null` (and `null` reads back as NaN).
-pub(crate) mod nan_as_null {
-    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+/// Serde helpers that keep every `f32` bit for bit, although JSON has no NaN or infinity:
+///
+/// | value | serialized as |
+/// |---|---|
+/// | finite | a number (the shortest decimal that reads back to the same `f32`) |
+/// | NaN (the canonical `f32::NAN`) | `null`, as in QGroundControl's `.plan` |
+/// | +inf, -inf | the strings `"inf"`, `"-inf"` |
+/// | any other NaN | the string `"nan:0xXXXXXXXX"` with its bits |
+///
+/// Files written before infinities were kept (`null` for NaN and for both infinities) read back
+/// as NaN, as they always did.
+pub(crate) mod exact_f32 {
+    use serde::de::{self, Deserializer, Visitor};
+    use serde::{Deserialize, Serialize, Serializer};
 
-    fn to_opt(v: f32) -> Option<f32> {
-        (!v.is_nan()).then_some(v)
+    /// The JSON form of one float.
+    #[derive(Serialize)]
+    #[serde(untagged)]
+    enum Repr {
+        Number(f32),
+        Null(Option<f32>),
+        Text(String),
     }
 
-    /// For one `f32`.
+    fn repr(v: f32) -> Repr {
+        if v.is_finite() {
+            Repr::Number(v)
+        } else if v.to_bits() == f32::NAN.to_bits() {
+            Repr::Null(None)
+        } else if v == f32::INFINITY {
+            Repr::Text("inf".into())
+        } else if v == f32::NEG_INFINITY {
+            Repr::Text("-inf".into())
+        } else {
+            Repr::Text(format!("nan:0x{:08x}", v.to_bits()))
+        }
+    }
+
+    fn parse(text: &str) -> Option<f32> {
+        match text {
+            "inf" => Some(f32::INFINITY),
+            "-inf" => Some(f32::NEG_INFINITY),
+            "nan" => Some(f32::NAN),
+            _ => text
+                .strip_prefix("nan:0x")
+                .and_then(|hex| u32::from_str_radix(hex, 16).ok())
+                .map(f32::from_bits)
+                .filter(|v| v.is_nan()),
+        }
+    }
+
+    /// One float as the table above says.
+    #[derive(Clone, Copy, Debug)]
+    pub struct Exact(pub f32);
+
+    impl Serialize for Exact {
+        fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+            repr(self.0).serialize(s)
+        }
+    }
+
+    struct ExactVisitor;
+
+    impl<'de> Visitor<'de> for ExactVisitor {
+        type Value = f32;
+        fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str("a number, null (NaN), \"inf\", \"-inf\" or \"nan:0x<bits>\"")
+        }
+        fn visit_f64<E: de::Error>(self, v: f64) -> Result<f32, E> {
+            Ok(v as f32)
+        }
+        fn visit_i64<E: de::Error>(self, v: i64) -> Result<f32, E> {
+            Ok(v as f32)
+        }
+        fn visit_u64<E: de::Error>(self, v: u64) -> Result<f32, E> {
+            Ok(v as f32)
+        }
+        fn visit_unit<E: de::Error>(self) -> Result<f32, E> {
+            Ok(f32::NAN)
+        }
+        fn visit_none<E: de::Error>(self) -> Result<f32, E> {
+            Ok(f32::NAN)
+        }
+        fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<f32, D::Error> {
+            d.deserialize_any(ExactVisitor)
+        }
+        fn visit_str<E: de::Error>(self, v: &str) -> Result<f32, E> {
+            parse(v).ok_or_else(|| E::invalid_value(de::Unexpected::Str(v), &self))
+        }
+    }
+
+    impl<'de> Deserialize<'de> for Exact {
+        fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+            d.deserialize_any(ExactVisitor).map(Exact)
+        }
+    }
+
+    /// For one `f32` (`#[serde(with = "exact_f32::scalar")]`).
     pub mod scalar {
         use super::*;
+        /// Serializes `v` exactly.
         pub fn serialize<S: Serializer>(v: &f32, s: S) -> Result<S::Ok, S::Error> {
-            to_opt(*v).serialize(s)
+            Exact(*v).serialize(s)
         }
+        /// Reads what [`serialize`] wrote (and `null` as NaN).
         pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
-            Ok(Option::<f32>::deserialize(d)?.unwrap_or(f32::NAN))
+            Exact::deserialize(d).map(|e| e.0)
         }
     }
 
-    /// For `[f32; 4]`.
+    /// For `[f32; 4]` (`#[serde(with = "exact_f32::array")]`).
     pub mod array {
         use super::*;
+        /// Serializes every element exactly.
         pub fn serialize<S: Serializer>(v: &[f32; 4], s: S) -> Result<S::Ok, S::Error> {
-            v.map(to_opt).serialize(s)
+            v.map(Exact).serialize(s)
         }
+        /// Reads what [`serialize`] wrote (and `null` as NaN).
         pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<[f32; 4], D::Error> {
-            Ok(<[Option<f32>; 4]>::deserialize(d)?.map(|v| v.unwrap_or(f32::NAN)))
+            <[Exact; 4]>::deserialize(d).map(|a| a.map(|e| e.0))
         }
     }
 }
@@ -388,6 +481,67 @@ mod tests {
         assert!(json.contains("null"), "{json}");
         let back: RawItem = serde_json::from_str(&json).expect("deserializes");
         assert_eq!(back, raw);
+    }
+
+    #[test]
+    fn serde_json_keeps_every_float_bit_for_bit() {
+        let specials = [
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            -f32::NAN,
+            f32::from_bits(0x7fc0_0001),
+            -0.0,
+            f32::MIN_POSITIVE,
+            f32::MAX,
+            1e-45,
+        ];
+        let mut state = 0x2545_f491_u32;
+        let random = std::iter::from_fn(|| {
+            // xorshift32: arbitrary bit patterns, NaN payloads and subnormals included.
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            Some(f32::from_bits(state))
+        });
+        for v in specials.into_iter().chain(random.take(20_000)) {
+            let raw = RawItem {
+                seq: 0,
+                frame: 1,
+                command: 16,
+                current: false,
+                autocontinue: true,
+                params: [v, 0.0, v, 1.0],
+                x: 0,
+                y: 0,
+                z: v,
+                mission_type: MissionType::Mission,
+            };
+            let json = serde_json::to_string(&raw).expect("serializes");
+            let back: RawItem = serde_json::from_str(&json).expect("deserializes");
+            assert_eq!(back, raw, "{v:?} ({:#010x}) as {json}", v.to_bits());
+        }
+        let json = serde_json::to_string(&RawItem {
+            params: [f32::INFINITY, f32::NEG_INFINITY, f32::NAN, 0.5],
+            ..RawItem::from_item_int(&MISSION_ITEM_INT_DATA::default())
+        })
+        .expect("serializes");
+        assert!(
+            json.contains(r#""params":["inf","-inf",null,0.5]"#),
+            "{json}"
+        );
+    }
+
+    #[test]
+    fn old_files_with_null_for_non_finite_values_still_read_as_nan() {
+        let old = r#"{"seq":0,"frame":1,"command":16,"current":true,"autocontinue":true,
+            "params":[null,0.25,null,null],"x":1,"y":2,"z":null,"mission_type":"mission"}"#;
+        let raw: RawItem = serde_json::from_str(old).expect("old form");
+        assert!(raw.params[0].is_nan() && raw.z.is_nan());
+        assert_eq!(raw.params[1], 0.25);
+        let bad = old.replace("0.25", r#""infinity""#);
+        let err = serde_json::from_str::<RawItem>(&bad).expect_err("not a float");
+        assert!(err.to_string().contains("infinity"), "{err}");
     }
 
     #[test]
