@@ -37,8 +37,12 @@
 //! ```
 
 use std::fs::File;
-use std::io::{self, BufReader, BufWriter, Read, Write};
+use std::io::{self, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
+use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use crate::frame::{FrameError, MAX_FRAME_LEN, RawFrame, wire_len};
 
@@ -99,30 +103,88 @@ pub enum TlogError {
     },
 }
 
-/// Buffered tlog writer. Call [`flush`](Self::flush) before dropping it: dropping flushes too,
-/// but cannot report an error.
-#[derive(Debug)]
+/// Records gathered before they go to the writer thread, bytes.
+pub const BATCH_BYTES: usize = 16 * 1024;
+
+/// A batch older than this (by the records' own timestamps) goes to the writer thread even if
+/// not full, µs: a crash loses at most about this much of the log.
+pub const BATCH_AGE_US: u64 = 500_000;
+
+/// Batches the queue to the writer thread holds (at most 1 MiB of records waiting).
+pub const QUEUE_BATCHES: usize = 64;
+
+/// How long [`TlogWriter::flush`] waits for the writer thread.
+const FLUSH_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// What the control thread hands the writer thread.
+enum Chunk {
+    Records(Vec<u8>),
+    /// Write what came before, fsync, answer.
+    Flush(mpsc::Sender<Result<(), (u64, io::Error)>>),
+}
+
+/// Tlog writer that never blocks its caller on the disk: [`write`](Self::write) gathers
+/// records in memory ([`BATCH_BYTES`], [`BATCH_AGE_US`]) and hands full batches to a
+/// background thread through a bounded queue ([`QUEUE_BATCHES`]). If the queue is full (the
+/// disk has stalled for as long as it takes to fill it), the batch is dropped, whole records
+/// only, and counted ([`dropped_records`](Self::dropped_records)); the log stays readable. A
+/// write error on the thread is returned by the next [`write`](Self::write) or
+/// [`flush`](Self::flush). Call [`flush`](Self::flush) before dropping it: dropping flushes
+/// too (waiting at most 5 s), but cannot report an error.
 pub struct TlogWriter {
     path: PathBuf,
-    out: BufWriter<File>,
+    queue: Option<SyncSender<Chunk>>,
+    batch: Vec<u8>,
+    batch_records: u64,
+    batch_started_us: Option<u64>,
+    /// Bytes accepted (queued or in the batch), for error offsets.
     offset: u64,
+    dropped_records: u64,
+    /// The thread's first error: file offset and reason.
+    failed: Arc<Mutex<Option<(u64, io::Error)>>>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for TlogWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TlogWriter")
+            .field("path", &self.path)
+            .field("offset", &self.offset)
+            .field("dropped_records", &self.dropped_records)
+            .finish_non_exhaustive()
+    }
 }
 
 impl TlogWriter {
-    /// Creates (or truncates) the tlog at `path`.
+    /// Creates (or truncates) the tlog at `path` and starts its writer thread.
     pub fn create(path: &Path) -> Result<Self, TlogError> {
-        let file = File::create(path).map_err(|source| TlogError::Open {
+        let open = |source| TlogError::Open {
             path: path.to_owned(),
             source,
-        })?;
+        };
+        let file = File::create(path).map_err(open)?;
+        let (queue, rx) = mpsc::sync_channel(QUEUE_BATCHES);
+        let failed = Arc::new(Mutex::new(None));
+        let thread_failed = Arc::clone(&failed);
+        let thread = std::thread::Builder::new()
+            .name("tlog-writer".into())
+            .spawn(move || write_batches(file, &rx, &thread_failed))
+            .map_err(open)?;
         Ok(Self {
             path: path.to_owned(),
-            out: BufWriter::new(file),
+            queue: Some(queue),
+            batch: Vec::with_capacity(BATCH_BYTES + MAX_FRAME_LEN + TIMESTAMP_LEN),
+            batch_records: 0,
+            batch_started_us: None,
             offset: 0,
+            dropped_records: 0,
+            failed,
+            thread: Some(thread),
         })
     }
 
-    /// Appends one record. `frame` must be exactly one complete MAVLink wire frame.
+    /// Appends one record. `frame` must be exactly one complete MAVLink wire frame. Never waits
+    /// for the disk.
     pub fn write(&mut self, unix_time_us: u64, frame: &[u8]) -> Result<(), TlogError> {
         match wire_len(frame) {
             Ok(Some(len)) if len == frame.len() => {}
@@ -134,25 +196,123 @@ impl TlogWriter {
             }
             Err(source) => return Err(self.frame_error(source)),
         }
-        self.out
-            .write_all(&unix_time_us.to_be_bytes())
-            .and_then(|()| self.out.write_all(frame))
-            .map_err(|source| TlogError::Io {
-                path: self.path.clone(),
-                offset: self.offset,
-                source,
-            })?;
+        self.check_thread()?;
+        self.batch.extend_from_slice(&unix_time_us.to_be_bytes());
+        self.batch.extend_from_slice(frame);
+        self.batch_records += 1;
         self.offset += (TIMESTAMP_LEN + frame.len()) as u64;
+        let started = *self.batch_started_us.get_or_insert(unix_time_us);
+        if self.batch.len() >= BATCH_BYTES || unix_time_us.saturating_sub(started) >= BATCH_AGE_US {
+            self.hand_over();
+        }
         Ok(())
     }
 
-    /// Writes buffered records to the file.
+    /// Records dropped because the writer thread fell behind.
+    pub fn dropped_records(&self) -> u64 {
+        self.dropped_records
+    }
+
+    /// Writes every record so far to the file and fsyncs it; waits for the writer thread (at
+    /// most 5 s).
     pub fn flush(&mut self) -> Result<(), TlogError> {
-        self.out.flush().map_err(|source| TlogError::Io {
-            path: self.path.clone(),
-            offset: self.offset,
-            source,
-        })
+        self.check_thread()?;
+        if self.dropped_records > 0 {
+            tracing::warn!(
+                "tlog {}: {} records dropped (the disk fell behind)",
+                self.path.display(),
+                self.dropped_records
+            );
+        }
+        let deadline = Instant::now() + FLUSH_TIMEOUT;
+        let batch = self.take_batch();
+        let (answer, answered) = mpsc::channel();
+        let mut chunks = [Chunk::Records(batch), Chunk::Flush(answer)].into_iter();
+        let mut next = chunks.next();
+        let timed_out = || {
+            io::Error::new(
+                io::ErrorKind::TimedOut,
+                "the tlog writer did not finish within 5 s",
+            )
+        };
+        let gone = || io::Error::other("the tlog writer thread is gone");
+        let mut result = Ok(());
+        while let Some(chunk) = next.take() {
+            let Some(queue) = &self.queue else {
+                result = Err(gone());
+                break;
+            };
+            match queue.try_send(chunk) {
+                Ok(()) => next = chunks.next(),
+                Err(TrySendError::Full(chunk)) if Instant::now() < deadline => {
+                    next = Some(chunk);
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Err(TrySendError::Full(_)) => result = Err(timed_out()),
+                Err(TrySendError::Disconnected(_)) => result = Err(gone()),
+            }
+        }
+        let result = result.map_err(|e| (self.offset, e)).and_then(|()| {
+            let left = deadline.saturating_duration_since(Instant::now());
+            answered
+                .recv_timeout(left)
+                .map_err(|_| (self.offset, timed_out()))
+        });
+        result
+            .and_then(|r| r)
+            .map_err(|(offset, source)| TlogError::Io {
+                path: self.path.clone(),
+                offset,
+                source,
+            })
+    }
+
+    fn take_batch(&mut self) -> Vec<u8> {
+        self.batch_records = 0;
+        self.batch_started_us = None;
+        std::mem::replace(
+            &mut self.batch,
+            Vec::with_capacity(BATCH_BYTES + MAX_FRAME_LEN + TIMESTAMP_LEN),
+        )
+    }
+
+    /// Queues the batch, or drops it if the queue is full.
+    fn hand_over(&mut self) {
+        let records = self.batch_records;
+        let batch = self.take_batch();
+        let Some(queue) = &self.queue else { return };
+        match queue.try_send(Chunk::Records(batch)) {
+            Ok(()) => {}
+            Err(TrySendError::Full(Chunk::Records(batch))) => {
+                if self.dropped_records == 0 {
+                    tracing::warn!(
+                        "tlog {}: the disk is behind, dropping records",
+                        self.path.display()
+                    );
+                }
+                self.dropped_records += records;
+                self.offset -= batch.len() as u64;
+            }
+            // The thread only stops after an error, which `check_thread` reports.
+            Err(_) => {}
+        }
+    }
+
+    /// The writer thread's error, if it had one.
+    fn check_thread(&self) -> Result<(), TlogError> {
+        let mut failed = self.failed.lock().unwrap_or_else(|e| e.into_inner());
+        match failed.take() {
+            Some((offset, source)) => {
+                let err = TlogError::Io {
+                    path: self.path.clone(),
+                    offset,
+                    source: io::Error::new(source.kind(), source.to_string()),
+                };
+                *failed = Some((offset, source));
+                Err(err)
+            }
+            None => Ok(()),
+        }
     }
 
     fn frame_error(&self, source: FrameError) -> TlogError {
@@ -160,6 +320,61 @@ impl TlogWriter {
             path: self.path.clone(),
             offset: self.offset,
             source,
+        }
+    }
+}
+
+impl Drop for TlogWriter {
+    fn drop(&mut self) {
+        if self.check_thread().is_ok()
+            && let Err(e) = self.flush()
+        {
+            tracing::error!("{e}");
+        }
+        // Closing the queue ends the thread once it has written what it holds.
+        self.queue = None;
+        if let Some(t) = self.thread.take()
+            && t.is_finished()
+        {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The writer thread: writes batches in order until the queue closes or a write fails.
+fn write_batches(
+    mut file: File,
+    queue: &Receiver<Chunk>,
+    failed: &Mutex<Option<(u64, io::Error)>>,
+) {
+    let mut offset = 0u64;
+    for chunk in queue {
+        let result = match chunk {
+            Chunk::Records(bytes) => match file.write_all(&bytes) {
+                Ok(()) => {
+                    offset += bytes.len() as u64;
+                    continue;
+                }
+                Err(e) => Err(e),
+            },
+            Chunk::Flush(answer) => {
+                // A pipe or character device cannot be synced (EINVAL): nothing to wait for.
+                let r = match file.sync_data() {
+                    Err(e) if e.kind() == io::ErrorKind::InvalidInput => Ok(()),
+                    r => r,
+                };
+                let _ = answer.send(
+                    r.as_ref()
+                        .map(|_| ())
+                        .map_err(|e| (offset, io::Error::new(e.kind(), e.to_string()))),
+                );
+                r
+            }
+        };
+        if let Err(e) = result {
+            let mut slot = failed.lock().unwrap_or_else(|e| e.into_inner());
+            *slot = Some((offset, e));
+            return;
         }
     }
 }
@@ -274,5 +489,111 @@ impl Iterator for TlogReader {
             self.done = true;
         }
         record.transpose()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::os::unix::fs::OpenOptionsExt as _;
+    use std::time::Instant;
+
+    use mavlink::MavHeader;
+    use mavlink::dialects::common::{HEARTBEAT_DATA, MavMessage};
+
+    use super::*;
+    use crate::frame::encode;
+
+    fn heartbeat(seq: u8) -> Vec<u8> {
+        let header = MavHeader {
+            system_id: 1,
+            component_id: 1,
+            sequence: seq,
+        };
+        encode(header, &MavMessage::HEARTBEAT(HEARTBEAT_DATA::default()))
+    }
+
+    #[test]
+    fn a_stalled_disk_drops_whole_records_and_never_blocks_the_writer() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("stalled.tlog");
+        // A FIFO nobody reads stands for a disk that stopped: the writer thread blocks once
+        // the pipe's buffer is full.
+        nix::unistd::mkfifo(&path, nix::sys::stat::Mode::S_IRWXU).expect("mkfifo");
+        let reader = std::fs::OpenOptions::new()
+            .read(true)
+            .custom_flags(nix::libc::O_NONBLOCK)
+            .open(&path)
+            .expect("open the reading end");
+        let mut writer = TlogWriter::create(&path).expect("create");
+        let frame = heartbeat(0);
+        let records = 200_000u64;
+        let started = Instant::now();
+        let mut slowest = Duration::ZERO;
+        for i in 0..records {
+            let t = Instant::now();
+            writer.write(1_000 * i, &frame).expect("write");
+            slowest = slowest.max(t.elapsed());
+        }
+        let total = started.elapsed();
+        assert!(writer.dropped_records() > 0, "the queue filled");
+        assert!(
+            slowest < Duration::from_millis(50) && total < Duration::from_secs(5),
+            "slowest write {slowest:?}, all {total:?}"
+        );
+        // Let the "disk" go on: everything not dropped arrives, as whole records.
+        let drain = std::thread::spawn(move || {
+            use std::io::Read as _;
+            let mut reader = reader;
+            let mut bytes = Vec::new();
+            let mut buf = [0u8; 65536];
+            let quiet_until = |t: Instant| t + Duration::from_millis(500);
+            let mut until = quiet_until(Instant::now());
+            while Instant::now() < until {
+                match reader.read(&mut buf) {
+                    Ok(0) | Err(_) => std::thread::sleep(Duration::from_millis(1)),
+                    Ok(n) => {
+                        bytes.extend_from_slice(&buf[..n]);
+                        until = quiet_until(Instant::now());
+                    }
+                }
+            }
+            bytes
+        });
+        writer.flush().expect("flush once the disk is back");
+        let dropped = writer.dropped_records();
+        drop(writer);
+        let bytes = drain.join().expect("drain");
+        let record_len = (TIMESTAMP_LEN + frame.len()) as u64;
+        assert_eq!(bytes.len() as u64 % record_len, 0, "whole records only");
+        assert_eq!(bytes.len() as u64 / record_len + dropped, records);
+        for record in bytes.chunks(record_len as usize) {
+            assert_eq!(&record[TIMESTAMP_LEN..], &frame[..]);
+        }
+    }
+
+    #[test]
+    fn records_reach_the_file_in_batches_by_size_and_age() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("batches.tlog");
+        let mut writer = TlogWriter::create(&path).expect("create");
+        let frame = heartbeat(1);
+        let wait_for_len = |want: u64| {
+            let deadline = Instant::now() + Duration::from_secs(5);
+            while std::fs::metadata(&path).map_or(0, |m| m.len()) < want
+                && Instant::now() < deadline
+            {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            std::fs::metadata(&path).map_or(0, |m| m.len())
+        };
+        let record_len = (TIMESTAMP_LEN + frame.len()) as u64;
+        writer.write(0, &frame).expect("write");
+        std::thread::sleep(Duration::from_millis(50));
+        assert_eq!(wait_for_len(0), 0, "one young record waits in the batch");
+        // Half a second later by the records' clock the batch goes out.
+        writer.write(BATCH_AGE_US, &frame).expect("write");
+        assert_eq!(wait_for_len(2 * record_len), 2 * record_len);
+        writer.flush().expect("flush");
+        assert_eq!(writer.dropped_records(), 0);
     }
 }
