@@ -13,13 +13,17 @@ use link::frame::{RawFrame, encode};
 use link::gondola::{GondolaClient, GondolaLinkConfig};
 use link::router::GcsLinks;
 use link::store::StateDir;
+use link::store::writer::StateWriter;
 use link::tlog::TlogWriter;
-use link::vehicle::{CameraHealth, PersistRequest, StepInput, Vehicle, VehicleEvent, params};
+use link::vehicle::{CameraHealth, StepInput, Vehicle, VehicleEvent, params};
 use mavlink::MavHeader;
 use missions::MissionType;
 
 use crate::config::Config;
 use crate::localization::LocalizationFix;
+
+/// How long [`Bridge::finish`] waits for the state directory.
+const FINISH_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// What the bridge is built from.
 #[derive(Clone, Debug)]
@@ -75,7 +79,8 @@ pub struct Bridge {
     _mirror: Option<link::mirror::Mirror>,
     estimator: Estimator,
     last_fix_at: Option<Duration>,
-    store: Option<StateDir>,
+    /// Writes plans and parameters off the control thread; `None` without a state directory.
+    writer: Option<StateWriter>,
     seq: u8,
     /// Events since the caller last drained them.
     pub events: Vec<VehicleEvent>,
@@ -199,7 +204,10 @@ impl Bridge {
                 Estimator::new(cfg.estimator)
             },
             last_fix_at: None,
-            store,
+            writer: store
+                .map(StateWriter::spawn)
+                .transpose()
+                .context("starting the state directory writer")?,
             seq: 0,
             events: Vec::new(),
         })
@@ -280,6 +288,7 @@ impl Bridge {
             .poll(now, &mut self.vehicle)
             .context("reading MAVLink endpoints")?;
         let controls = self.vehicle.step(now, &input);
+        self.confirm_writes();
         let cmd = self.client.command(now, controls);
         let header = MavHeader {
             system_id: u32::from(self.vehicle.config().system_id),
@@ -305,6 +314,7 @@ impl Bridge {
             tracing::warn!("reading MAVLink endpoints: {e}");
         }
         self.vehicle.handle_timeout(now);
+        self.confirm_writes();
         if let Err(e) = self.gcs.flush_vehicle(&mut self.vehicle) {
             tracing::debug!("sending: {e}");
         }
@@ -314,30 +324,42 @@ impl Bridge {
     fn drain_events(&mut self) {
         while let Some(ev) = self.vehicle.poll_event() {
             if let VehicleEvent::Persist { token, request } = &ev {
-                let result = self.persist(request);
-                self.vehicle.persisted(*token, result);
+                match &mut self.writer {
+                    Some(w) => w.submit(*token, request.clone()),
+                    // No state directory: nothing to wait for.
+                    None => self.vehicle.persisted(*token, Ok(())),
+                }
             }
             self.events.push(ev);
         }
     }
 
-    /// Writes a plan or the parameters to the state directory (none: nothing to write).
-    fn persist(&mut self, request: &PersistRequest) -> Result<(), String> {
-        let Some(store) = &self.store else {
-            return Ok(());
-        };
-        let result = match request {
-            PersistRequest::Plan { mission_type, plan } => store.save_plan(*mission_type, plan),
-            PersistRequest::Params(values) => store.save_params(values),
-        };
-        result.map_err(|e| {
-            tracing::error!("state directory: {e}");
-            e.to_string()
-        })
+    /// Hands the writes that reached the disk (or failed) to the vehicle, which releases the
+    /// answers that waited for them; never blocks.
+    fn confirm_writes(&mut self) {
+        let Some(w) = &mut self.writer else { return };
+        while let Some(done) = w.poll() {
+            self.vehicle.persisted(done.token, done.result);
+        }
     }
 
-    /// Flushes the tlog.
+    /// Plans and parameters waiting for the state directory.
+    pub fn writes_outstanding(&self) -> usize {
+        self.writer.as_ref().map_or(0, StateWriter::outstanding)
+    }
+
+    /// Waits (at most 5 s) for the state directory's outstanding writes, sends the answers
+    /// that waited for them, and flushes the tlog.
     pub fn finish(&mut self) {
+        self.drain_events();
+        if let Some(w) = self.writer.take() {
+            for done in w.finish(FINISH_TIMEOUT) {
+                self.vehicle.persisted(done.token, done.result);
+            }
+            if let Err(e) = self.gcs.flush_vehicle(&mut self.vehicle) {
+                tracing::debug!("sending: {e}");
+            }
+        }
         if let Err(e) = self.gcs.flush_tlog() {
             tracing::error!("tlog: {e}");
         }

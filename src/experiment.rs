@@ -10,7 +10,7 @@ use anyhow::Context;
 use link::vehicle::VehicleEvent;
 use missions::{MissionType, RawItem, StoredPlan};
 
-use crate::report::{FlightReport, PAPER, lap_times, table_ii};
+use crate::report::{FlightLog, FlightReport, Keep, PAPER, lap_times, table_ii};
 use crate::sitl::{Pacer, Sitl, SitlOptions};
 
 const NAV_WAYPOINT: u16 = 16;
@@ -116,6 +116,8 @@ pub struct ExperimentOptions {
 pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlightReport> {
     let wall = Instant::now();
     let mut sitl = Sitl::new(&opts.sitl)?;
+    // The flight log streams to flight.csv as it is recorded; memory stays bounded.
+    sitl.log = FlightLog::new(Some(&opts.out_dir.join("flight.csv")), Keep::Report)?;
     let height = opts
         .sitl
         .config
@@ -240,6 +242,7 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
         failure = Some("interrupted".into());
     }
     sitl.finish();
+    sitl.log.finish()?;
     let success = completed && failure.is_none();
     let report = FlightReport {
         localization: opts.sitl.localization.name().into(),
@@ -265,9 +268,16 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
 }
 
 /// `blimp sim --serve`: the simulated vehicle stays up, disarmed, until a GCS flies it; runs
-/// until `stop`.
-pub fn serve(opts: &SitlOptions, stop: &Arc<AtomicBool>, progress: bool) -> anyhow::Result<()> {
+/// until `stop`. The flight log streams to `flight_csv` if given; nothing of it stays in
+/// memory (memory stays flat however long it serves).
+pub fn serve(
+    opts: &SitlOptions,
+    stop: &Arc<AtomicBool>,
+    progress: bool,
+    flight_csv: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
     let mut sitl = Sitl::new(opts)?;
+    sitl.log = FlightLog::new(flight_csv, Keep::Nothing)?;
     let pacer = Pacer::new(opts.speed, sitl.now());
     while !stop.load(Ordering::Relaxed) {
         sitl.tick()?;
@@ -286,7 +296,7 @@ pub fn serve(opts: &SitlOptions, stop: &Arc<AtomicBool>, progress: bool) -> anyh
         pacer.wait(now, stop, || sitl.service_gcs());
     }
     sitl.finish();
-    Ok(())
+    sitl.log.finish()
 }
 
 /// `--compare`: the same seed flown with the raw (unfiltered) and the filtered CNN; the

@@ -29,7 +29,7 @@ use crate::bridge::{Bridge, BridgeOptions, LocalizationInput};
 use crate::camera::{CameraSpec, GlitchStats, unix_now_s};
 use crate::localization::LocalizationFix;
 use crate::record::{Pairing, TruthTrack};
-use crate::report::{FlightLog, Sample, Stat, TableII};
+use crate::report::{Column, FlightLog, Keep, Sample, Stat, TableII};
 use crate::sitl::CONTROL_RATE_HZ;
 
 /// Everything `blimp fly` needs.
@@ -235,11 +235,17 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
     let mut truth = TruthTrack::default();
     // Published estimates waiting for the truth around their time.
     let mut pending: std::collections::VecDeque<(f64, Sample)> = Default::default();
-    let mut log = FlightLog::default();
+    // Paired estimates stream to fly-truth.csv; memory stays bounded however long it flies.
+    let truth_csv = opts.out_dir.join("fly-truth.csv");
+    let mut log = FlightLog::new(
+        truth_link.is_some().then_some(truth_csv.as_path()),
+        Keep::Report,
+    )?;
     let (mut paired, mut unpaired) = (0u64, 0u64);
     let (mut n_frames, mut n_fixes, mut n_unusable, mut n_misfit) = (0u64, 0u64, 0u64, 0u64);
-    let mut inference_ms = Vec::new();
-    let mut latency_ms = Vec::new();
+    let mut inference_ms = Column::default();
+    let mut latency_ms = Column::default();
+    let mut last_latency_ms = None;
     let mut last_frame: Option<(Instant, [u32; 2], bool)> = None;
     let mut glitches = GlitchStats::default();
     let mut camera_error = None;
@@ -340,13 +346,14 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
             .map(|r| ((unix_now_s() - r.captured_unix_s) * 1e3).max(0.0));
         if let Some(ms) = latency {
             latency_ms.push(ms);
+            last_latency_ms = Some(ms);
         }
         let out = bridge.step(
             now,
             LocalizationInput {
                 fix,
                 camera,
-                latency_ms: latency.or_else(|| latency_ms.last().copied()),
+                latency_ms: latency.or(last_latency_ms),
             },
         )?;
         if let Err(e) = gondola.send(&out.command_frame) {
@@ -423,8 +430,8 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         unusable_frames: n_unusable,
         misfit_frames: n_misfit,
         localization_rate_hz: n_fixes as f64 / duration_s.max(1e-9),
-        inference_ms: Stat::of(&inference_ms),
-        latency_ms: Stat::of(&latency_ms),
+        inference_ms: inference_ms.stat(),
+        latency_ms: latency_ms.stat(),
         glitches: glitches.into(),
         armed_s: armed_ticks as f64 / CONTROL_RATE_HZ,
         truth_paired: paired,
@@ -432,7 +439,8 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         table_ii: (truth_link.is_some()).then(|| crate::report::table_ii(&log)),
         camera_error,
     };
-    write_report(&report, &log, &opts.out_dir)?;
+    log.finish()?;
+    write_report(&report, &opts.out_dir)?;
     Ok(report)
 }
 
@@ -492,17 +500,13 @@ impl FlyReport {
     }
 }
 
-fn write_report(report: &FlyReport, log: &FlightLog, dir: &std::path::Path) -> anyhow::Result<()> {
+fn write_report(report: &FlyReport, dir: &std::path::Path) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let md = dir.join("fly-report.md");
     std::fs::write(&md, report.markdown()).with_context(|| format!("writing {}", md.display()))?;
     let json = dir.join("fly-report.json");
     std::fs::write(&json, serde_json::to_string_pretty(report)?)
         .with_context(|| format!("writing {}", json.display()))?;
-    if !log.samples.is_empty() {
-        let csv = dir.join("fly-truth.csv");
-        std::fs::write(&csv, log.csv()).with_context(|| format!("writing {}", csv.display()))?;
-    }
     Ok(())
 }
 

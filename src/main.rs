@@ -96,9 +96,10 @@ struct SimArgs {
     /// Stay up disarmed and wait for a ground station to upload a mission, arm and start it.
     #[arg(long)]
     serve: bool,
-    /// Output folder for the report.
-    #[arg(long, default_value = "blimp-out")]
-    out: PathBuf,
+    /// Output folder for the report (default: blimp-out). With --serve, the flight log streams
+    /// to OUT/flight.csv (default: no flight log).
+    #[arg(long)]
+    out: Option<PathBuf>,
     /// State directory (mission, fence, rally, parameters). Default: the user's data
     /// directory with --serve, none for the built-in experiment.
     #[arg(long)]
@@ -270,8 +271,8 @@ fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
 }
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    // Validated as it loads ([sim] included): every bad value is an error naming its key.
     let config = Config::load(cli.config.as_deref())?;
-    config.sim.validate().context("[sim] configuration")?;
     match cli.command {
         Command::Sim(args) => {
             let stop = stop_flag()?;
@@ -314,21 +315,23 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                         "serving: simulated blimp disarmed on the floor, waiting for a ground station (Ctrl-C to stop)"
                     );
                 }
-                experiment::serve(&sitl, &stop, !args.quiet)?;
+                let flight_csv = args.out.as_deref().map(|d| d.join("flight.csv"));
+                experiment::serve(&sitl, &stop, !args.quiet, flight_csv.as_deref())?;
                 return Ok(ExitCode::SUCCESS);
             }
             let laps = args.laps.max(1);
+            let out = args.out.unwrap_or_else(|| PathBuf::from("blimp-out"));
             let opts = ExperimentOptions {
                 sitl,
                 laps,
-                out_dir: args.out.clone(),
+                out_dir: out.clone(),
                 max_sim_time_s: args.max_time.unwrap_or(150.0 * f64::from(laps) + 60.0),
                 progress: !args.quiet,
             };
             if args.compare {
                 let (raw, cnn, table) = experiment::compare(&opts, &stop)?;
                 println!("\n{table}");
-                println!("reports written to {}", args.out.display());
+                println!("reports written to {}", out.display());
                 return Ok(if raw.success && cnn.success {
                     ExitCode::SUCCESS
                 } else {
@@ -337,7 +340,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             let report = experiment::run(&opts, &stop)?;
             println!("\n{}", report.markdown());
-            println!("report written to {}", args.out.display());
+            println!("report written to {}", out.display());
             Ok(if report.success {
                 ExitCode::SUCCESS
             } else {

@@ -82,7 +82,8 @@ pub struct Sitl {
     localizer: Box<dyn Localizer + Send>,
     tick: u64,
     dt: Duration,
-    /// Flight record for the report.
+    /// Flight record for the report: kept for a report, no CSV file, unless the caller sets
+    /// another ([`FlightLog::new`]).
     pub log: FlightLog,
     /// Events since the caller last drained them.
     pub events: Vec<VehicleEvent>,
