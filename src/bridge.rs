@@ -25,6 +25,10 @@ use crate::localization::LocalizationFix;
 /// How long [`Bridge::finish`] waits for the state directory.
 const FINISH_TIMEOUT: Duration = Duration::from_secs(5);
 
+/// Write confirmations handed to the vehicle per [`Bridge::step`] or
+/// [`Bridge::service_gcs`]; the rest wait for the next call (a fraction of a millisecond).
+const MAX_CONFIRMS_PER_CALL: usize = 128;
+
 /// What the bridge is built from.
 #[derive(Clone, Debug)]
 pub struct BridgeOptions {
@@ -338,7 +342,10 @@ impl Bridge {
     /// answers that waited for them; never blocks.
     fn confirm_writes(&mut self) {
         let Some(w) = &mut self.writer else { return };
-        while let Some(done) = w.poll() {
+        // `Vehicle::persisted` walks every held answer, so a burst of thousands is confirmed
+        // a slice per call: the control step is never held up by it.
+        for _ in 0..MAX_CONFIRMS_PER_CALL {
+            let Some(done) = w.poll() else { break };
             self.vehicle.persisted(done.token, done.result);
         }
     }

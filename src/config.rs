@@ -263,7 +263,15 @@ mod tests {
     fn defaults_are_valid_and_every_parameter_has_a_key() {
         Config::default().validate().expect("defaults");
         let keys = parameter_keys();
-        assert_eq!(keys.len(), usize::from(params::count()), "{keys:?}");
+        // Every real parameter; the three failsafe actions are enums in TOML, checked by
+        // their type.
+        let all = params::snapshot(&Settings::default());
+        let unmapped: Vec<&String> = all.keys().filter(|n| !keys.contains_key(*n)).collect();
+        assert_eq!(
+            unmapped,
+            ["FS_FENCE_ACTION", "FS_GCS_ACTION", "FS_LOC_ACTION"],
+            "{keys:?}"
+        );
         assert_eq!(keys["TEL_POSE_HZ"], "settings.pose_rate_hz");
         assert_eq!(keys["DIST_KP"], "settings.autopilot.distance.kp");
         assert_eq!(
@@ -281,7 +289,9 @@ mod tests {
         );
         let err = load_error("[settings]\npose_rate_hz = 1000.0\n");
         assert!(err.contains("settings.pose_rate_hz = 1000"), "{err}");
-        let err = load_error("[settings.autopilot.distance]\nkp = -0.5\n");
+        let err = load_error(
+            "[settings.autopilot.distance]\nkp = -0.5\nki = 0.0\nkd = 0.1\nintegral_limit = 0.01\noutput_limit = 0.2\n",
+        );
         assert!(
             err.contains(
                 "settings.autopilot.distance.kp = -0.5 is outside [0, 10] (parameter DIST_KP)"
@@ -300,11 +310,11 @@ mod tests {
     fn other_numbers_are_checked_and_named() {
         for (text, key) in [
             (
-                "[vehicle.origin]\nlat_deg = nan\n",
+                "[vehicle.origin]\nlat_deg = nan\nlon_deg = 8.5\nalt_amsl_m = 400.0\n",
                 "vehicle.origin.lat_deg = NaN",
             ),
             (
-                "[vehicle.origin]\nlon_deg = 200.0\n",
+                "[vehicle.origin]\nlat_deg = 47.0\nlon_deg = 200.0\nalt_amsl_m = 400.0\n",
                 "vehicle.origin.lon_deg = 200",
             ),
             ("[vehicle]\nsystem_id = 0\n", "vehicle.system_id = 0"),

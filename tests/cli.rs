@@ -63,6 +63,44 @@ fn a_failing_mission_exits_nonzero_with_the_reason() {
 }
 
 #[test]
+fn a_bad_config_value_exits_one_naming_the_key_instead_of_panicking() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for (text, key) in [
+        (
+            "[settings]\npose_rate_hz = nan\n",
+            "settings.pose_rate_hz = NaN is outside [1, 100]",
+        ),
+        (
+            "[localization]\noutlier_probability = nan\n",
+            "localization.outlier_probability = NaN",
+        ),
+        ("[settings]\npose_rate_hz = \"fast\"\n", "pose_rate_hz"),
+    ] {
+        let config = dir.path().join("bad.toml");
+        std::fs::write(&config, text).expect("write config");
+        let out = blimp()
+            .arg("--config")
+            .arg(&config)
+            .args([
+                "sim",
+                "--no-mavlink",
+                "--no-zenoh",
+                "-q",
+                "--localization",
+                "truth",
+                "--out",
+            ])
+            .arg(dir.path().join("out"))
+            .output()
+            .expect("run");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{text}: {stderr}");
+        assert!(stderr.contains(key), "{text}: {stderr}");
+        assert!(stderr.contains("bad.toml"), "the file is named: {stderr}");
+    }
+}
+
+#[test]
 fn mission_show_and_convert_round_trip() {
     let dir = tempfile::tempdir().expect("tempdir");
     let show = blimp()
