@@ -8,8 +8,10 @@
 mod commands;
 mod durable;
 pub mod failsafe;
+pub mod limits;
 pub mod modes;
 pub mod params;
+mod setpoints;
 pub mod steps;
 pub mod telemetry;
 
@@ -40,6 +42,8 @@ pub struct VehicleConfig {
     pub origin: GeoOrigin,
     /// Largest mission accepted, items.
     pub max_mission_items: u16,
+    /// The room's walls and ceiling: every target keeps inside them.
+    pub room: limits::RoomBounds,
 }
 
 impl Default for VehicleConfig {
@@ -49,6 +53,7 @@ impl Default for VehicleConfig {
             component_id: 1,
             origin: GeoOrigin::default(),
             max_mission_items: 1000,
+            room: limits::RoomBounds::default(),
         }
     }
 }
@@ -157,6 +162,20 @@ pub enum VehicleEvent {
     Text(MavSeverity, String),
 }
 
+/// Spacing of the parameter stream that answers PARAM_REQUEST_LIST (500 parameters/s).
+pub const PARAM_STREAM_INTERVAL: Duration = Duration::from_millis(2);
+/// Most parameters one call of [`Vehicle::handle_timeout`] sends.
+pub const PARAM_STREAM_BURST: usize = 8;
+/// Most messages the outbox holds: past it, input is shed (counted in
+/// [`Vehicle::shed_messages`]) until the driver drains [`Vehicle::poll_transmit`].
+pub const OUTBOX_LIMIT: usize = 2048;
+
+#[derive(Clone, Copy, Debug)]
+struct ParamStream {
+    next_index: u16,
+    next_at: Duration,
+}
+
 #[derive(Clone, Copy, Debug)]
 struct ManualInput {
     x: f64,
@@ -194,6 +213,19 @@ pub struct Vehicle {
     fence: Option<missions::Geofence>,
     fence_breached: bool,
     durability: durable::Durability,
+    param_stream: Option<ParamStream>,
+    shed_messages: u64,
+    battery_level: BatteryLevel,
+    gondola_heard: bool,
+    gondola_silent: bool,
+}
+
+/// How far the battery failsafe has gone this flight.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum BatteryLevel {
+    Ok,
+    Warned,
+    Critical,
 }
 
 impl Vehicle {
@@ -236,6 +268,11 @@ impl Vehicle {
             fence: None,
             fence_breached: false,
             durability,
+            param_stream: None,
+            shed_messages: 0,
+            battery_level: BatteryLevel::Ok,
+            gondola_heard: false,
+            gondola_silent: false,
         }
     }
 
@@ -309,6 +346,12 @@ impl Vehicle {
         Ok(())
     }
 
+    /// Messages from ground stations not handled because the outbox was full
+    /// ([`OUTBOX_LIMIT`]).
+    pub fn shed_messages(&self) -> u64 {
+        self.shed_messages
+    }
+
     /// Next message for the ground stations.
     pub fn poll_transmit(&mut self) -> Option<MavMessage> {
         self.outbox.pop_front()
@@ -322,7 +365,23 @@ impl Vehicle {
     /// Takes one message from a ground station (or any MAVLink peer).
     pub fn handle_message(&mut self, now: Duration, header: &MavHeader, msg: &MavMessage) {
         self.now = self.now.max(now);
+        if self.outbox.len() >= OUTBOX_LIMIT {
+            // The driver is not draining: answering more would only grow memory.
+            self.shed_messages += 1;
+            return;
+        }
         let from = (header.system_id as u8, header.component_id);
+        #[allow(deprecated)] // legacy MISSION_ITEM uploads are checked the same way
+        let upload_item = matches!(
+            msg,
+            MavMessage::MISSION_ITEM_INT(_) | MavMessage::MISSION_ITEM(_)
+        );
+        if upload_item {
+            // The upload's last item runs the feasibility check: give it today's limits.
+            let check = self.plan_feasibility();
+            self.missions
+                .set_feasibility(Some(std::sync::Arc::new(check)));
+        }
         if self.missions.handle_message(now, header, msg) {
             self.drain_missions();
             return;
@@ -358,12 +417,13 @@ impl Vehicle {
                 let xy = Some((c.frame as u8, c.x, c.y));
                 self.handle_command(now, from, c.command, params, xy, 0);
             }
+            // Streamed at a paced rate from handle_timeout, as PX4 does; a repeated request
+            // restarts the stream instead of adding another.
             MavMessage::PARAM_REQUEST_LIST(_) => {
-                for i in 0..params::count() {
-                    if let Some(p) = params::by_index(&self.settings, i) {
-                        self.send_param(&p);
-                    }
-                }
+                self.param_stream = Some(ParamStream {
+                    next_index: 0,
+                    next_at: now,
+                });
             }
             MavMessage::PARAM_REQUEST_READ(r) => {
                 let name = r
@@ -413,6 +473,7 @@ impl Vehicle {
                 }
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => self.handle_setpoint_local(now, sp),
+            MavMessage::SET_POSITION_TARGET_GLOBAL_INT(sp) => self.handle_setpoint_global(now, sp),
             MavMessage::MANUAL_CONTROL(m) => {
                 self.manual_input = Some(ManualInput {
                     x: f64::from(m.x) / 1000.0,
@@ -439,6 +500,39 @@ impl Vehicle {
         self.now = self.now.max(now);
         self.missions.handle_timeout(now);
         self.drain_missions();
+        self.stream_params(now);
+    }
+
+    /// Sends the parameters that are due from a PARAM_REQUEST_LIST: one every
+    /// [`PARAM_STREAM_INTERVAL`], at most [`PARAM_STREAM_BURST`] per call.
+    fn stream_params(&mut self, now: Duration) {
+        let Some(mut stream) = self.param_stream.take() else {
+            return;
+        };
+        let mut sent = 0;
+        while stream.next_at <= now && sent < PARAM_STREAM_BURST {
+            let Some(p) = params::by_index(&self.settings, stream.next_index) else {
+                return; // all sent: the stream ends
+            };
+            self.send_param(&p);
+            sent += 1;
+            stream.next_index += 1;
+            stream.next_at += PARAM_STREAM_INTERVAL;
+        }
+        if stream.next_at + PARAM_STREAM_INTERVAL < now {
+            // After a gap (a slow caller) go on from now instead of bursting.
+            stream.next_at = now;
+        }
+        self.param_stream = Some(stream);
+    }
+
+    /// When the next message of a parameter stream is due (for a caller that sleeps).
+    pub fn poll_timeout(&self) -> Option<Duration> {
+        let params = self.param_stream.map(|s| s.next_at);
+        match (params, self.missions.poll_timeout()) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        }
     }
 
     /// One control step: failsafes, autopilot (or manual), telemetry. Returns the motor
@@ -606,6 +700,16 @@ impl Vehicle {
                         format!("{mission_type:?} plan accepted: {n} items"),
                     );
                 }
+                missions::Event::Infeasible {
+                    mission_type,
+                    reason,
+                    ..
+                } => {
+                    self.text(
+                        MavSeverity::MAV_SEVERITY_WARNING,
+                        format!("{mission_type:?} refused: {reason}"),
+                    );
+                }
                 missions::Event::TransferFailed {
                     mission_type,
                     reason,
@@ -699,20 +803,29 @@ impl Vehicle {
         if i.laser_range_m.is_none() {
             return Some("no laser height".into());
         }
+        let critical = self.settings.failsafe.battery_critical_pct;
+        if let Some(pct) = i.battery.remaining_pct
+            && critical > 0.0
+            && f64::from(pct) <= critical
+        {
+            return Some(format!("battery critical ({pct} %)"));
+        }
         None
     }
 
     fn failsafes(&mut self, now: Duration, input: &StepInput) {
         let fs = self.settings.failsafe;
-        // GCS link loss: only in guided (a mission continues in auto).
+        // GCS link loss: armed, in every mode but a landing or a return (those already end the
+        // flight); in auto only with FS_GCS_AUTO.
         let last_gcs = self.gcs_heartbeats.values().max().copied();
         if let Some(last) = last_gcs {
             let lost = now.saturating_sub(last).as_secs_f64() > fs.gcs_timeout_s;
-            if lost
-                && !self.gcs_failsafe_active
-                && self.autopilot.armed()
-                && self.mode() == VehicleMode::Auto(Mode::Guided)
-            {
+            let acts_in_mode = match self.mode() {
+                VehicleMode::Auto(Mode::Land | Mode::Return) => false,
+                VehicleMode::Auto(Mode::Auto) => fs.gcs_in_auto,
+                _ => true,
+            };
+            if lost && !self.gcs_failsafe_active && self.autopilot.armed() && acts_in_mode {
                 self.gcs_failsafe_active = true;
                 self.text(
                     MavSeverity::MAV_SEVERITY_CRITICAL,
@@ -724,6 +837,8 @@ impl Vehicle {
                 self.failsafe_action(fs.gcs_action);
             }
         }
+        self.battery_failsafe(input);
+        self.gondola_failsafe(input);
         // Geofence: a breach while armed triggers the fence action once; back inside re-arms it.
         if let Some(fence) = &self.fence {
             let inside = fence.contains(&self.config.origin, input.pose.position_ned_m);
@@ -785,6 +900,76 @@ impl Vehicle {
         }
     }
 
+    /// Low battery: a warning at FS_BATT_WARN, the action at FS_BATT_CRIT (each once per
+    /// flight; the warning again when disarmed and re-armed).
+    fn battery_failsafe(&mut self, input: &StepInput) {
+        let fs = self.settings.failsafe;
+        let Some(pct) = input.battery.remaining_pct.map(f64::from) else {
+            return;
+        };
+        if !self.autopilot.armed() {
+            self.battery_level = BatteryLevel::Ok;
+            return;
+        }
+        if self.battery_level == BatteryLevel::Ok
+            && fs.battery_warn_pct > 0.0
+            && pct <= fs.battery_warn_pct
+        {
+            self.battery_level = BatteryLevel::Warned;
+            self.text(
+                MavSeverity::MAV_SEVERITY_WARNING,
+                format!("battery low: {pct:.0} % remaining"),
+            );
+        }
+        if self.battery_level != BatteryLevel::Critical
+            && fs.battery_critical_pct > 0.0
+            && pct <= fs.battery_critical_pct
+        {
+            self.battery_level = BatteryLevel::Critical;
+            self.text(
+                MavSeverity::MAV_SEVERITY_CRITICAL,
+                format!(
+                    "battery critical: {pct:.0} % remaining: failsafe {:?}",
+                    fs.battery_action
+                ),
+            );
+            self.failsafe_action(fs.battery_action);
+        }
+    }
+
+    /// The gondola fell silent (its own watchdog stops the motors after 0.5 s without a
+    /// command): say so; once it talks again while armed, run FS_GNDL_ACTION.
+    fn gondola_failsafe(&mut self, input: &StepInput) {
+        match (self.gondola_silent, input.gondola_online) {
+            (false, false) if self.boot.is_some_and(|b| self.now > b) && self.gondola_heard => {
+                self.gondola_silent = true;
+                self.text(
+                    MavSeverity::MAV_SEVERITY_CRITICAL,
+                    if self.autopilot.armed() {
+                        "gondola silent: motors stopped by its watchdog".to_string()
+                    } else {
+                        "gondola silent".to_string()
+                    },
+                );
+            }
+            (true, true) => {
+                self.gondola_silent = false;
+                let action = self.settings.failsafe.gondola_action;
+                if self.autopilot.armed() {
+                    self.text(
+                        MavSeverity::MAV_SEVERITY_WARNING,
+                        format!("gondola back: failsafe {action:?}"),
+                    );
+                    self.failsafe_action(action);
+                } else {
+                    self.text(MavSeverity::MAV_SEVERITY_INFO, "gondola back".into());
+                }
+            }
+            _ => {}
+        }
+        self.gondola_heard |= input.gondola_online;
+    }
+
     fn failsafe_action(&mut self, action: FailsafeAction) {
         let pose = self.last_input.pose;
         match action {
@@ -813,59 +998,37 @@ impl Vehicle {
         }
     }
 
-    /// A guided target outside the geofence is refused.
-    pub(super) fn fence_allows(&self, target_ned_m: [f64; 3]) -> bool {
-        self.fence
-            .as_ref()
-            .is_none_or(|f| f.contains(&self.config.origin, target_ned_m))
+    /// What every target is checked against now (room, limits, geofence).
+    pub fn target_check(&self) -> limits::TargetCheck {
+        limits::TargetCheck {
+            room: self.config.room,
+            limits: self.settings.limits,
+            fence: self.fence.clone(),
+            origin: self.config.origin,
+        }
     }
 
-    fn handle_setpoint_local(&mut self, now: Duration, sp: &SET_POSITION_TARGET_LOCAL_NED_DATA) {
-        // Position bits must be set (type_mask bits 0..2 clear); velocity/acceleration-only
-        // setpoints are not supported by the three PIDs.
-        let ignore_pos = sp.type_mask.bits() & 0b111 != 0;
-        if ignore_pos || !(sp.x.is_finite() && sp.y.is_finite() && sp.z.is_finite()) {
-            self.text(
-                MavSeverity::MAV_SEVERITY_WARNING,
-                "SET_POSITION_TARGET_LOCAL_NED needs a position".into(),
-            );
-            return;
+    /// The check of uploads, as of now (where relative items start, the fence, the limits).
+    fn plan_feasibility(&self) -> limits::PlanFeasibility {
+        limits::PlanFeasibility {
+            check: self.target_check(),
+            start_ned_m: self.last_input.pose.position_ned_m,
+            takeoff_height_m: self.settings.autopilot.guidance.takeoff_height_m,
+            home_ned_m: self.autopilot.home_ned_m(),
         }
-        let (x, y, z) = match sp.coordinate_frame {
-            MavFrame::MAV_FRAME_LOCAL_NED => (f64::from(sp.x), f64::from(sp.y), f64::from(sp.z)),
-            MavFrame::MAV_FRAME_LOCAL_ENU => (f64::from(sp.y), f64::from(sp.x), -f64::from(sp.z)),
-            MavFrame::MAV_FRAME_LOCAL_OFFSET_NED => {
-                let p = self.last_input.pose.position_ned_m;
-                (
-                    p[0] + f64::from(sp.x),
-                    p[1] + f64::from(sp.y),
-                    p[2] + f64::from(sp.z),
-                )
-            }
-            f => {
+    }
+
+    /// Refuses (with a STATUSTEXT) a target the validator does not allow.
+    pub(super) fn checked_target(&mut self, what: &str, ned_m: [f64; 3]) -> bool {
+        match self.target_check().position(ned_m) {
+            Ok(()) => true,
+            Err(e) => {
                 self.text(
                     MavSeverity::MAV_SEVERITY_WARNING,
-                    format!("setpoint frame {f:?} not supported"),
+                    format!("{what} refused: {e}"),
                 );
-                return;
+                false
             }
-        };
-        if !self.fence_allows([x, y, z]) {
-            self.text(
-                MavSeverity::MAV_SEVERITY_WARNING,
-                "setpoint outside the geofence refused".into(),
-            );
-            return;
-        }
-        let yaw_ignored = sp.type_mask.bits() & (1 << 10) != 0;
-        let yaw = (!yaw_ignored && sp.yaw.is_finite()).then_some(f64::from(sp.yaw));
-        let was = self.mode();
-        self.manual = false;
-        self.autopilot.set_guided_target([x, y, z], yaw);
-        self.guided_setpoint_at = Some(now);
-        self.guided_streaming = true;
-        if was != self.mode() {
-            self.mode_changed();
         }
     }
 
@@ -983,7 +1146,11 @@ impl Vehicle {
         if armed {
             base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
         }
-        let system_status = if self.gcs_failsafe_active || self.localization_failsafe_active {
+        let system_status = if self.gcs_failsafe_active
+            || self.localization_failsafe_active
+            || self.gondola_silent
+            || self.battery_level == BatteryLevel::Critical
+        {
             MavState::MAV_STATE_CRITICAL
         } else if armed {
             MavState::MAV_STATE_ACTIVE
