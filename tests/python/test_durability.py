@@ -14,13 +14,15 @@ import time
 
 from conftest import blimp_bin  # noqa: F401  (the binary must exist)
 from gcs import e7, item, mav, ned_to_global, opaque_id
+from test_mission_qgc import origin_of
 
 INF = float("inf")
 NAN = float("nan")
 
 
-def mission(n_corners, height_m, origin=(47.3977, 8.5456)):
-    """Takeoff, `n_corners` waypoints on a circle, land: each try a different plan."""
+def mission(origin, n_corners, height_m):
+    """Takeoff, `n_corners` waypoints on a circle of 1 m around the room's origin, land: each
+    try a different plan."""
     lat0, lon0 = origin
     items = [item(0, mav.MAV_CMD_NAV_TAKEOFF, params=(0.0, 0.0, 0.0, NAN), x=e7(lat0), y=e7(lon0), z=height_m)]
     for k in range(n_corners):
@@ -79,10 +81,10 @@ def test_sigkill_right_after_mission_ack_always_keeps_the_new_plan(serve, tmp_pa
             _, got = download_items(g)
             assert same_plan(got, previous), \
                 f"try {attempt}: the plan ACKed before the SIGKILL is gone after the restart: {got}"
-        items = mission(3 + attempt, 1.0 + 0.1 * attempt)
+        items = mission(origin_of(g), 3 + attempt, 1.0 + 0.1 * attempt)
         ack, _ = g.upload(items)
         kill(bridge)  # the moment the ACK is read
-        assert ack.type == mav.MAV_MISSION_ACCEPTED, ack
+        assert ack.type == mav.MAV_MISSION_ACCEPTED, f"upload refused: {ack.type} {g.statustexts()}"
         g.close()
         previous = as_tuples(items)
     bridge, g = serve(state=state)
@@ -95,17 +97,17 @@ def test_sigkill_at_any_moment_leaves_the_old_or_the_new_plan(serve, tmp_path):
     state = tmp_path / "state-anytime"
     rng = random.Random(7)
     bridge, g = serve(state=state)
-    old = mission(4, 1.2)
+    origin = origin_of(g)
+    old = mission(origin, 4, 1.2)
     ack, _ = g.upload(old)
-    assert ack.type == mav.MAV_MISSION_ACCEPTED, ack
+    assert ack.type == mav.MAV_MISSION_ACCEPTED, f"upload refused: {ack.type} {g.statustexts()}"
     kill(bridge)
     g.close()
-    old = as_tuples(old)
     outcomes = []
     for attempt in range(8):
         bridge, g = serve(state=state)
         _, now = download_items(g)
-        new = mission(5 + attempt, 1.5)
+        new = mission(origin, 5 + attempt, 1.5)
         # Send the whole plan without waiting for requests, then kill within the next 30 ms:
         # before, during or after the write.
         g.m.mav.mission_count_send(1, 1, len(new), mav.MAV_MISSION_TYPE_MISSION)
@@ -130,24 +132,24 @@ def test_sigkill_at_any_moment_leaves_the_old_or_the_new_plan(serve, tmp_path):
         assert temp_files(state) == [], f"try {attempt}: temporary files left: {temp_files(state)}"
         if same_plan(got, as_tuples(new)):
             outcomes.append("new")
-            old = as_tuples(new)
         else:
             assert same_plan(got, now), f"try {attempt}: neither the old nor the new plan: {got}"
             outcomes.append("old")
         kill(bridge)
         g.close()
     assert len(outcomes) == 8, outcomes
+    print(f"kill at any moment: {outcomes}")
 
 
 def test_infinite_mission_parameters_survive_a_restart(serve, tmp_path):
     state = tmp_path / "state-inf"
     bridge, g = serve(state=state)
-    items = mission(4, 1.3)
+    items = mission(origin_of(g), 4, 1.3)
     # Takeoff's params and a waypoint's pass radius are not interpreted: any float is kept.
     items[0].update(param1=INF, param2=-INF, param3=INF, param4=NAN)
     items[2].update(param3=-INF)
     ack, _ = g.upload(items)
-    assert ack.type == mav.MAV_MISSION_ACCEPTED, ack
+    assert ack.type == mav.MAV_MISSION_ACCEPTED, f"upload refused: {ack.type} {g.statustexts()}"
     plan_id = opaque_id(ack)
     g.close()
     assert bridge.stop() == 0
