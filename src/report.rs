@@ -152,7 +152,7 @@ impl FlightLog {
             }
         }
         if self.keep == Keep::Report {
-            if self.recorded % self.stride == 0 {
+            if self.recorded.is_multiple_of(self.stride) {
                 self.samples.push(s);
             }
             if self.samples.len() >= PLOT_SAMPLES {
@@ -596,8 +596,10 @@ mod tests {
 
     #[test]
     fn laps_from_arrivals() {
-        let mut log = FlightLog::default();
-        log.reached = vec![(10.0, 1), (20.0, 2), (60.0, 1), (120.0, 6)];
+        let log = FlightLog {
+            reached: vec![(10.0, 1), (20.0, 2), (60.0, 1), (120.0, 6)],
+            ..FlightLog::default()
+        };
         assert_eq!(lap_times(&log, &[1, 6]), vec![50.0, 60.0]);
     }
 
@@ -618,9 +620,9 @@ mod tests {
                 yaw_rad: (t * 0.3).sin() * 3.0 + wobble(4.0),
                 ..PoseEstimate::default()
             },
-            fix_xy_m: (i % 3 == 0).then_some([t.cos(), t.sin()]),
+            fix_xy_m: i.is_multiple_of(3).then_some([t.cos(), t.sin()]),
             fix_yaw_rad: None,
-            armed: i % 50 != 0,
+            armed: !i.is_multiple_of(50),
             controls: [0.1, -0.1, 0.2, 0.2],
         }
     }
