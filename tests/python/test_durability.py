@@ -108,8 +108,6 @@ def test_sigkill_at_any_moment_leaves_the_old_or_the_new_plan(serve, tmp_path):
         bridge, g = serve(state=state)
         _, now = download_items(g)
         new = mission(origin, 5 + attempt, 1.5)
-        # Send the whole plan without waiting for requests, then kill within the next 30 ms:
-        # before, during or after the write.
         g.m.mav.mission_count_send(1, 1, len(new), mav.MAV_MISSION_TYPE_MISSION)
         deadline = time.time() + 5
         requested = set()
@@ -117,15 +115,11 @@ def test_sigkill_at_any_moment_leaves_the_old_or_the_new_plan(serve, tmp_path):
             r = g.wait("MISSION_REQUEST_INT", timeout=0.5)
             if r is not None and r.seq not in requested:
                 requested.add(r.seq)
-                if len(requested) == len(new):
-                    time.sleep(rng.uniform(0.0, 0.03))
-                    kill(bridge)
-                    break
                 g.send_item(new[r.seq])
-        if bridge.proc.poll() is None:
-            g.send_item(new[-1])
-            time.sleep(rng.uniform(0.0, 0.03))
-            kill(bridge)
+        # The last item is on its way: kill within the next 0-20 ms, before, during or after
+        # the write.
+        time.sleep(rng.uniform(0.0, 0.02))
+        kill(bridge)
         g.close()
         bridge, g = serve(state=state)
         _, got = download_items(g)
