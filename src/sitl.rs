@@ -93,7 +93,8 @@ pub struct Sitl {
     tick: u64,
     dt: Duration,
     faults: Faults,
-    /// Flight record for the report.
+    /// Flight record for the report: kept for a report, no CSV file, unless the caller sets
+    /// another ([`FlightLog::new`]).
     pub log: FlightLog,
     /// Events since the caller last drained them.
     pub events: Vec<VehicleEvent>,

@@ -3,7 +3,7 @@
 //! with [`VehicleEvent::Persist`], holds the answer, and releases it when the driver calls
 //! [`Vehicle::persisted`]; a failed write puts back what is on disk and answers with the error.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 
 use mavlink::dialects::common::*;
 use missions::{MissionType, StoredPlan};
@@ -22,6 +22,8 @@ pub(super) struct Durability {
     settings_on_disk: Settings,
     /// Outstanding requests: token and what it wrote, oldest first.
     outstanding: VecDeque<(u64, Written)>,
+    /// Tokens confirmed (`true`: written) whose answers are not released yet.
+    results: BTreeMap<u64, bool>,
 }
 
 #[derive(Debug)]
@@ -45,6 +47,7 @@ impl Durability {
             plans_on_disk: [(); 3].map(|_| StoredPlan::new(Vec::new())),
             settings_on_disk: settings.clone(),
             outstanding: VecDeque::new(),
+            results: BTreeMap::new(),
         }
     }
 
@@ -150,21 +153,38 @@ impl Vehicle {
                 );
             }
         }
-        // Release (or answer with the failure) every held message whose tokens are all done.
-        let mut still = VecDeque::with_capacity(self.durability.held.len());
-        while let Some(mut h) = self.durability.held.pop_front() {
-            let mine = h.tokens.contains(&token);
-            h.tokens.retain(|t| *t != token);
-            if mine && !ok {
+        // Answers go out in order: release from the front every held message whose tokens
+        // are all confirmed (with the failure answer if one of them failed). Each call costs
+        // what it releases, so a burst of thousands of confirmations stays linear.
+        self.durability.results.insert(token, ok);
+        while let Some(front) = self.durability.held.front() {
+            let results = &self.durability.results;
+            if !front.tokens.iter().all(|t| results.contains_key(t)) {
+                break;
+            }
+            let failed = front.tokens.iter().any(|t| results.get(t) == Some(&false));
+            let Some(mut h) = self.durability.held.pop_front() else {
+                break;
+            };
+            for t in &h.tokens {
+                self.durability.results.remove(t);
+            }
+            if failed {
                 self.fail_answer(&mut h.message);
             }
-            if h.tokens.is_empty() {
-                self.outbox.push_back(h.message);
-            } else {
-                still.push_back(h);
-            }
+            self.outbox.push_back(h.message);
         }
-        self.durability.held = still;
+        // Confirmed tokens no held answer waits for (older than every waiting one) are done.
+        // Holds are made in token order, so the front has the oldest.
+        let oldest_waiting = self
+            .durability
+            .held
+            .front()
+            .and_then(|h| h.tokens.iter().copied().min());
+        match oldest_waiting {
+            Some(t) => self.durability.results.retain(|k, _| *k >= t),
+            None => self.durability.results.clear(),
+        }
     }
 
     /// Turns a held success answer into the failure answer.
