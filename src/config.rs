@@ -108,6 +108,10 @@ impl Config {
         within("vehicle.origin.lat_deg", o.lat_deg, -89.9, 89.9)?;
         within("vehicle.origin.lon_deg", o.lon_deg, -180.0, 180.0)?;
         within("vehicle.origin.alt_amsl_m", o.alt_amsl_m, -1000.0, 10_000.0)?;
+        self.vehicle
+            .room
+            .check()
+            .map_err(|e| anyhow::anyhow!("vehicle.{e}"))?;
         for (key, id) in [
             ("vehicle.system_id", self.vehicle.system_id),
             ("vehicle.component_id", self.vehicle.component_id),

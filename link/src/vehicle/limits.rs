@@ -42,19 +42,19 @@ impl RoomBounds {
         let ok = |r: [f64; 2]| r[0].is_finite() && r[1].is_finite() && r[0] < r[1];
         if !ok(self.north_m) {
             return Err(format!(
-                "room north_m {:?} must be finite with min < max",
+                "room.north_m = {:?} must be finite with min < max",
                 self.north_m
             ));
         }
         if !ok(self.east_m) {
             return Err(format!(
-                "room east_m {:?} must be finite with min < max",
+                "room.east_m = {:?} must be finite with min < max",
                 self.east_m
             ));
         }
         if !(self.ceiling_m.is_finite() && self.ceiling_m > 0.0) {
             return Err(format!(
-                "room ceiling_m {} must be positive",
+                "room.ceiling_m = {} must be positive",
                 self.ceiling_m
             ));
         }

@@ -474,6 +474,15 @@ impl Vehicle {
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => self.handle_setpoint_local(now, sp),
             MavMessage::SET_POSITION_TARGET_GLOBAL_INT(sp) => self.handle_setpoint_global(now, sp),
+            // Answered as PX4 does: tc1 = our clock in ns, ts1 echoed.
+            MavMessage::TIMESYNC(ts) if ts.tc1 == 0 => {
+                self.outbox.push_back(MavMessage::TIMESYNC(TIMESYNC_DATA {
+                    tc1: self.now.as_nanos().min(i64::MAX as u128) as i64,
+                    ts1: ts.ts1,
+                    target_system: header.system_id as u8,
+                    target_component: header.component_id,
+                }));
+            }
             MavMessage::MANUAL_CONTROL(m) => {
                 self.manual_input = Some(ManualInput {
                     x: f64::from(m.x) / 1000.0,
@@ -739,6 +748,13 @@ impl Vehicle {
                             start,
                             self.settings.autopilot.guidance.takeoff_height_m,
                         );
+                        // A mission cleared in flight: hold where the blimp is, at its height
+                        // (as PX4 does), not where the station was last captured.
+                        if steps.is_empty() && self.mode() == VehicleMode::Auto(Mode::Auto) {
+                            let pose = self.last_input.pose;
+                            let _ = self.autopilot.set_mode(Mode::Hold, &pose);
+                            self.mode_changed();
+                        }
                         self.autopilot.set_mission(steps);
                     }
                     Err((seq, e)) => {
@@ -1202,8 +1218,14 @@ impl Vehicle {
             | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
             | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
             | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-            | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_BATTERY;
+            | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_BATTERY
+            | MavSysStatusSensor::MAV_SYS_STATUS_PREARM_CHECK;
         let mut health = present;
+        // What MAVSDK's `is_armable` and QGC's "Ready To Fly" read: healthy exactly when
+        // arming would succeed.
+        if self.arming_refusal().is_some() {
+            health.remove(MavSysStatusSensor::MAV_SYS_STATUS_PREARM_CHECK);
+        }
         if input.laser_range_m.is_none() {
             health.remove(MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_LASER_POSITION);
         }
