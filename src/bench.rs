@@ -205,7 +205,9 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             "robustness (blimp sim --serve in real time, udpin loopback, a heartbeat GCS receiving; 3 s of each attack; medians of {} runs):",
             runs.min(3)
         );
-        println!("| attack | worst step ms | p99 step ms | worst pose gap ms | p99 pose gap ms |");
+        println!(
+            "| attack | steps | worst step ms | p99 step ms | worst pose gap ms | p99 pose gap ms |"
+        );
         println!("|---|---|---|---|---|---|");
         for name in robustness::ATTACKS {
             let mut f: Vec<robustness::AttackFigures> = Vec::new();
@@ -225,9 +227,9 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
                 col(|a| a.p99_pose_gap_ms)
             );
         }
-        let kb = robustness::memory_kb_per_hour(20.0)?;
+        let kb = robustness::memory_kb_per_hour(240.0)?;
         println!(
-            "memory while serving: {kb:.0} kB per simulated hour (20 simulated minutes at full speed)"
+            "memory while serving: {kb:.0} kB per simulated hour (RSS from the 2nd to the 4th simulated hour at full speed)"
         );
     }
     if all || args.which == Which::Throughput {

@@ -334,7 +334,8 @@ pub fn rss_kb() -> Option<u64> {
 }
 
 /// Memory a serving bridge grows by, kB per simulated hour: `minutes` of simulated serve at
-/// full speed, RSS sampled after the first minute and at the end.
+/// full speed, RSS sampled half-way (once the report's bounded window is full) and at the
+/// end.
 pub fn memory_kb_per_hour(minutes: f64) -> anyhow::Result<f64> {
     let stop = Arc::new(AtomicBool::new(false));
     let opts = SitlOptions {
@@ -351,13 +352,14 @@ pub fn memory_kb_per_hour(minutes: f64) -> anyhow::Result<f64> {
         zenoh: None,
     };
     let mut sitl = Sitl::new(&opts)?;
-    let ticks_per_min = (60.0 * CONTROL_RATE_HZ) as usize;
-    for _ in 0..ticks_per_min {
+    let ticks_per_min = 60.0 * CONTROL_RATE_HZ;
+    let half = (minutes.max(2.0) / 2.0 * ticks_per_min) as usize;
+    for _ in 0..half {
         sitl.tick();
         sitl.events.clear();
     }
     let before = rss_kb().unwrap_or(0);
-    let n = ((minutes - 1.0).max(1.0) * ticks_per_min as f64) as usize;
+    let n = half;
     for _ in 0..n {
         sitl.tick();
         sitl.events.clear();
