@@ -10,10 +10,6 @@ import time
 
 import pytest
 
-# The vehicle streams the parameter list at a paced rate (issue 16, link/src/vehicle, the
-# integrator's part). Until that is on this branch, a PARAM_REQUEST_LIST storm queues the whole
-# list once per request and the 100 ms assertion below is skipped; set this to True with it.
-PACED_PARAMETER_LIST = True
 from conftest import free_udp_port
 from gcs import Gcs, mav, mavutil
 
@@ -198,11 +194,149 @@ def test_56kb_datagram_of_param_request_list_does_not_stall_telemetry(bridge_fac
         assert after >= 60, f"{after} {POSE} in the 3 s after the storm"
         print(f"worst {POSE} gaps after each 56 kB datagram: {[round(g * 1e3) for g in gaps]} ms, "
               f"{counts} per second; {after} in the 3 s after")
-        # ... and never stalls beyond 100 ms (needs the vehicle-side pacing as well)
-        if not PACED_PARAMETER_LIST:
-            pytest.skip(f"worst gap {max(gaps) * 1e3:.0f} ms not asserted (< 100 ms): the vehicle does "
-                        "not stream the parameter list paced on this branch yet (issue 16, integrator)")
+        # ... and never stalls beyond 100 ms (bounded polls and the paced parameter stream)
         assert max(gaps) < 0.1, gaps
     finally:
         attacker.close()
         conn.close()
+
+
+class LossyProxy:
+    """A UDP proxy between a ground station and the bridge's `udpin` port that drops each
+    datagram with probability `loss` in both directions (seeded), in a thread."""
+
+    def __init__(self, bridge_port, loss, seed=16):
+        import random
+        import threading
+        self.rng = random.Random(seed)
+        self.loss = loss
+        self.bridge = ("127.0.0.1", bridge_port)
+        self.sock_gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock_gcs.bind(("127.0.0.1", 0))
+        self.sock_gcs.settimeout(0.05)
+        self.sock_up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock_up.bind(("127.0.0.1", 0))
+        self.sock_up.settimeout(0.05)
+        self.port = self.sock_gcs.getsockname()[1]
+        self.gcs_addr = None
+        self.dropped = 0
+        self.passed = 0
+        self.running = True
+        self.threads = [threading.Thread(target=self._up, daemon=True),
+                        threading.Thread(target=self._down, daemon=True)]
+        for t in self.threads:
+            t.start()
+
+    def _keep(self):
+        if self.rng.random() < self.loss:
+            self.dropped += 1
+            return False
+        self.passed += 1
+        return True
+
+    def _up(self):
+        while self.running:
+            try:
+                data, addr = self.sock_gcs.recvfrom(65536)
+            except OSError:
+                continue
+            self.gcs_addr = addr
+            if self._keep():
+                self.sock_up.sendto(data, self.bridge)
+
+    def _down(self):
+        while self.running:
+            try:
+                data, _ = self.sock_up.recvfrom(65536)
+            except OSError:
+                continue
+            if self.gcs_addr is not None and self._keep():
+                self.sock_gcs.sendto(data, self.gcs_addr)
+
+    def close(self):
+        self.running = False
+        for t in self.threads:
+            t.join(timeout=1.0)
+        self.sock_gcs.close()
+        self.sock_up.close()
+
+
+def test_a_15_percent_lossy_link_still_uploads_sets_and_downloads(bridge_factory, tmp_path):
+    """A mission upload, a parameter set and a download over a link that loses 15 % of the
+    datagrams each way: the protocols' retries carry them through, nothing is half-applied."""
+    from gcs import item, diff_items
+    port = free_udp_port()
+    bridge = start_bridge(bridge_factory, tmp_path, f"udpin:127.0.0.1:{port}")
+    proxy = LossyProxy(port, 0.15)
+    conn = gcs_udpout(proxy.port)
+    try:
+        wait_connected(conn)
+        items = [item(i, mav.MAV_CMD_NAV_WAYPOINT, frame=mav.MAV_FRAME_LOCAL_NED,
+                      x=int(n * 1e4), y=int(e * 1e4), z=-1.5)
+                 for i, (n, e) in enumerate([(1, 1), (1, -1), (-1, -1), (-1, 1)] * 5)]
+        # Upload: MISSION_COUNT, then each item the vehicle asks for (it re-asks after a loss).
+        done = False
+        for attempt in range(5):
+            conn.mav.mission_count_send(1, 1, len(items), mav.MAV_MISSION_TYPE_MISSION)
+            deadline = time.time() + 20
+            while time.time() < deadline:
+                gcs_heartbeat(conn)
+                msg = conn.recv_match(type=["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"],
+                                      blocking=True, timeout=0.5)
+                if msg is None:
+                    continue
+                if msg.get_type() == "MISSION_ACK":
+                    assert msg.type == mav.MAV_MISSION_ACCEPTED, msg
+                    done = True
+                    break
+                it = items[msg.seq]
+                conn.mav.mission_item_int_send(1, 1, it["seq"], it["frame"], it["command"], it["current"],
+                                               it["autocontinue"], it["param1"], it["param2"], it["param3"],
+                                               it["param4"], it["x"], it["y"], it["z"],
+                                               mav.MAV_MISSION_TYPE_MISSION)
+            if done:
+                break
+        assert done, "upload never acknowledged over the lossy link"
+
+        # A parameter set, repeated until its PARAM_VALUE comes back (as ground stations do).
+        got = None
+        for _ in range(20):
+            conn.mav.param_set_send(1, 1, b"NAV_ACC_RAD", 0.3, mav.MAV_PARAM_TYPE_REAL32)
+            msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+            if msg is not None and msg.param_id == "NAV_ACC_RAD":
+                got = msg.param_value
+                break
+        assert got is not None and abs(got - 0.3) < 1e-6, got
+
+        # Download: MISSION_REQUEST_LIST, then every item (re-requested when lost).
+        received = {}
+        count = None
+        deadline = time.time() + 60
+        conn.mav.mission_request_list_send(1, 1, mav.MAV_MISSION_TYPE_MISSION)
+        while time.time() < deadline and (count is None or len(received) < count):
+            msg = conn.recv_match(type=["MISSION_COUNT", "MISSION_ITEM_INT"], blocking=True, timeout=0.3)
+            if msg is None:
+                if count is None:
+                    conn.mav.mission_request_list_send(1, 1, mav.MAV_MISSION_TYPE_MISSION)
+                else:
+                    missing = min(set(range(count)) - set(received))
+                    conn.mav.mission_request_int_send(1, 1, missing, mav.MAV_MISSION_TYPE_MISSION)
+                continue
+            if msg.get_type() == "MISSION_COUNT":
+                count = msg.count
+                if len(received) < count:
+                    conn.mav.mission_request_int_send(1, 1, min(set(range(count)) - set(received)),
+                                                      mav.MAV_MISSION_TYPE_MISSION)
+            else:
+                received[msg.seq] = msg
+                if count is not None and len(received) < count:
+                    conn.mav.mission_request_int_send(1, 1, min(set(range(count)) - set(received)),
+                                                      mav.MAV_MISSION_TYPE_MISSION)
+        conn.mav.mission_ack_send(1, 1, mav.MAV_MISSION_ACCEPTED, mav.MAV_MISSION_TYPE_MISSION)
+        assert count == len(items), count
+        assert diff_items(items, [received[i] for i in range(count)]) == [], "downloaded plan differs"
+        assert proxy.dropped > 10, f"the proxy dropped only {proxy.dropped} datagrams"
+        assert bridge.proc.poll() is None
+    finally:
+        conn.close()
+        proxy.close()
