@@ -23,8 +23,8 @@
 use std::collections::{BTreeMap, VecDeque};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use mavlink::MavHeader;
 use mavlink::dialects::common::{MavMessage, MavSeverity};
+use mavlink::{MavHeader, Message};
 
 use crate::endpoint::Source;
 use crate::endpoint::{
@@ -90,6 +90,9 @@ pub struct GcsLinks {
     faults: Vec<FaultLog>,
     received: Vec<Received>,
     taps: Vec<Box<dyn Tap>>,
+    /// Where each (system, component) was last heard: endpoint index and time, at most
+    /// [`MAX_HEARD`] entries (the oldest go first).
+    heard: BTreeMap<(u8, u8), (usize, Duration)>,
     signing: GcsSigning,
     signing_store: Option<SigningStore>,
     /// When the last warning about rejected frames was logged (wall clock).
@@ -147,6 +150,7 @@ impl GcsLinks {
             gcs_seen: BTreeMap::new(),
             received: Vec::new(),
             taps: Vec::new(),
+            heard: BTreeMap::new(),
             signing: GcsSigning::default(),
             signing_store: None,
             rejection_warned: None,
@@ -262,6 +266,7 @@ impl GcsLinks {
             self.warn_rejections(unix_now, source, &why);
             return;
         }
+        self.note_heard(frame.system_id, frame.component_id, i, now);
         let for_us = match frame.target() {
             Some((sys, _)) => sys == self.system_id || sys == 0,
             None => true,
@@ -269,9 +274,11 @@ impl GcsLinks {
         let only_us = matches!(frame.target(), Some((sys, _)) if sys == self.system_id);
         if !only_us {
             self.stats.routed += 1;
+            let to = self.links_of(frame.target());
             let others = self.endpoints.iter_mut().zip(&mut self.faults);
             for (j, (e, fault)) in others.enumerate() {
                 if j != i
+                    && to.as_ref().is_none_or(|to| to.contains(&j))
                     && let Err(err) = e.send(&frame.bytes)
                 {
                     fault.note(&err);
@@ -302,7 +309,10 @@ impl GcsLinks {
                         return;
                     };
                     self.log(&ack);
-                    self.send_to_all(&ack);
+                    // The answer goes back where the command came from.
+                    if let Err(err) = self.endpoints[i].send(&ack) {
+                        self.faults[i].note(&err);
+                    }
                 }
             }
         }
@@ -345,15 +355,54 @@ impl GcsLinks {
             tap.sent(&header, msg, &bytes);
         }
         self.stats.sent += 1;
-        self.send_to_all(&bytes);
-    }
-
-    fn send_to_all(&mut self, bytes: &[u8]) {
-        for (e, fault) in self.endpoints.iter_mut().zip(&mut self.faults) {
-            if let Err(err) = e.send(bytes) {
+        let target = msg
+            .target_system_id()
+            .map(|sys| (sys, msg.target_component_id().unwrap_or(0)));
+        let to = self.links_of(target);
+        for (j, (e, fault)) in self.endpoints.iter_mut().zip(&mut self.faults).enumerate() {
+            if to.as_ref().is_none_or(|to| to.contains(&j))
+                && let Err(err) = e.send(&bytes)
+            {
                 fault.note(&err);
             }
         }
+    }
+
+    /// Remembers that (system, component) was heard on endpoint `i`.
+    fn note_heard(&mut self, system: u8, component: u8, i: usize, now: Duration) {
+        if self.heard.len() >= MAX_HEARD && !self.heard.contains_key(&(system, component)) {
+            let oldest = self
+                .heard
+                .iter()
+                .min_by_key(|(_, (_, at))| *at)
+                .map(|(k, _)| *k);
+            if let Some(k) = oldest {
+                self.heard.remove(&k);
+            }
+        }
+        self.heard.insert((system, component), (i, now));
+    }
+
+    /// The endpoints a message addressed to `target` goes to (MAVLink routing): where that
+    /// system and component was last heard (any component of it for component 0, or when the
+    /// component was never heard). `None`, every endpoint: no target, the broadcast system 0,
+    /// or a system never heard.
+    fn links_of(&self, target: Option<(u8, u8)>) -> Option<Vec<usize>> {
+        let (sys, comp) = target?;
+        if sys == 0 {
+            return None;
+        }
+        if comp != 0
+            && let Some((i, _)) = self.heard.get(&(sys, comp))
+        {
+            return Some(vec![*i]);
+        }
+        let links: Vec<usize> = self
+            .heard
+            .range((sys, 0)..=(sys, u8::MAX))
+            .map(|(_, (i, _))| *i)
+            .collect();
+        (!links.is_empty()).then_some(links)
     }
 
     /// Flushes the tlog.
@@ -492,6 +541,9 @@ pub fn link_event_text(spec: &EndpointSpec, event: &LinkEvent) -> (MavSeverity, 
 
 /// Rejected frames are reported in the log at most this often.
 const REJECTION_WARNING_EVERY: Duration = Duration::from_secs(10);
+
+/// Most (system, component) pairs the router remembers for routing by target.
+pub const MAX_HEARD: usize = 256;
 
 /// SETUP_SIGNING's message id.
 const SETUP_SIGNING_ID: u32 = 256;

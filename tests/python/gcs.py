@@ -69,13 +69,13 @@ def e7(deg):
 
 
 class Gcs:
-    """One pymavlink connection playing a ground station (sysid 255, compid 190).
+    """One pymavlink connection playing a ground station (sysid 255, compid 190 unless told).
 
     Listens on `self.port` from construction on: start the bridge sending there, then call
     `connect()`."""
 
-    def __init__(self):
-        self.m, self.port = udpin_any_port(source_system=255, source_component=190)
+    def __init__(self, system=255, component=190):
+        self.m, self.port = udpin_any_port(source_system=system, source_component=component)
         self.seen = []  # every message read, in order (type filters never drop anything)
         self._last_hb = 0.0
 
