@@ -459,6 +459,34 @@ pub fn pose_latency_us(n: usize) -> anyhow::Result<(f64, f64)> {
     Ok((median(&mut a), percentile(&mut b, 0.99)))
 }
 
+/// Options of a benchmark's serving bridge: default config, truth localization, on the floor
+/// at the origin; `udpin:127.0.0.1:0` if `udpin`, else no endpoint.
+fn truth_serve(
+    seed: u64,
+    speed: Speed,
+    udpin: bool,
+    state_dir: Option<std::path::PathBuf>,
+) -> anyhow::Result<SitlOptions> {
+    let mavlink = if udpin {
+        vec!["udpin:127.0.0.1:0".parse().map_err(anyhow::Error::msg)?]
+    } else {
+        Vec::new()
+    };
+    Ok(SitlOptions {
+        config: Config::default(),
+        seed,
+        speed,
+        mavlink,
+        tlog: None,
+        state_dir,
+        start: (0.0, 0.0, 0.0),
+        plan: None,
+        localization: crate::localization::LocalizationMode::Truth,
+        model: None,
+        zenoh: None,
+    })
+}
+
 /// A `blimp sim --serve`-like bridge on `udpin:127.0.0.1:0` in a thread, at real time.
 /// Returns its port, the stop flag and the thread.
 fn serve_in_thread() -> anyhow::Result<(
@@ -470,19 +498,7 @@ fn serve_in_thread() -> anyhow::Result<(
     let (tx, rx) = std::sync::mpsc::channel();
     let s = stop.clone();
     let handle = std::thread::spawn(move || -> anyhow::Result<()> {
-        let opts = SitlOptions {
-            config: Config::default(),
-            seed: 1,
-            speed: Speed::Factor(1.0),
-            mavlink: vec!["udpin:127.0.0.1:0".parse().map_err(anyhow::Error::msg)?],
-            tlog: None,
-            state_dir: None,
-            start: (0.0, 0.0, 0.0),
-            plan: None,
-            localization: crate::localization::LocalizationMode::Truth,
-            model: None,
-            zenoh: None,
-        };
+        let opts = truth_serve(1, Speed::Factor(1.0), true, None)?;
         let mut sitl = crate::sitl::Sitl::new(&opts)?;
         let port = sitl.gcs().endpoints()[0]
             .local_addr()

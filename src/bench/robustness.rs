@@ -15,8 +15,7 @@ use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use rand::{Rng, SeedableRng};
 
-use crate::config::Config;
-use crate::sitl::{CONTROL_RATE_HZ, Sitl, SitlOptions, Speed};
+use crate::sitl::{CONTROL_RATE_HZ, Sitl, Speed};
 
 /// One attack's figures.
 #[derive(Clone, Debug)]
@@ -86,19 +85,7 @@ pub fn attack(name: &'static str, seconds: f64, seed: u64) -> anyhow::Result<Att
     let s = stop.clone();
     let state_dir = state.path().to_path_buf();
     let bridge = std::thread::spawn(move || -> anyhow::Result<Vec<f64>> {
-        let opts = SitlOptions {
-            config: Config::default(),
-            seed,
-            speed: Speed::Factor(1.0),
-            mavlink: vec!["udpin:127.0.0.1:0".parse().map_err(anyhow::Error::msg)?],
-            tlog: None,
-            state_dir: Some(state_dir),
-            start: (0.0, 0.0, 0.0),
-            plan: None,
-            localization: crate::localization::LocalizationMode::Truth,
-            model: None,
-            zenoh: None,
-        };
+        let opts = super::truth_serve(seed, Speed::Factor(1.0), true, Some(state_dir))?;
         let mut sitl = Sitl::new(&opts)?;
         let port = sitl.gcs().endpoints()[0]
             .local_addr()
@@ -338,19 +325,7 @@ pub fn rss_kb() -> Option<u64> {
 /// end.
 pub fn memory_kb_per_hour(minutes: f64) -> anyhow::Result<f64> {
     let stop = Arc::new(AtomicBool::new(false));
-    let opts = SitlOptions {
-        config: Config::default(),
-        seed: 1,
-        speed: Speed::Max,
-        mavlink: Vec::new(),
-        tlog: None,
-        state_dir: None,
-        start: (0.0, 0.0, 0.0),
-        plan: None,
-        localization: crate::localization::LocalizationMode::Truth,
-        model: None,
-        zenoh: None,
-    };
+    let opts = super::truth_serve(1, Speed::Max, false, None)?;
     let mut sitl = Sitl::new(&opts)?;
     let ticks_per_min = 60.0 * CONTROL_RATE_HZ;
     let half = (minutes.max(2.0) / 2.0 * ticks_per_min) as usize;
