@@ -45,7 +45,7 @@ for t in "${targets[@]}"; do
   mkdir -p "$work" "artifacts/$t"
   echo "== $t: ${seconds}s"
   if ! cargo +nightly fuzz run -s "$sanitizer" "${features[@]}" "$t" "$work" "corpus/$t" -- \
-      -max_total_time="$seconds" -rss_limit_mb=2048 -max_len=4096 -print_final_stats=1 \
+      -max_total_time="$seconds" -rss_limit_mb=2048 -max_len=8192 -print_final_stats=1 \
       2>&1 | tail -n 25; then
     failed+=("$t")
   fi

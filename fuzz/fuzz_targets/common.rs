@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use link::frame::{FrameDecoder, encode};
 use mavlink::dialects::common::MavMessage;
-use mavlink::{MavHeader, Message, MavlinkVersion};
+use mavlink::{MavHeader, MavlinkVersion, Message};
 
 /// Reads the fuzz input front to back; every read past the end gives zeros.
 pub struct Bytes<'a> {

@@ -16,6 +16,8 @@ fuzz_target!(|data: &[u8]| {
         return;
     }
     if let Ok(config) = blimp::config::Config::load(Some(file.path())) {
-        config.validate().expect("a loaded configuration validates again");
+        config
+            .validate()
+            .expect("a loaded configuration validates again");
     }
 });

@@ -19,7 +19,11 @@ fuzz_target!(|data: &[u8]| {
         let (head, rest) = stream.split_at(n);
         stream = rest;
         decoder.push(head);
-        assert!(decoder.buffered() <= MAX_BUFFERED, "decoder holds {} bytes", decoder.buffered());
+        assert!(
+            decoder.buffered() <= MAX_BUFFERED,
+            "decoder holds {} bytes",
+            decoder.buffered()
+        );
         while let Some(frame) = decoder.next_frame() {
             check(&frame);
         }
@@ -29,7 +33,11 @@ fuzz_target!(|data: &[u8]| {
 });
 
 fn check(frame: &RawFrame) {
-    assert!(frame.bytes.len() <= MAX_FRAME_LEN, "frame of {} bytes", frame.bytes.len());
+    assert!(
+        frame.bytes.len() <= MAX_FRAME_LEN,
+        "frame of {} bytes",
+        frame.bytes.len()
+    );
     // Header fields parse the same from the bytes alone.
     let reparsed = RawFrame::from_bytes(frame.bytes.clone()).expect("a yielded frame re-parses");
     assert_eq!(&reparsed, frame);
@@ -40,10 +48,16 @@ fn check(frame: &RawFrame) {
     let wire = encode(header, &message);
     let mut again = FrameDecoder::new();
     again.push(&wire);
-    let frame2 = again.next_frame().expect("an encoded message decodes as a frame");
+    let frame2 = again
+        .next_frame()
+        .expect("an encoded message decodes as a frame");
     assert!(again.next_frame().is_none(), "one message gave two frames");
     let (header2, message2) = frame2.decode().expect("an encoded message decodes");
     assert_eq!(header.system_id, header2.system_id);
     assert_eq!(header.component_id, header2.component_id);
-    assert_eq!(wire, encode(header2, &message2), "re-encoding changed the message");
+    assert_eq!(
+        wire,
+        encode(header2, &message2),
+        "re-encoding changed the message"
+    );
 }

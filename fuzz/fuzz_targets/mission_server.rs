@@ -52,7 +52,10 @@ fuzz_target!(|data: &[u8]| {
         }
         assert!(events <= 8, "one input gave {events} events");
         if let Some(t) = server.poll_timeout() {
-            assert!(t <= now + Duration::from_secs(60), "timeout {t:?} far past {now:?}");
+            assert!(
+                t <= now + Duration::from_secs(60),
+                "timeout {t:?} far past {now:?}"
+            );
         }
     }
     for t in [MissionType::Mission, MissionType::Fence, MissionType::Rally] {

@@ -1,5 +1,6 @@
-//! `.plan` JSON and QGC WPL text. Never panics; a file that parses writes back (as `.plan` and
-//! as WPL) to text that parses again to the same plans.
+//! `.plan` JSON and QGC WPL text. Never panics; a file that parses and validates writes back
+//! as `.plan` to text that reads back to the same `.plan` (`to_qgc_json` may refuse a fence that
+//! does not validate: documented), and writes as WPL.
 
 #![no_main]
 
@@ -16,8 +17,12 @@ fuzz_target!(|data: &[u8]| {
     let Ok(plan) = PlanFile::parse(text) else {
         return;
     };
-    let _ = plan.validate();
-    let json = plan.to_qgc_json().expect("a parsed plan writes as .plan");
+    if plan.validate().is_err() {
+        let _ = plan.to_qgc_json();
+        let _ = plan.to_wpl();
+        return;
+    }
+    let json = plan.to_qgc_json().expect("a valid plan writes as .plan");
     let back = PlanFile::from_qgc_json(&json).expect("a written .plan reads back");
     assert_eq!(
         back.to_qgc_json().expect("writes again"),

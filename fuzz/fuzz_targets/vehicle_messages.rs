@@ -62,7 +62,10 @@ fuzz_target!(|data: &[u8]| {
                 last_input = input(&mut b);
                 let motors = v.step(now, &last_input);
                 for m in motors {
-                    assert!(m.is_finite() && (-1.0..=1.0).contains(&m), "motor command {m}");
+                    assert!(
+                        m.is_finite() && (-1.0..=1.0).contains(&m),
+                        "motor command {m}"
+                    );
                 }
             }
             _ => {

@@ -1,0 +1,16 @@
+//! Inputs the `plan_files` fuzz target (fuzz/) found, kept as regression tests.
+
+use missions::plan::PlanFile;
+
+/// fuzz `plan_files`, crash-ff53371e: a WPL file's home altitude written to `.plan` and read
+/// back came out one ULP different (serde_json parses floats with up to 1 ULP error unless its
+/// `float_roundtrip` feature is on), so writing the plan again changed the file.
+#[test]
+fn wpl_home_altitude_survives_a_plan_round_trip() {
+    let text = include_str!("data/fuzz_home_altitude.waypoints");
+    let plan = PlanFile::parse(text).expect("the fuzz input parses");
+    let json = plan.to_qgc_json().expect("writes as .plan");
+    let back = PlanFile::from_qgc_json(&json).expect("reads back");
+    assert_eq!(back.planned_home, plan.planned_home);
+    assert_eq!(back.to_qgc_json().expect("writes again"), json);
+}
