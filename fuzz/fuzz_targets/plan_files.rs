@@ -1,6 +1,6 @@
-//! `.plan` JSON and QGC WPL text. Never panics; a file that parses and validates writes back
-//! as `.plan` to text that reads back to the same `.plan` (`to_qgc_json` may refuse a fence that
-//! does not validate: documented), and writes as WPL.
+//! `.plan` JSON and QGC WPL text. Never panics; a file that parses writes as WPL, and as `.plan`
+//! to text that reads back to the same `.plan` (`to_qgc_json` may refuse a fence that is not
+//! whole polygons and circles, as documented, but only for a plan that does not validate).
 
 #![no_main]
 
@@ -17,17 +17,19 @@ fuzz_target!(|data: &[u8]| {
     let Ok(plan) = PlanFile::parse(text) else {
         return;
     };
-    if plan.validate().is_err() {
-        let _ = plan.to_qgc_json();
-        let _ = plan.to_wpl();
-        return;
-    }
-    let json = plan.to_qgc_json().expect("a valid plan writes as .plan");
+    let valid = plan.validate().is_ok();
+    let _ = plan.to_wpl();
+    let json = match plan.to_qgc_json() {
+        Ok(json) => json,
+        Err(e) => {
+            assert!(!valid, "a valid plan does not write as .plan: {e}");
+            return;
+        }
+    };
     let back = PlanFile::from_qgc_json(&json).expect("a written .plan reads back");
     assert_eq!(
         back.to_qgc_json().expect("writes again"),
         json,
         "a .plan round trip changed the plan"
     );
-    let _ = plan.to_wpl();
 });
