@@ -852,9 +852,17 @@ fn wpl_line(line: usize, l: &str) -> Result<(RawItem, f64, f64), PlanError> {
     for (k, p) in params.iter_mut().enumerate() {
         *p = float(4 + k)? as f32;
     }
-    let x = float(8)?;
-    let y = float(9)?;
-    let z = float(10)? as f32;
+    // Coordinates must be finite: `33.7e771000` parses as infinity, which a `.plan` cannot hold
+    // (JSON null) (found by fuzz/plan_files).
+    let finite = |i: usize| -> Result<f64, PlanError> {
+        float(i)?
+            .is_finite()
+            .then(|| float(i))
+            .unwrap_or_else(|| Err(bad(i, "a finite number")))
+    };
+    let x = finite(8)?;
+    let y = finite(9)?;
+    let z = finite(10)? as f32;
     let autocontinue = int(11, 1, "0 or 1")? == 1;
     // pymavlink reads a command-0 home line as NAV_WAYPOINT.
     let command = if seq == 0 && command == 0 {

@@ -14,3 +14,15 @@ fn wpl_home_altitude_survives_a_plan_round_trip() {
     assert_eq!(back.planned_home, plan.planned_home);
     assert_eq!(back.to_qgc_json().expect("writes again"), json);
 }
+
+/// fuzz `plan_files`, crash-71155506: a WPL home latitude of `33.7e771000` parsed as infinity,
+/// which the `.plan` export wrote as `null` and could not read back. WPL coordinates must now
+/// be finite; the error names the line and field.
+#[test]
+fn wpl_infinite_coordinate_is_an_error() {
+    let text = include_str!("data/fuzz_infinite_home.waypoints");
+    let err = PlanFile::parse(text).expect_err("an infinite latitude is refused");
+    let message = err.to_string();
+    assert!(message.contains("line 3, field 9"), "{message}");
+    assert!(message.contains("a finite number"), "{message}");
+}
