@@ -855,10 +855,12 @@ fn wpl_line(line: usize, l: &str) -> Result<(RawItem, f64, f64), PlanError> {
     // Coordinates must be finite: `33.7e771000` parses as infinity, which a `.plan` cannot hold
     // (JSON null) (found by fuzz/plan_files).
     let finite = |i: usize| -> Result<f64, PlanError> {
-        float(i)?
-            .is_finite()
-            .then(|| float(i))
-            .unwrap_or_else(|| Err(bad(i, "a finite number")))
+        let v = float(i)?;
+        if v.is_finite() {
+            Ok(v)
+        } else {
+            Err(bad(i, "a finite number"))
+        }
     };
     let x = finite(8)?;
     let y = finite(9)?;
