@@ -864,7 +864,11 @@ fn wpl_line(line: usize, l: &str) -> Result<(RawItem, f64, f64), PlanError> {
     };
     let x = finite(8)?;
     let y = finite(9)?;
+    // z is an f32 on the wire: 1e300 is finite as f64 but not as f32.
     let z = finite(10)? as f32;
+    if !z.is_finite() {
+        return Err(bad(10, "a number within f32 range"));
+    }
     let autocontinue = int(11, 1, "0 or 1")? == 1;
     // pymavlink reads a command-0 home line as NAV_WAYPOINT.
     let command = if seq == 0 && command == 0 {

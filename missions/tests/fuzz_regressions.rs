@@ -26,3 +26,14 @@ fn wpl_infinite_coordinate_is_an_error() {
     assert!(message.contains("line 3, field 9"), "{message}");
     assert!(message.contains("a finite number"), "{message}");
 }
+
+/// fuzz `plan_files`, crash-dbdc344b: a WPL home altitude of 4.4e84 is finite as f64 but
+/// infinite as the f32 the item holds, and exported as `null`. Now an error.
+#[test]
+fn wpl_altitude_past_f32_is_an_error() {
+    let text = include_str!("data/fuzz_huge_home_altitude.waypoints");
+    let err = PlanFile::parse(text).expect_err("an altitude past f32 is refused");
+    let message = err.to_string();
+    assert!(message.contains("line 3, field 11"), "{message}");
+    assert!(message.contains("f32 range"), "{message}");
+}
