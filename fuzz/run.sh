@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Builds every fuzz target and runs each for SECONDS (default 20) from its seed corpus.
 # Exits non-zero when a target crashes (the input is left in fuzz/artifacts/<target>/).
-# Skips (exit 0, with a message) when the nightly toolchain or cargo-fuzz is missing.
+# Skips (exit 0, with a message) when the nightly toolchain or cargo-fuzz is missing. The
+# random seed is fixed (FUZZ_SEED, default 1) so a CI run is repeatable; set another for a new search.
 #
 #   bash fuzz/run.sh [SECONDS] [TARGET...]
 #
@@ -45,7 +46,7 @@ for t in "${targets[@]}"; do
   mkdir -p "$work" "artifacts/$t"
   echo "== $t: ${seconds}s"
   if ! cargo +nightly fuzz run -s "$sanitizer" "${features[@]}" "$t" "$work" "corpus/$t" -- \
-      -max_total_time="$seconds" -rss_limit_mb=2048 -max_len=8192 -print_final_stats=1 \
+      -max_total_time="$seconds" -seed="${FUZZ_SEED:-1}" -rss_limit_mb=2048 -max_len=8192 -print_final_stats=1 \
       2>&1 | tail -n 25; then
     failed+=("$t")
   fi

@@ -98,6 +98,14 @@ pub enum PlanError {
         /// The missing id.
         target: f32,
     },
+    /// A WPL `DO_JUMP` to an item the file does not have.
+    #[error("line {line}: DO_JUMP to item {target}, which the file does not have")]
+    WplJumpTarget {
+        /// Line number, from 1.
+        line: usize,
+        /// The target item (WPL numbering, home = 0).
+        target: f32,
+    },
     /// More items than a plan can hold (65535).
     #[error("{section} has {count} items, more than a MAVLink plan can hold")]
     TooManyItems {
@@ -691,6 +699,7 @@ impl PlanFile {
         }
         let mut planned_home = None;
         let mut mission = Vec::new();
+        let mut jumps: Vec<(usize, usize)> = Vec::new();
         for (expected, (line, l)) in lines.enumerate() {
             let (mut item, raw_x, raw_y) = wpl_line(line, l)?;
             let expected = seq_of(expected, "mission")?;
@@ -714,8 +723,19 @@ impl PlanFile {
                     return Err(PlanError::WplJumpToHome { line });
                 }
                 item.params[0] -= 1.0;
+                jumps.push((line, mission.len()));
             }
             mission.push(item);
+        }
+        // Every jump lands on an item of the file (the .plan it exports must read back).
+        for (line, i) in jumps {
+            let target = mission[i].params[0];
+            if !(target >= 0.0 && target.fract() == 0.0 && (target as usize) < mission.len()) {
+                return Err(PlanError::WplJumpTarget {
+                    line,
+                    target: target + 1.0,
+                });
+            }
         }
         Ok(Self {
             mission,

@@ -38,14 +38,13 @@ fn wpl_altitude_past_f32_is_an_error() {
     assert!(message.contains("f32 range"), "{message}");
 }
 
-/// fuzz `plan_files`, crash-e8a1a542 (open): a WPL `DO_JUMP` to seq 21 in a 9-line file reads,
-/// but the `.plan` it exports does not (`DoJumpTarget { path: "mission.items[6]", target: 21 }`):
-/// the WPL reader accepts a jump to a missing item that the `.plan` reader refuses. Not fixed in
-/// the fuzzing session (found at its end); un-ignore once the readers agree.
+/// A WPL `DO_JUMP` past the end of the file is refused when read (it was read, and its .plan
+/// export was then refused on reading; found by fuzz/plan_files).
 #[test]
-#[ignore = "open finding: WPL accepts a DO_JUMP past the end that .plan refuses"]
 fn wpl_jump_past_the_end_survives_a_plan_round_trip() {
     let text = include_str!("data/fuzz_wpl_jump_past_end.waypoints");
+    let err = PlanFile::parse(text).expect_err("a jump to a missing item is refused");
+    assert!(err.to_string().contains("DO_JUMP to item"), "{err}");
     if let Ok(plan) = PlanFile::parse(text) {
         let json = plan.to_qgc_json().expect("writes as .plan");
         PlanFile::from_qgc_json(&json).expect("the written .plan reads back");
