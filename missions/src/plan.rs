@@ -98,6 +98,14 @@ pub enum PlanError {
         /// The missing id.
         target: f32,
     },
+    /// A WPL `DO_JUMP` to an item the file does not have.
+    #[error("line {line}: DO_JUMP to item {target}, which the file does not have")]
+    WplJumpTarget {
+        /// Line number, from 1.
+        line: usize,
+        /// The target item (WPL numbering, home = 0).
+        target: f32,
+    },
     /// More items than a plan can hold (65535).
     #[error("{section} has {count} items, more than a MAVLink plan can hold")]
     TooManyItems {
@@ -691,6 +699,7 @@ impl PlanFile {
         }
         let mut planned_home = None;
         let mut mission = Vec::new();
+        let mut jumps: Vec<(usize, usize)> = Vec::new();
         for (expected, (line, l)) in lines.enumerate() {
             let (mut item, raw_x, raw_y) = wpl_line(line, l)?;
             let expected = seq_of(expected, "mission")?;
@@ -714,8 +723,19 @@ impl PlanFile {
                     return Err(PlanError::WplJumpToHome { line });
                 }
                 item.params[0] -= 1.0;
+                jumps.push((line, mission.len()));
             }
             mission.push(item);
+        }
+        // Every jump lands on an item of the file (the .plan it exports must read back).
+        for (line, i) in jumps {
+            let target = mission[i].params[0];
+            if !(target >= 0.0 && target.fract() == 0.0 && (target as usize) < mission.len()) {
+                return Err(PlanError::WplJumpTarget {
+                    line,
+                    target: target + 1.0,
+                });
+            }
         }
         Ok(Self {
             mission,
@@ -852,9 +872,23 @@ fn wpl_line(line: usize, l: &str) -> Result<(RawItem, f64, f64), PlanError> {
     for (k, p) in params.iter_mut().enumerate() {
         *p = float(4 + k)? as f32;
     }
-    let x = float(8)?;
-    let y = float(9)?;
-    let z = float(10)? as f32;
+    // Coordinates must be finite: `33.7e771000` parses as infinity, which a `.plan` cannot hold
+    // (JSON null) (found by fuzz/plan_files).
+    let finite = |i: usize| -> Result<f64, PlanError> {
+        let v = float(i)?;
+        if v.is_finite() {
+            Ok(v)
+        } else {
+            Err(bad(i, "a finite number"))
+        }
+    };
+    let x = finite(8)?;
+    let y = finite(9)?;
+    // z is an f32 on the wire: 1e300 is finite as f64 but not as f32.
+    let z = finite(10)? as f32;
+    if !z.is_finite() {
+        return Err(bad(10, "a number within f32 range"));
+    }
     let autocontinue = int(11, 1, "0 or 1")? == 1;
     // pymavlink reads a command-0 home line as NAV_WAYPOINT.
     let command = if seq == 0 && command == 0 {
