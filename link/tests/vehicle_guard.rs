@@ -2,30 +2,15 @@
 //! until the state directory has them, the parameter list streamed (not multiplied), HEARTBEAT
 //! that cannot be silenced, and one validator for every target.
 
+mod support;
+
 use std::time::Duration;
+use support::{GCS, command, drain, ready_input};
 
 use link::vehicle::params::Settings;
-use link::vehicle::{PersistRequest, StepInput, Vehicle, VehicleConfig, VehicleEvent};
-use mavlink::MavHeader;
+use link::vehicle::{PersistRequest, Vehicle, VehicleConfig, VehicleEvent};
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem, StoredPlan};
-
-const GCS: MavHeader = MavHeader {
-    system_id: 255,
-    component_id: 190,
-    sequence: 0,
-};
-
-fn ready_input() -> StepInput {
-    StepInput {
-        pose: autopilot::PoseEstimate::default(),
-        pose_valid: true,
-        laser_range_m: Some(0.0),
-        laser_limits_m: Some((0.04, 4.0)),
-        gondola_online: true,
-        ..Default::default()
-    }
-}
 
 fn vehicle() -> Vehicle {
     let mut v = Vehicle::new(VehicleConfig::default(), Settings::default());
@@ -35,10 +20,6 @@ fn vehicle() -> Vehicle {
     v
 }
 
-fn drain(v: &mut Vehicle) -> Vec<MavMessage> {
-    std::iter::from_fn(|| v.poll_transmit()).collect()
-}
-
 fn persist_tokens(v: &mut Vehicle) -> Vec<(u64, PersistRequest)> {
     std::iter::from_fn(|| v.poll_event())
         .filter_map(|e| match e {
@@ -46,22 +27,6 @@ fn persist_tokens(v: &mut Vehicle) -> Vec<(u64, PersistRequest)> {
             _ => None,
         })
         .collect()
-}
-
-fn command(cmd: MavCmd, p: [f32; 7]) -> MavMessage {
-    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-        param1: p[0],
-        param2: p[1],
-        param3: p[2],
-        param4: p[3],
-        param5: p[4],
-        param6: p[5],
-        param7: p[6],
-        command: cmd,
-        target_system: 1,
-        target_component: 1,
-        confirmation: 0,
-    })
 }
 
 fn ack_of(out: &[MavMessage], cmd: MavCmd) -> Option<MavResult> {

@@ -1,54 +1,20 @@
 //! Where ground stations rely on PX4's behaviour: TIMESYNC answered, SYS_STATUS's pre-arm bit
 //! true exactly when arming would succeed, MISSION_CLEAR_ALL in flight holds where the blimp is.
 
+mod support;
+
 use std::time::Duration;
+use support::{GCS, command, drain, ready_input};
 
 use link::vehicle::params::Settings;
 use link::vehicle::{StepInput, Vehicle, VehicleConfig};
-use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem, StoredPlan};
-
-const GCS: MavHeader = MavHeader {
-    system_id: 255,
-    component_id: 190,
-    sequence: 0,
-};
-
-fn ready() -> StepInput {
-    StepInput {
-        pose_valid: true,
-        laser_range_m: Some(0.0),
-        laser_limits_m: Some((0.04, 4.0)),
-        gondola_online: true,
-        ..Default::default()
-    }
-}
-
-fn drain(v: &mut Vehicle) -> Vec<MavMessage> {
-    std::iter::from_fn(|| v.poll_transmit()).collect()
-}
-
-fn command(cmd: MavCmd, p: [f32; 7]) -> MavMessage {
-    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-        param1: p[0],
-        param2: p[1],
-        param3: p[2],
-        param4: p[3],
-        param5: p[4],
-        param6: p[5],
-        param7: p[6],
-        command: cmd,
-        target_system: 1,
-        target_component: 1,
-        confirmation: 0,
-    })
-}
 
 #[test]
 fn timesync_is_answered_with_our_clock_and_the_echo() {
     let mut v = Vehicle::new(VehicleConfig::default(), Settings::default());
-    v.step(Duration::from_millis(1500), &ready());
+    v.step(Duration::from_millis(1500), &ready_input());
     drain(&mut v);
     v.handle_message(
         Duration::from_millis(1500),
@@ -101,10 +67,10 @@ fn prearm_healthy(v: &mut Vehicle, at_s: u64, input: &StepInput) -> bool {
 #[test]
 fn the_prearm_bit_is_healthy_exactly_when_arming_would_succeed() {
     let mut v = Vehicle::new(VehicleConfig::default(), Settings::default());
-    assert!(prearm_healthy(&mut v, 1, &ready()));
+    assert!(prearm_healthy(&mut v, 1, &ready_input()));
     let silent = StepInput {
         gondola_online: false,
-        ..ready()
+        ..ready_input()
     };
     assert!(!prearm_healthy(&mut v, 2, &silent));
     // And arming says the same.
@@ -117,7 +83,7 @@ fn the_prearm_bit_is_healthy_exactly_when_arming_would_succeed() {
         ),
     );
     assert!(!v.autopilot().armed());
-    assert!(prearm_healthy(&mut v, 3, &ready()));
+    assert!(prearm_healthy(&mut v, 3, &ready_input()));
 }
 
 #[test]
@@ -141,10 +107,10 @@ fn clearing_the_mission_in_flight_holds_where_the_blimp_is() {
         .collect();
     v.load_plan(MissionType::Mission, StoredPlan::new(items))
         .expect("plan");
-    v.step(Duration::ZERO, &ready());
+    v.step(Duration::ZERO, &ready_input());
     v.arm_and_start().expect("start");
     // In the air, half-way.
-    let mut flying = ready();
+    let mut flying = ready_input();
     flying.pose.position_ned_m = [0.5, 0.5, -1.5];
     v.step(Duration::from_secs(10), &flying);
     assert_eq!(v.mode().name(), "Mission");
