@@ -15,8 +15,9 @@ use link::router::GcsLinks;
 use link::store::StateDir;
 use link::store::writer::StateWriter;
 use link::tlog::TlogWriter;
-use link::vehicle::{CameraHealth, StepInput, Vehicle, VehicleEvent, params};
+use link::vehicle::{CameraHealth, ImuSample, StepInput, Vehicle, VehicleEvent, params};
 use mavlink::MavHeader;
+use mavlink::dialects::common::MavMessage;
 use missions::MissionType;
 
 use crate::config::Config;
@@ -243,9 +244,33 @@ impl Bridge {
     /// and dropped here with a debug line.
     pub fn handle_gondola_frame(&mut self, now: Duration, frame: &RawFrame) {
         match frame.decode() {
-            Ok((header, msg)) => self.client.handle_message(now, &header, &msg),
+            Ok((header, msg)) => {
+                self.client.handle_message(now, &header, &msg);
+                if let MavMessage::SCALED_IMU(imu) = &msg {
+                    self.imu_sample(now, imu.time_boot_ms);
+                }
+            }
             Err(e) => tracing::debug!("gondola link: undecodable frame: {e}"),
         }
+    }
+
+    /// ATTITUDE at the IMU's rate: the vehicle decides whether this sample is due.
+    fn imu_sample(&mut self, now: Duration, time_boot_ms: u32) {
+        let (roll_rad, pitch_rad) = self.client.tilt_rad().unwrap_or((0.0, 0.0));
+        let gyro = self.client.gyro().unwrap_or_default();
+        self.vehicle.imu_sample(
+            now,
+            &ImuSample {
+                time_boot_ms,
+                roll_rad,
+                pitch_rad,
+                roll_rate_radps: gyro.p_radps,
+                pitch_rate_radps: gyro.q_radps,
+                yaw_rate_radps: gyro.r_radps,
+            },
+        );
+        // Out now rather than with the next control step.
+        self.gcs.flush_vehicle(&mut self.vehicle);
     }
 
     /// One control period: the fix (if any) and the laser height into the estimator, ground

@@ -9,7 +9,7 @@ use autopilot::Mode;
 use mavlink::dialects::common::*;
 use missions::MissionType;
 
-use super::modes::{ModeRequest, VehicleMode, from_px4};
+use super::modes::{ModeRequest, VehicleMode, from_do_set_mode};
 use super::telemetry::ids;
 use super::{Vehicle, VehicleEvent};
 
@@ -129,7 +129,20 @@ impl Vehicle {
                 if base & MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() as u32 == 0 {
                     return Err(Refuse::Unsupported);
                 }
-                match from_px4(p[1] as u8, p[2] as u8) {
+                match from_do_set_mode(p[1], p[2]) {
+                    None => Err(Refuse::Unsupported),
+                    Some(ModeRequest::Takeoff) => self.takeoff(None),
+                    Some(ModeRequest::Mode(m)) => self.change_mode(m),
+                }
+            }
+            MavCmd::MAV_CMD_DO_SET_STANDARD_MODE => {
+                let n = p[0];
+                if !(n.is_finite() && n.fract() == 0.0 && (0.0..=255.0).contains(&n)) {
+                    return Err(Refuse::Invalid(format!(
+                        "standard mode {n} is not a number"
+                    )));
+                }
+                match VehicleMode::from_standard_mode(n as u8) {
                     None => Err(Refuse::Unsupported),
                     Some(ModeRequest::Takeoff) => self.takeoff(None),
                     Some(ModeRequest::Mode(m)) => self.change_mode(m),
@@ -179,6 +192,7 @@ impl Vehicle {
                 self.manual = false;
                 self.guided_streaming = false;
                 self.autopilot.set_guided_target(target, yaw);
+                self.takeoff_target_ned_m = None;
                 self.mode_changed();
                 Ok(())
             }
@@ -272,6 +286,11 @@ impl Vehicle {
         let p = pose.position_ned_m;
         self.autopilot
             .set_guided_target([p[0], p[1], -h], Some(pose.yaw_rad));
+        self.takeoff_target_ned_m = Some([p[0], p[1], -h]);
+        self.text(
+            MavSeverity::MAV_SEVERITY_INFO,
+            format!("Takeoff to {h:.2} m"),
+        );
         self.mode_changed();
         Ok(())
     }
@@ -280,6 +299,7 @@ impl Vehicle {
         let pose = self.last_input.pose;
         let armed = self.autopilot.armed();
         match mode {
+            VehicleMode::Takeoff => return self.takeoff(None),
             VehicleMode::Manual => {
                 self.manual = true;
             }
@@ -296,6 +316,7 @@ impl Vehicle {
                 self.manual = false;
             }
         }
+        self.takeoff_target_ned_m = None;
         self.text(
             MavSeverity::MAV_SEVERITY_INFO,
             format!("Mode {}", mode.name()),

@@ -88,6 +88,42 @@ pub struct StepInput {
     pub localization_latency_ms: Option<f32>,
 }
 
+/// One inertial sample from the gondola (its SCALED_IMU): ATTITUDE goes out with these, at
+/// the IMU's rate, between control steps.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ImuSample {
+    /// The gondola's timestamp of the sample, ms since its boot: ATTITUDE is paced on these, so
+    /// samples that arrive together (a serial burst, one simulator step) still count apart.
+    pub time_boot_ms: u32,
+    /// Roll from the accelerometer's gravity direction, rad.
+    pub roll_rad: f64,
+    /// Pitch, rad.
+    pub pitch_rad: f64,
+    /// Gyro roll rate, rad/s.
+    pub roll_rate_radps: f64,
+    /// Gyro pitch rate, rad/s.
+    pub pitch_rate_radps: f64,
+    /// Gyro yaw rate, rad/s (carries the heading forward from the last control step).
+    pub yaw_rate_radps: f64,
+}
+
+/// IMU samples older than this (arrival time) hand ATTITUDE back to the control step.
+pub const IMU_STALE: Duration = Duration::from_millis(250);
+
+/// Paces ATTITUDE on the IMU's own clock.
+#[derive(Clone, Copy, Debug)]
+struct ImuPacer {
+    last_sample_ms: u32,
+    /// The samples' clock, ms, unwrapped (gaps over 1 s and jumps back restart the phase).
+    clock_ms: f64,
+    /// Sample period, ms (moving average; 0 until two samples were seen).
+    period_ms: f64,
+    /// When the next ATTITUDE is due on `clock_ms`.
+    next_due_ms: f64,
+    /// Arrival of the last sample.
+    last_at: Duration,
+}
+
 /// The camera as the localization pipeline sees it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum CameraHealth {
@@ -170,6 +206,9 @@ pub const PARAM_STREAM_BURST: usize = 8;
 /// [`Vehicle::shed_messages`]) until the driver drains [`Vehicle::poll_transmit`].
 pub const OUTBOX_LIMIT: usize = 2048;
 
+/// A takeoff has reached its height when within this of it, m.
+pub const TAKEOFF_REACHED_M: f64 = 0.1;
+
 #[derive(Clone, Copy, Debug)]
 struct ParamStream {
     next_index: u16,
@@ -212,6 +251,13 @@ pub struct Vehicle {
     pending_before_command: usize,
     fence: Option<missions::Geofence>,
     fence_breached: bool,
+    /// Where a takeoff climbs to (NED, m) while the vehicle reports AUTO_TAKEOFF; cleared when
+    /// it gets there (then Hold, as PX4 loiters after a takeoff) or anything else takes over.
+    takeoff_target_ned_m: Option<[f64; 3]>,
+    /// ATTITUDE on IMU samples, once they arrive.
+    imu: Option<ImuPacer>,
+    /// The last control step's time.
+    last_step_at: Duration,
     durability: durable::Durability,
     param_stream: Option<ParamStream>,
     shed_messages: u64,
@@ -267,6 +313,9 @@ impl Vehicle {
             pending_before_command: 0,
             fence: None,
             fence_breached: false,
+            takeoff_target_ned_m: None,
+            imu: None,
+            last_step_at: Duration::ZERO,
             durability,
             param_stream: None,
             shed_messages: 0,
@@ -300,6 +349,8 @@ impl Vehicle {
     pub fn mode(&self) -> VehicleMode {
         if self.manual {
             VehicleMode::Manual
+        } else if self.takeoff_target_ned_m.is_some() && self.autopilot.mode() == Mode::Guided {
+            VehicleMode::Takeoff
         } else {
             VehicleMode::Auto(self.autopilot.mode())
         }
@@ -416,6 +467,23 @@ impl Vehicle {
                 ];
                 let xy = Some((c.frame as u8, c.x, c.y));
                 self.handle_command(now, from, c.command, params, xy, 0);
+            }
+            // The legacy message (pymavlink's SET_MODE, MAVProxy on some links): answered as
+            // PX4 and ArduPilot do, with the COMMAND_ACK of MAV_CMD_DO_SET_MODE. The custom
+            // mode word goes whole into param2 (exact in an f32: a PX4 word has 16
+            // significant bits, a Blimp mode number fewer).
+            #[allow(deprecated)] // superseded, still sent: pymavlink's set_mode on some paths
+            MavMessage::SET_MODE(m) => {
+                let params = [
+                    f32::from(m.base_mode.bits()),
+                    m.custom_mode as f32,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                ];
+                self.handle_command(now, from, MavCmd::MAV_CMD_DO_SET_MODE, params, None, 0);
             }
             // Streamed at a paced rate from handle_timeout, as PX4 does; a repeated request
             // restarts the stream instead of adding another.
@@ -552,8 +620,15 @@ impl Vehicle {
         }
         self.now = self.now.max(now);
         self.last_input = *input;
+        self.last_step_at = now;
         self.handle_timeout(now);
         self.failsafes(now, input);
+        if self.imu.is_some() && !self.imu_driven(now) {
+            // The IMU went quiet: ATTITUDE comes with the control step again.
+            self.imu = None;
+            self.schedule
+                .set_fastest(ids::ATTITUDE, telemetry::FASTEST_INTERVAL);
+        }
 
         let controls = if self.manual {
             self.manual_controls(now)
@@ -566,8 +641,109 @@ impl Vehicle {
             self.last_output = out;
             c
         };
+        self.takeoff_progress(input);
         self.telemetry(now, input);
         controls
+    }
+
+    /// An IMU sample from the gondola: ATTITUDE goes out with it when due (at the requested
+    /// interval, no faster than the samples come), roll and pitch from the sample, the heading
+    /// from the last control step carried forward by the gyro. Collect the message with
+    /// [`Vehicle::poll_transmit`].
+    pub fn imu_sample(&mut self, now: Duration, sample: &ImuSample) {
+        self.now = self.now.max(now);
+        let t = sample.time_boot_ms;
+        let mut p = self.imu.unwrap_or(ImuPacer {
+            last_sample_ms: t,
+            clock_ms: 0.0,
+            period_ms: 0.0,
+            next_due_ms: 0.0,
+            last_at: now,
+        });
+        let dt = t.wrapping_sub(p.last_sample_ms);
+        if (1..=1000).contains(&dt) {
+            let dt = f64::from(dt);
+            p.clock_ms += dt;
+            p.period_ms = if p.period_ms == 0.0 {
+                dt
+            } else {
+                0.9 * p.period_ms + 0.1 * dt
+            };
+        } else if dt != 0 {
+            // A gap, or the gondola restarted: a new phase.
+            p.clock_ms += p.period_ms.max(1.0);
+            p.next_due_ms = p.clock_ms;
+        }
+        p.last_sample_ms = t;
+        p.last_at = now;
+        self.imu = Some(p);
+        if p.period_ms == 0.0 {
+            return;
+        }
+        // The limit follows the IMU's period (kept within 5 ms .. the control period; moved
+        // only when it changes by more than 2 %, so GET_MESSAGE_INTERVAL is steady).
+        let period = Duration::from_secs_f64(p.period_ms / 1e3)
+            .clamp(Duration::from_millis(5), telemetry::FASTEST_INTERVAL);
+        let fastest = self.schedule.fastest(ids::ATTITUDE).unwrap_or(period);
+        if (period.as_secs_f64() - fastest.as_secs_f64()).abs() > 0.02 * fastest.as_secs_f64() {
+            self.schedule.set_fastest(ids::ATTITUDE, period);
+        }
+        let Some(interval) = self.schedule.interval(ids::ATTITUDE) else {
+            return;
+        };
+        let interval_ms = interval.as_secs_f64() * 1e3;
+        let mut p = p;
+        if p.next_due_ms + interval_ms < p.clock_ms {
+            p.next_due_ms = p.clock_ms; // after a gap: no burst
+        }
+        if p.clock_ms + p.period_ms / 2.0 < p.next_due_ms {
+            self.imu = Some(p);
+            return;
+        }
+        p.next_due_ms += interval_ms;
+        self.imu = Some(p);
+        let pose = self.last_input.pose;
+        let since_step = now
+            .saturating_sub(self.last_step_at)
+            .as_secs_f64()
+            .min(0.25);
+        let yaw = autopilot::wrap_pi(pose.yaw_rad + sample.yaw_rate_radps * since_step);
+        self.outbox.push_back(MavMessage::ATTITUDE(ATTITUDE_DATA {
+            time_boot_ms: self.time_boot_ms(),
+            roll: sample.roll_rad as f32,
+            pitch: sample.pitch_rad as f32,
+            yaw: yaw as f32,
+            rollspeed: sample.roll_rate_radps as f32,
+            pitchspeed: sample.pitch_rate_radps as f32,
+            yawspeed: sample.yaw_rate_radps as f32,
+        }));
+    }
+
+    /// ATTITUDE goes out with IMU samples (they arrive, and the last is fresh).
+    fn imu_driven(&self, now: Duration) -> bool {
+        self.imu
+            .is_some_and(|p| p.period_ms > 0.0 && now.saturating_sub(p.last_at) <= IMU_STALE)
+    }
+
+    /// A takeoff ends at its height (within [`TAKEOFF_REACHED_M`]): Hold there. Anything that
+    /// took the vehicle out of guided flight ended it already.
+    fn takeoff_progress(&mut self, input: &StepInput) {
+        let Some(target) = self.takeoff_target_ned_m else {
+            return;
+        };
+        if self.manual || self.autopilot.mode() != Mode::Guided || !self.autopilot.armed() {
+            self.takeoff_target_ned_m = None;
+            return;
+        }
+        if (input.pose.position_ned_m[2] - target[2]).abs() <= TAKEOFF_REACHED_M {
+            self.takeoff_target_ned_m = None;
+            let _ = self.autopilot.set_mode(Mode::Hold, &input.pose);
+            self.text(
+                MavSeverity::MAV_SEVERITY_INFO,
+                format!("Takeoff complete at {:.2} m: Hold", -target[2]),
+            );
+            self.mode_changed();
+        }
     }
 
     fn manual_controls(&mut self, now: Duration) -> [f32; 4] {
@@ -724,9 +900,19 @@ impl Vehicle {
                     reason,
                     ..
                 } => {
+                    let why = match reason {
+                        missions::TransferFailure::Rejected {
+                            seq: Some(seq),
+                            result,
+                        } => format!("refused at item {seq}: {result:?}"),
+                        missions::TransferFailure::Rejected { seq: None, result } => {
+                            format!("refused: {result:?}")
+                        }
+                        other => format!("{other:?}"),
+                    };
                     self.text(
                         MavSeverity::MAV_SEVERITY_WARNING,
-                        format!("{mission_type:?} transfer failed: {reason:?}"),
+                        format!("{mission_type:?} transfer failed: {why}"),
                     );
                 }
                 #[allow(unreachable_patterns)]
@@ -1068,7 +1254,7 @@ impl Vehicle {
                     vz,
                 }));
         }
-        if self.schedule.take_due(ids::ATTITUDE, now) {
+        if !self.imu_driven(now) && self.schedule.take_due(ids::ATTITUDE, now) {
             self.outbox.push_back(MavMessage::ATTITUDE(ATTITUDE_DATA {
                 time_boot_ms: t,
                 roll: input.roll_rad as f32,
@@ -1154,7 +1340,7 @@ impl Vehicle {
         match self.mode() {
             VehicleMode::Manual => base |= MavModeFlag::MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
             VehicleMode::Auto(Mode::Guided) => base |= MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED,
-            VehicleMode::Auto(_) => {
+            VehicleMode::Auto(_) | VehicleMode::Takeoff => {
                 base |= MavModeFlag::MAV_MODE_FLAG_AUTO_ENABLED
                     | MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED
             }
@@ -1219,8 +1405,15 @@ impl Vehicle {
             | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
             | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
             | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_BATTERY
+            | MavSysStatusSensor::MAV_SYS_STATUS_GEOFENCE
             | MavSysStatusSensor::MAV_SYS_STATUS_PREARM_CHECK;
         let mut health = present;
+        // The geofence is always on (the room's walls and ceiling, GF_MAX_HGT, and the
+        // uploaded fence if any); unhealthy while the uploaded fence is breached. Without the
+        // bit MAVProxy reports a "fence breach" at connect.
+        if self.fence_breached {
+            health.remove(MavSysStatusSensor::MAV_SYS_STATUS_GEOFENCE);
+        }
         // What MAVSDK's `is_armable` and QGC's "Ready To Fly" read: healthy exactly when
         // arming would succeed.
         if self.arming_refusal().is_some() {
@@ -1265,6 +1458,8 @@ impl Vehicle {
             MavLandedState::MAV_LANDED_STATE_ON_GROUND
         } else if self.mode() == VehicleMode::Auto(Mode::Land) {
             MavLandedState::MAV_LANDED_STATE_LANDING
+        } else if self.mode() == VehicleMode::Takeoff {
+            MavLandedState::MAV_LANDED_STATE_TAKEOFF
         } else {
             MavLandedState::MAV_LANDED_STATE_IN_AIR
         };
@@ -1327,6 +1522,7 @@ fn standard_mode(n: u8) -> MavStandardMode {
         5 => MavStandardMode::MAV_STANDARD_MODE_SAFE_RECOVERY,
         6 => MavStandardMode::MAV_STANDARD_MODE_MISSION,
         7 => MavStandardMode::MAV_STANDARD_MODE_LAND,
+        8 => MavStandardMode::MAV_STANDARD_MODE_TAKEOFF,
         _ => MavStandardMode::MAV_STANDARD_MODE_NON_STANDARD,
     }
 }

@@ -94,6 +94,7 @@ impl Vehicle {
         let was = self.mode();
         self.manual = false;
         self.autopilot.set_guided_target(ned_m, yaw_rad);
+        self.takeoff_target_ned_m = None;
         self.guided_setpoint_at = Some(now);
         self.guided_streaming = true;
         if was != self.mode() {

@@ -41,16 +41,28 @@ pub mod ids {
 #[derive(Clone, Copy, Debug)]
 struct Entry {
     default: Option<Duration>,
+    /// As asked for (default or MAV_CMD_SET_MESSAGE_INTERVAL); produced at
+    /// [`Entry::effective`].
     interval: Option<Duration>,
     next: Duration,
     /// The longest interval a request may set (HEARTBEAT: 1 s, and it cannot be turned off).
     slowest: Option<Duration>,
+    /// The shortest interval it can be produced at (a request for more is granted this).
+    fastest: Duration,
 }
 
-/// The shortest interval any message is streamed at: the control period (30 Hz). Telemetry is
-/// produced once per control step, so a faster request is granted at this rate and
-/// MAV_CMD_GET_MESSAGE_INTERVAL says so.
+/// The shortest interval a message is streamed at unless [`Schedule::set_fastest`] says
+/// otherwise: the control period (30 Hz). Telemetry is produced once per control step, so a
+/// faster request is granted at this rate and MAV_CMD_GET_MESSAGE_INTERVAL says so. ATTITUDE
+/// goes out with the gondola's IMU samples where there are any: its limit is their period.
 pub const FASTEST_INTERVAL: Duration = Duration::from_nanos(33_333_333);
+
+impl Entry {
+    /// The interval it goes out at: as asked for, but no faster than it can be produced.
+    fn effective(&self) -> Option<Duration> {
+        self.interval.map(|i| i.max(self.fastest))
+    }
+}
 
 /// Why MAV_CMD_SET_MESSAGE_INTERVAL was refused.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
@@ -93,6 +105,7 @@ impl Schedule {
                     interval: every,
                     next: Duration::ZERO,
                     slowest: (id == ids::HEARTBEAT).then_some(Duration::from_secs(1)),
+                    fastest: FASTEST_INTERVAL,
                 },
             );
         };
@@ -118,7 +131,7 @@ impl Schedule {
         let Some(e) = self.entries.get_mut(&id) else {
             return false;
         };
-        let Some(interval) = e.interval else {
+        let Some(interval) = e.effective() else {
             return false;
         };
         // A slightly early update (jitter of the caller's loop) still counts as on time; the
@@ -144,13 +157,28 @@ impl Schedule {
     pub fn next_due(&self) -> Option<Duration> {
         self.entries
             .values()
-            .filter(|e| e.interval.is_some())
+            .filter(|e| e.effective().is_some())
             .map(|e| e.next)
             .min()
     }
 
+    /// Sets the shortest interval `id` can be produced at (ATTITUDE: the IMU's sample period
+    /// once samples arrive, the control period again when they stop). The requested interval
+    /// is kept; it goes out no faster than this, and GET_MESSAGE_INTERVAL says so.
+    pub fn set_fastest(&mut self, id: u32, fastest: Duration) {
+        if let Some(e) = self.entries.get_mut(&id) {
+            e.fastest = fastest;
+        }
+    }
+
+    /// The shortest interval `id` can be produced at now (`None` if unknown).
+    pub fn fastest(&self, id: u32) -> Option<Duration> {
+        self.entries.get(&id).map(|e| e.fastest)
+    }
+
     /// MAV_CMD_SET_MESSAGE_INTERVAL: `interval_us` -1 disables, 0 restores the default,
-    /// otherwise the interval in microseconds, raised to [`FASTEST_INTERVAL`]. Returns the
+    /// otherwise the interval in microseconds, raised to the message's fastest (see
+    /// [`Schedule::set_fastest`]; [`FASTEST_INTERVAL`] unless set). Returns the
     /// interval granted (`None`: disabled). HEARTBEAT cannot be disabled or set slower than
     /// 1 s.
     pub fn set_interval(
@@ -166,7 +194,7 @@ impl Schedule {
         let interval = match interval_us {
             -1 => None,
             0 => e.default,
-            us if us > 0 => Some(Duration::from_micros(us as u64).max(FASTEST_INTERVAL)),
+            us if us > 0 => Some(Duration::from_micros(us as u64)),
             us => return Err(IntervalError::Invalid(us)),
         };
         if let Some(slowest) = e.slowest
@@ -179,12 +207,13 @@ impl Schedule {
         }
         e.interval = interval;
         e.next = now;
-        Ok(interval)
+        Ok(e.effective())
     }
 
-    /// The current interval of `id` (MAV_CMD_GET_MESSAGE_INTERVAL), `None` if disabled/unknown.
+    /// The interval `id` goes out at (MAV_CMD_GET_MESSAGE_INTERVAL), `None` if
+    /// disabled/unknown.
     pub fn interval(&self, id: u32) -> Option<Duration> {
-        self.entries.get(&id).and_then(|e| e.interval)
+        self.entries.get(&id).and_then(|e| e.effective())
     }
 
     /// Forces `id` to be sent at the next opportunity (on change, e.g. MISSION_CURRENT).
@@ -243,6 +272,32 @@ mod tests {
         assert_eq!(
             s.set_interval(9999, 1000, Duration::ZERO),
             Err(IntervalError::Unknown(9999))
+        );
+    }
+
+    #[test]
+    fn a_faster_source_raises_the_limit_and_the_request_is_kept() {
+        let mut s = Schedule::new(FASTEST_INTERVAL);
+        let imu = Duration::from_millis(20);
+        // 100 Hz asked before the IMU is heard: the control rate.
+        assert_eq!(
+            s.set_interval(ids::ATTITUDE, 10_000, Duration::ZERO),
+            Ok(Some(FASTEST_INTERVAL))
+        );
+        s.set_fastest(ids::ATTITUDE, imu);
+        assert_eq!(s.interval(ids::ATTITUDE), Some(imu));
+        // The IMU goes quiet: back to the control rate, and the request returns with it.
+        s.set_fastest(ids::ATTITUDE, FASTEST_INTERVAL);
+        assert_eq!(s.interval(ids::ATTITUDE), Some(FASTEST_INTERVAL));
+        s.set_fastest(ids::ATTITUDE, imu);
+        assert_eq!(
+            s.set_interval(ids::ATTITUDE, 25_000, Duration::ZERO),
+            Ok(Some(Duration::from_millis(25)))
+        );
+        // Others keep the control-rate limit.
+        assert_eq!(
+            s.set_interval(ids::LOCAL_POSITION_NED, 20_000, Duration::ZERO),
+            Ok(Some(FASTEST_INTERVAL))
         );
     }
 }
