@@ -5,7 +5,7 @@ use std::time::Duration;
 use link::frame::{RawFrame, encode};
 use link::router::unsupported_command_ack;
 use link::vehicle::params::Settings;
-use link::vehicle::{CameraHealth, StepInput, Vehicle, VehicleConfig, VehicleEvent};
+use link::vehicle::{CameraHealth, ImuSample, StepInput, Vehicle, VehicleConfig, VehicleEvent};
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem, StoredPlan};
@@ -423,13 +423,101 @@ fn request_message_answers_after_the_ack() {
             _ => None,
         })
         .collect();
-    assert_eq!(modes.len(), 6);
+    // Manual, Takeoff, Hold, Mission, Guided, Return, Land.
+    assert_eq!(modes.len(), 7);
     assert!(
         modes
             .iter()
             .enumerate()
-            .all(|(i, m)| usize::from(m.mode_index) == i + 1 && usize::from(m.number_modes) == 6)
+            .all(|(i, m)| usize::from(m.mode_index) == i + 1 && usize::from(m.number_modes) == 7)
     );
+}
+
+/// 10 s of 50 Hz IMU samples arriving two or one at a time with the 30 Hz control step (as the
+/// simulator delivers them), ATTITUDE at `interval_us`: how many went out, and what
+/// GET_MESSAGE_INTERVAL said.
+fn attitude_on_imu(interval_us: f32) -> (usize, Option<i32>) {
+    let mut v = vehicle();
+    let set = |v: &mut Vehicle, id: f32, us: f32| {
+        v.handle_message(
+            Duration::ZERO,
+            &GCS,
+            &command(
+                MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                [id, us, 0.0, 0.0, 0.0, 0.0, 0.0],
+                0,
+            ),
+        );
+    };
+    set(&mut v, 30.0, interval_us);
+    let mut attitudes = 0;
+    let mut sample_ms = 0u32;
+    for step in 1..=300u64 {
+        let now = Duration::from_micros(step * 33_333);
+        while u64::from(sample_ms) * 1000 <= now.as_micros() as u64 {
+            v.imu_sample(
+                now,
+                &ImuSample {
+                    time_boot_ms: 5_000 + sample_ms,
+                    roll_rad: 0.01,
+                    ..Default::default()
+                },
+            );
+            sample_ms += 20;
+        }
+        v.step(now, &ready_input());
+        attitudes += drain(&mut v)
+            .iter()
+            .filter(|m| matches!(m, MavMessage::ATTITUDE(_)))
+            .count();
+    }
+    v.handle_message(
+        Duration::from_secs(10),
+        &GCS,
+        &command(
+            MavCmd::MAV_CMD_GET_MESSAGE_INTERVAL,
+            [30.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            0,
+        ),
+    );
+    let said = drain(&mut v).into_iter().find_map(|m| match m {
+        MavMessage::MESSAGE_INTERVAL(mi) if mi.message_id == 30 => Some(mi.interval_us),
+        _ => None,
+    });
+    (attitudes, said)
+}
+
+#[test]
+fn attitude_goes_out_at_the_imu_rate_paced_on_sample_time() {
+    // 10 s: 50 Hz is 500 samples (one or two per control step).
+    let (n, said) = attitude_on_imu(20_000.0);
+    assert!((495..=501).contains(&n), "{n} ATTITUDE at 50 Hz");
+    assert_eq!(said, Some(20_000));
+    // Faster than the IMU: granted at its rate.
+    let (n, said) = attitude_on_imu(5_000.0);
+    assert!((495..=501).contains(&n), "{n}");
+    assert_eq!(said, Some(20_000));
+    // Between: 40 Hz out of 50 Hz samples.
+    let (n, said) = attitude_on_imu(25_000.0);
+    assert!((390..=405).contains(&n), "{n} ATTITUDE at 40 Hz");
+    assert_eq!(said, Some(25_000));
+    // 30 Hz, the default rate.
+    let (n, _) = attitude_on_imu(33_333.0);
+    assert!((292..=305).contains(&n), "{n} ATTITUDE at 30 Hz");
+}
+
+#[test]
+fn without_imu_samples_attitude_comes_with_the_control_step() {
+    let mut v = vehicle();
+    let mut n = 0;
+    for step in 1..=300u64 {
+        v.step(Duration::from_micros(step * 33_333), &ready_input());
+        n += drain(&mut v)
+            .iter()
+            .filter(|m| matches!(m, MavMessage::ATTITUDE(_)))
+            .count();
+    }
+    assert!((295..=301).contains(&n), "{n}");
 }
 
 #[test]
