@@ -11,7 +11,7 @@ use link::vehicle::VehicleEvent;
 use missions::{MissionType, RawItem, StoredPlan};
 
 use crate::report::{FlightLog, FlightReport, Keep, PAPER, lap_times, table_ii};
-use crate::sitl::{Pacer, Sitl, SitlOptions};
+use crate::sitl::{Pacer, Sitl, SitlOptions, Speed};
 
 const NAV_WAYPOINT: u16 = 16;
 const NAV_LAND: u16 = 21;
@@ -150,6 +150,7 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
     let mut last_refusal = String::new();
     let mut lap = 0u32;
     while !stop.load(Ordering::Relaxed) {
+        sitl.set_peer_clock_scale(pacer.recent(sitl.now()));
         sitl.tick();
         let now = sitl.now();
         if !started {
@@ -241,6 +242,9 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
     if stop.load(Ordering::Relaxed) && !landed && failure.is_none() {
         failure = Some("interrupted".into());
     }
+    if let Some(speed) = pacer.achieved(sitl.now()) {
+        say(sitl.now(), &speed_line(opts.sitl.speed, speed));
+    }
     sitl.finish();
     sitl.log.finish()?;
     let success = completed && failure.is_none();
@@ -267,6 +271,22 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
     Ok(report)
 }
 
+/// "simulated time ran at 2.31x the wall clock (asked 4x; every control step waits for its
+/// camera fix)".
+fn speed_line(asked: Speed, achieved: f64) -> String {
+    match asked {
+        Speed::Factor(f) if achieved < 0.95 * f => format!(
+            "simulated time ran at {achieved:.2}x the wall clock (asked {f}x: every control step waits for its camera fix)"
+        ),
+        Speed::Factor(f) => {
+            format!("simulated time ran at {achieved:.2}x the wall clock (asked {f}x)")
+        }
+        Speed::Max => format!(
+            "simulated time ran at {achieved:.2}x the wall clock (as fast as the CPU allows)"
+        ),
+    }
+}
+
 /// `blimp sim --serve`: the simulated vehicle stays up, disarmed, until a GCS flies it; runs
 /// until `stop`. The flight log streams to `flight_csv` if given; nothing of it stays in
 /// memory (memory stays flat however long it serves).
@@ -279,9 +299,26 @@ pub fn serve(
     let mut sitl = Sitl::new(opts)?;
     sitl.log = FlightLog::new(flight_csv, Keep::Nothing)?;
     let pacer = Pacer::new(opts.speed, sitl.now());
+    let mut said_speed = Instant::now();
     while !stop.load(Ordering::Relaxed) {
+        let recent = pacer.recent(sitl.now());
+        sitl.set_peer_clock_scale(recent);
         sitl.tick();
         let now = sitl.now();
+        // A machine too slow for the asked speed slows the simulation (every step waits for
+        // its camera fix): say so, at most every 30 s.
+        if let Speed::Factor(f) = opts.speed
+            && progress
+            && recent < 0.9 * f
+            && said_speed.elapsed() >= Duration::from_secs(30)
+        {
+            said_speed = Instant::now();
+            println!(
+                "[{:7.2} s] {}",
+                now.as_secs_f64(),
+                speed_line(opts.speed, recent)
+            );
+        }
         for ev in std::mem::take(&mut sitl.events) {
             if progress {
                 match ev {

@@ -486,8 +486,10 @@ impl FlightReport {
         );
         let _ = writeln!(
             s,
-            "- flight time {:.1} s simulated, {:.1} s wall clock",
-            self.flight_time_s, self.wall_time_s
+            "- flight time {:.1} s simulated, {:.1} s wall clock ({:.2}x; every control step waits for its camera fix, so a slow machine slows the simulation, never the camera)",
+            self.flight_time_s,
+            self.wall_time_s,
+            self.flight_time_s / self.wall_time_s.max(1e-9)
         );
         let laps: Vec<String> = self
             .lap_times_s

@@ -181,6 +181,12 @@ impl Sitl {
         self.faults = faults;
     }
 
+    /// Tells the vehicle how fast simulated time runs against the ground stations' wall clock
+    /// (see [`link::vehicle::Vehicle::set_peer_clock_scale`]).
+    pub fn set_peer_clock_scale(&mut self, sim_per_wall: f64) {
+        self.bridge.vehicle_mut().set_peer_clock_scale(sim_per_wall);
+    }
+
     /// One control period (1/30 s of simulated time). Cannot fail: see [`Bridge::step`].
     pub fn tick(&mut self) {
         self.tick += 1;
@@ -245,11 +251,16 @@ impl Sitl {
     }
 }
 
-/// Paces a loop on simulated time.
+/// Paces a loop on simulated time. The loop is lock-step: each control step waits for its
+/// camera fix (render + CNN), so a machine too slow for the asked speed slows the simulation
+/// down instead of blinding the blimp; [`Pacer::achieved`] says how fast it really ran.
 pub struct Pacer {
     speed: Speed,
     start_wall: Instant,
     start_sim: Duration,
+    /// The achieved speed over the last second or so: (wall, sim) at the window's start, and
+    /// the last full window's speed.
+    window: std::cell::Cell<(Instant, Duration, Option<f64>)>,
 }
 
 impl Pacer {
@@ -259,7 +270,30 @@ impl Pacer {
             speed,
             start_wall: Instant::now(),
             start_sim: sim_now,
+            window: std::cell::Cell::new((Instant::now(), sim_now, None)),
         }
+    }
+
+    /// Simulated seconds per wall-clock second since the start (`None` before any time passed).
+    pub fn achieved(&self, sim_now: Duration) -> Option<f64> {
+        let wall = self.start_wall.elapsed().as_secs_f64();
+        (wall > 0.0).then(|| sim_now.saturating_sub(self.start_sim).as_secs_f64() / wall)
+    }
+
+    /// Simulated seconds per wall-clock second over the last second of wall time (the asked
+    /// speed until a second has passed; at `--speed max` what the machine gives).
+    pub fn recent(&self, sim_now: Duration) -> f64 {
+        let (t0, s0, last) = self.window.get();
+        let wall = t0.elapsed().as_secs_f64();
+        if wall >= 1.0 {
+            let speed = sim_now.saturating_sub(s0).as_secs_f64() / wall;
+            self.window.set((Instant::now(), sim_now, Some(speed)));
+            return speed;
+        }
+        last.unwrap_or(match self.speed {
+            Speed::Factor(f) => f,
+            Speed::Max => 1.0,
+        })
     }
 
     /// Waits until the wall clock catches up with `sim_now` (returns at once at max speed, or

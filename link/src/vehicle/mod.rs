@@ -258,6 +258,9 @@ pub struct Vehicle {
     imu: Option<ImuPacer>,
     /// The last control step's time.
     last_step_at: Duration,
+    /// Simulated seconds per wall-clock second of the peers (see
+    /// [`Vehicle::set_peer_clock_scale`]); 1 on real hardware.
+    peer_clock_scale: f64,
     durability: durable::Durability,
     param_stream: Option<ParamStream>,
     shed_messages: u64,
@@ -316,6 +319,7 @@ impl Vehicle {
             takeoff_target_ned_m: None,
             imu: None,
             last_step_at: Duration::ZERO,
+            peer_clock_scale: 1.0,
             durability,
             param_stream: None,
             shed_messages: 0,
@@ -646,6 +650,20 @@ impl Vehicle {
         controls
     }
 
+    /// How many of the vehicle's seconds pass per second of its peers' (ground stations,
+    /// setpoint streams, sticks) clock: 1 on real hardware, the achieved simulation speed in
+    /// the simulator, whose vehicle runs on simulated time while the ground stations run on
+    /// the wall clock. The timeouts that judge a peer's silence (GCS_TIMEOUT, the guided
+    /// setpoint timeout, MANUAL_CONTROL's 0.5 s) are stretched by it, so a 1 Hz heartbeat is
+    /// not "lost" at `--speed 5`. Values outside 0.01..=1000 (and NaN) are clamped there.
+    pub fn set_peer_clock_scale(&mut self, sim_per_wall: f64) {
+        self.peer_clock_scale = if sim_per_wall.is_nan() {
+            1.0
+        } else {
+            sim_per_wall.clamp(0.01, 1000.0)
+        };
+    }
+
     /// An IMU sample from the gondola: ATTITUDE goes out with it when due (at the requested
     /// interval, no faster than the samples come), roll and pitch from the sample, the heading
     /// from the last control step carried forward by the gyro. Collect the message with
@@ -752,7 +770,7 @@ impl Vehicle {
         }
         let input = self
             .manual_input
-            .filter(|m| now.saturating_sub(m.at) < Duration::from_millis(500));
+            .filter(|m| now.saturating_sub(m.at).as_secs_f64() < 0.5 * self.peer_clock_scale);
         let Some(m) = input else { return [0.0; 4] };
         let mixer = &self.settings.autopilot.mixer;
         let max_fwd = mixer.left.max_forward_n + mixer.right.max_forward_n;
@@ -1021,7 +1039,8 @@ impl Vehicle {
         // flight); in auto only with FS_GCS_AUTO.
         let last_gcs = self.gcs_heartbeats.values().max().copied();
         if let Some(last) = last_gcs {
-            let lost = now.saturating_sub(last).as_secs_f64() > fs.gcs_timeout_s;
+            let lost =
+                now.saturating_sub(last).as_secs_f64() > fs.gcs_timeout_s * self.peer_clock_scale;
             let acts_in_mode = match self.mode() {
                 VehicleMode::Auto(Mode::Land | Mode::Return) => false,
                 VehicleMode::Auto(Mode::Auto) => fs.gcs_in_auto,
@@ -1063,7 +1082,7 @@ impl Vehicle {
         if self.guided_streaming
             && self.mode() == VehicleMode::Auto(Mode::Guided)
             && let Some(at) = self.guided_setpoint_at
-            && now.saturating_sub(at).as_secs_f64() > fs.setpoint_timeout_s
+            && now.saturating_sub(at).as_secs_f64() > fs.setpoint_timeout_s * self.peer_clock_scale
         {
             self.guided_streaming = false;
             self.text(
