@@ -436,6 +436,7 @@ fn request_message_answers_after_the_ack() {
 /// 10 s of 50 Hz IMU samples arriving two or one at a time with the 30 Hz control step (as the
 /// simulator delivers them), ATTITUDE at `interval_us`: how many went out, and what
 /// GET_MESSAGE_INTERVAL said.
+#[allow(deprecated)] // GET_MESSAGE_INTERVAL: superseded, still what ground stations send
 fn attitude_on_imu(interval_us: f32) -> (usize, Option<i32>) {
     let mut v = vehicle();
     let set = |v: &mut Vehicle, id: f32, us: f32| {

@@ -710,7 +710,6 @@ impl Vehicle {
             return;
         };
         let interval_ms = interval.as_secs_f64() * 1e3;
-        let mut p = p;
         if p.next_due_ms + interval_ms < p.clock_ms {
             p.next_due_ms = p.clock_ms; // after a gap: no burst
         }
