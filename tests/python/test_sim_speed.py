@@ -66,7 +66,8 @@ def test_a_wall_clock_heartbeat_is_not_lost_at_five_times_speed(serve):
     texts = g.statustexts(mark)
     assert not any("GCS link lost" in t for t in texts), texts
     # Silence is still noticed, on the wall clock: 6.5 s without a heartbeat (32 s simulated)
-    # is more than GCS_TIMEOUT's 5 s.
+    # is more than GCS_TIMEOUT's 5 s. The last heartbeat went up to 1 s before the silence
+    # began, so it is noticed 4-5 s in; on simulated time it would be 1 s in.
     lost = None
     t0 = time.time()
     while time.time() - t0 < 6.5 and lost is None:
@@ -74,4 +75,4 @@ def test_a_wall_clock_heartbeat_is_not_lost_at_five_times_speed(serve):
         if m is not None and m.get_type() == "STATUSTEXT" and "GCS link lost" in m.text:
             lost = time.time() - t0
     assert lost is not None, "6.5 s of silence went unnoticed"
-    assert lost > 4.0, f"lost after {lost:.1f} s of wall clock: the timeout ran on simulated time"
+    assert lost > 3.0, f"lost after {lost:.1f} s of wall clock: the timeout ran on simulated time"
