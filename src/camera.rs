@@ -70,8 +70,9 @@ pub struct Frame {
     pub image: RgbImage,
 }
 
-/// Counts of frames and of the glitches seen in them.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+/// Counts of frames and of the glitches seen in them (also the `glitches` object of `blimp
+/// fly`'s report.json).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct GlitchStats {
     /// Frames delivered.
     pub frames: u64,

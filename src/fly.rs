@@ -89,7 +89,7 @@ pub struct FlyReport {
     /// Frame capture to pose used by the controller (and published), ms.
     pub latency_ms: Stat,
     /// Glitches detected in the camera stream.
-    pub glitches: GlitchStatsReport,
+    pub glitches: GlitchStats,
     /// Time armed, s.
     pub armed_s: f64,
     /// Estimates paired with a motion-capture pose.
@@ -100,33 +100,6 @@ pub struct FlyReport {
     pub table_ii: Option<TableII>,
     /// Why the camera stopped, if it did.
     pub camera_error: Option<String>,
-}
-
-/// [`GlitchStats`] for the JSON report.
-#[derive(Clone, Copy, Debug, Serialize)]
-pub struct GlitchStatsReport {
-    /// Frames delivered.
-    pub frames: u64,
-    /// Frozen frames.
-    pub frozen: u64,
-    /// Torn or rolled frames.
-    pub torn: u64,
-    /// Colour-banded frames.
-    pub banded: u64,
-    /// Undecodable frames dropped.
-    pub corrupt: u64,
-}
-
-impl From<GlitchStats> for GlitchStatsReport {
-    fn from(g: GlitchStats) -> Self {
-        Self {
-            frames: g.frames,
-            frozen: g.frozen,
-            torn: g.torn,
-            banded: g.banded,
-            corrupt: g.corrupt,
-        }
-    }
 }
 
 /// One camera frame through the CNN.
@@ -462,7 +435,7 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         localization_rate_hz: n_fixes as f64 / duration_s.max(1e-9),
         inference_ms: inference_ms.stat(),
         latency_ms: latency_ms.stat(),
-        glitches: glitches.into(),
+        glitches,
         armed_s: armed_ticks as f64 / CONTROL_RATE_HZ,
         truth_paired: paired,
         truth_unpaired: unpaired,

@@ -240,7 +240,7 @@ struct GondolaArgs {
     /// The link: serial:DEVICE:BAUD, udpin:HOST:PORT or udpout:HOST:PORT.
     #[arg(long)]
     link: EndpointSpec,
-    /// Seed.
+    /// Seed of the emulator's random draws (the plant's wind gusts, the laser's noise).
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// MAVLink 2 signing key file (64 hex characters), the same as the bridge's: frames sent
