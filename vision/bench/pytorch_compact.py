@@ -3,7 +3,7 @@
 `cargo run --release -p vision --example bench_cnn`, so the two can be compared side by side.
 
     pip install torch torchvision            # PyPI; the CPU build is enough
-    python3 vision/bench/pytorch_compact.py --threads 2 [--vgg16]
+    python3 vision/bench/pytorch_compact.py --threads 2 [--shipped] [--vgg16] [--nets shipped,vgg16]
 
 Prints one JSON line per measurement (median milliseconds), in the same shape as the Rust
 example. The network is `vision::Compact` exactly: six 3x3 stride-2 pad-1 convolutions
@@ -41,6 +41,36 @@ class Compact(nn.Module):
         if self.hidden is not None:
             x = torch.relu(self.hidden(x))
         return self.head(x)
+
+
+class Vgg16Features(nn.Module):
+    """torchvision's VGG-16 (cfg "D") with a Linear(25088, 4) classifier, without torchvision."""
+
+    def __init__(self):
+        super().__init__()
+        layers, cin = [], 3
+        for v in (64, 64, 0, 128, 128, 0, 256, 256, 256, 0, 512, 512, 512, 0, 512, 512, 512, 0):
+            if v == 0:
+                layers.append(nn.MaxPool2d(2, 2))
+            else:
+                layers += [nn.Conv2d(cin, v, 3, padding=1), nn.ReLU(inplace=True)]
+                cin = v
+        self.features = nn.Sequential(*layers)
+        self.avgpool = nn.AdaptiveAvgPool2d((7, 7))
+        self.classifier = nn.Linear(25088, 4)
+
+    def forward(self, x):
+        return self.classifier(torch.flatten(self.avgpool(self.features(x)), 1))
+
+
+def vgg16_4():
+    try:
+        import torchvision
+    except ImportError:
+        return Vgg16Features()
+    vgg = torchvision.models.vgg16(weights=None)
+    vgg.classifier = nn.Linear(25088, 4)
+    return vgg
 
 
 def timed(fn, warmup, iters):
@@ -94,25 +124,27 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--vgg16", action="store_true", help="also time torchvision's VGG-16 (Linear(25088, 4) head)")
     ap.add_argument("--shipped", action="store_true", help="also time the architecture of models/compact.safetensors")
+    ap.add_argument("--nets", default=None,
+                    help="comma-separated subset of compact,shipped,vgg16 to time (overrides the flags above)")
     a = ap.parse_args()
+    nets = set(a.nets.split(",")) if a.nets else {"compact"} | ({"shipped"} if a.shipped else set()) | ({"vgg16"} if a.vgg16 else set())
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     common = {"framework": f"pytorch {torch.__version__}", "threads": torch.get_num_threads()}
-    net = Compact()
-    print(json.dumps({**common, "net": "compact", "what": "inference batch 1", "timing": bench_inference(net, 1, 10, 100)}))
-    print(json.dumps({**common, "net": "compact", "what": "inference batch 16", "timing": bench_inference(net, 16, 2, 10)}))
-    print(json.dumps({**common, "net": "compact", "what": "train step batch 16", "timing": bench_train(net, 16, 2, 10)}))
-    if a.shipped:
+    if "compact" in nets:
+        net = Compact()
+        print(json.dumps({**common, "net": "compact", "what": "inference batch 1", "timing": bench_inference(net, 1, 10, 100)}))
+        print(json.dumps({**common, "net": "compact", "what": "inference batch 16", "timing": bench_inference(net, 16, 2, 10)}))
+        print(json.dumps({**common, "net": "compact", "what": "train step batch 16", "timing": bench_train(net, 16, 2, 10)}))
+    if "shipped" in nets:
         net = Compact(widths=(16, 32, 64, 64, 64, 128, 128, 128), input_hw=(128, 128), hidden=256,
                       strides=(2, 2, 2, 1, 2, 1, 2, 1))
         hw = (128, 128)
         print(json.dumps({**common, "net": "shipped", "what": "inference batch 1", "timing": bench_inference(net, 1, 10, 100, hw)}))
         print(json.dumps({**common, "net": "shipped", "what": "inference batch 16", "timing": bench_inference(net, 16, 2, 10, hw)}))
         print(json.dumps({**common, "net": "shipped", "what": "train step batch 16", "timing": bench_train(net, 16, 2, 10, hw)}))
-    if a.vgg16:
-        import torchvision
-        vgg = torchvision.models.vgg16(weights=None)
-        vgg.classifier = nn.Linear(25088, 4)
+    if "vgg16" in nets:
+        vgg = vgg16_4()
         print(json.dumps({**common, "net": "vgg16", "what": "inference batch 1", "timing": bench_inference(vgg, 1, 1, 5)}))
         print(json.dumps({**common, "net": "vgg16", "what": "train step batch 2", "timing": bench_train(vgg, 2, 1, 2)}))
 

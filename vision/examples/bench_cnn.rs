@@ -1,7 +1,7 @@
 //! Times the networks on random inputs (what `blimp bench cnn` reports).
 //!
 //! ```text
-//! RAYON_NUM_THREADS=2 cargo run --release -p vision --example bench_cnn -- [compact|shipped|vgg16|all] [--no-candle]
+//! RAYON_NUM_THREADS=2 cargo run --release -p vision --example bench_cnn -- [compact|shipped|vgg16|all] [--no-candle] [--only infer1|infer16|train]...
 //! ```
 //! Prints one JSON line per measurement.
 
@@ -10,6 +10,17 @@ use vision::{
     Architecture, CompactConfig, ConvBackend, LocNet, ModelSpec, Vgg16Config, bench_inference,
     bench_train_step,
 };
+
+/// Which measurements to run: `--only infer1|infer16|train` (repeatable); all by default.
+fn wanted(what: &str) -> bool {
+    let args: Vec<String> = std::env::args().collect();
+    let only: Vec<&str> = args
+        .windows(2)
+        .filter(|w| w[0] == "--only")
+        .map(|w| w[1].as_str())
+        .collect();
+    only.is_empty() || only.contains(&what)
+}
 
 fn bench_compact(
     name: &str,
@@ -28,21 +39,27 @@ fn bench_compact(
         )?;
         net.set_backend(backend);
         let backend = format!("{backend:?}");
-        let inf = bench_inference(&net, 1, 10, 100)?;
-        println!(
-            "{}",
-            serde_json::json!({"net": name, "backend": backend, "threads": threads, "what": "inference batch 1", "timing": inf})
-        );
-        let inf16 = bench_inference(&net, 16, 2, 10)?;
-        println!(
-            "{}",
-            serde_json::json!({"net": name, "backend": backend, "threads": threads, "what": "inference batch 16", "timing": inf16})
-        );
-        let tr = bench_train_step(&net, 16, 2, 10)?;
-        println!(
-            "{}",
-            serde_json::json!({"net": name, "backend": backend, "threads": threads, "what": "train step batch 16", "timing": tr})
-        );
+        if wanted("infer1") {
+            let inf = bench_inference(&net, 1, 10, 100)?;
+            println!(
+                "{}",
+                serde_json::json!({"net": name, "backend": backend, "threads": threads, "what": "inference batch 1", "timing": inf})
+            );
+        }
+        if wanted("infer16") {
+            let inf16 = bench_inference(&net, 16, 2, 10)?;
+            println!(
+                "{}",
+                serde_json::json!({"net": name, "backend": backend, "threads": threads, "what": "inference batch 16", "timing": inf16})
+            );
+        }
+        if wanted("train") {
+            let tr = bench_train_step(&net, 16, 2, 10)?;
+            println!(
+                "{}",
+                serde_json::json!({"net": name, "backend": backend, "threads": threads, "what": "train step batch 16", "timing": tr})
+            );
+        }
     }
     Ok(())
 }
@@ -52,7 +69,9 @@ fn main() -> vision::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let which = args
         .iter()
-        .find(|a| !a.starts_with("--"))
+        .enumerate()
+        .find(|(i, a)| !a.starts_with("--") && (*i == 0 || args[i - 1] != "--only"))
+        .map(|(_, a)| a)
         .map_or("compact", String::as_str)
         .to_string();
     let with_candle = !args.iter().any(|a| a == "--no-candle");
@@ -88,12 +107,14 @@ fn main() -> vision::Result<()> {
                 0,
             )?;
             net.set_backend(backend);
-            let inf = bench_inference(&net, 1, 1, 5)?;
-            println!(
-                "{}",
-                serde_json::json!({"net": "vgg16", "backend": format!("{backend:?}"), "threads": threads, "what": "inference batch 1", "timing": inf})
-            );
-            if backend == ConvBackend::Fast {
+            if wanted("infer1") {
+                let inf = bench_inference(&net, 1, 1, 5)?;
+                println!(
+                    "{}",
+                    serde_json::json!({"net": "vgg16", "backend": format!("{backend:?}"), "threads": threads, "what": "inference batch 1", "timing": inf})
+                );
+            }
+            if backend == ConvBackend::Fast && wanted("train") {
                 let tr = bench_train_step(&net, 2, 1, 2)?;
                 println!(
                     "{}",

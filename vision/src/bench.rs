@@ -78,12 +78,12 @@ pub fn bench_inference(
 ) -> Result<InferenceTiming> {
     let xs = random_input(net, batch, 1)?;
     for _ in 0..warmup {
-        net.forward(&xs)?.to_vec2::<f32>()?;
+        net.infer(&xs)?.to_vec2::<f32>()?;
     }
     let mut t = Vec::with_capacity(iters);
     for _ in 0..iters.max(1) {
         let t0 = Instant::now();
-        net.forward(&xs)?.to_vec2::<f32>()?; // to_vec2 synchronises non-CPU devices
+        net.infer(&xs)?.to_vec2::<f32>()?; // to_vec2 synchronises non-CPU devices
         t.push(t0.elapsed().as_secs_f64() * 1e3);
     }
     let mean_ms = t.iter().sum::<f64>() / t.len() as f64;

@@ -191,7 +191,7 @@ fn predict_timed(
         let images: Vec<_> = loaded.iter().map(|s| s.image.clone()).collect();
         let xs = net.preprocess(&images)?;
         let t = Instant::now();
-        let raw = net.forward(&xs)?;
+        let raw = net.infer(&xs)?;
         let rows = raw.to_vec2::<f32>()?;
         model_secs += t.elapsed().as_secs_f64();
         let poses = outputs_to_poses(&raw)?;

@@ -43,12 +43,21 @@ use candle_core::{
 use rayon::prelude::*;
 use std::cell::RefCell;
 
+mod infer;
 mod stack;
+pub(crate) use infer::{InferConv, InferLayer, conv_chain_relu, linear};
 pub use stack::{StackConv, conv_stack_nhwc};
 
 /// Target size (in f32s) of one im2col tile buffer: about 1 MB, so a tile and its slice of the
 /// kernel stay in L2.
 const TILE_FLOATS: usize = 1 << 18;
+
+/// Largest output map (pixels per image) whose backward pass runs over the whole batch at once
+/// (`ConvBwd::run_batched`): 8x8.
+const BATCHED_BWD_MAX_PIXELS: usize = 64;
+
+/// Largest im2col of a whole batch (f32s) for that path: 16 MB.
+const BATCHED_BWD_MAX_FLOATS: usize = 1 << 22;
 
 /// Convolution settings for [`conv2d_nhwc`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -103,12 +112,12 @@ impl Geom {
 
 /// A 4-D strided view `[B, H, W, C]` over a slice.
 #[derive(Debug, Clone, Copy)]
-struct View {
-    off: usize,
-    sb: usize,
-    sh: usize,
-    sw: usize,
-    sc: usize,
+pub(crate) struct View {
+    pub(crate) off: usize,
+    pub(crate) sb: usize,
+    pub(crate) sh: usize,
+    pub(crate) sw: usize,
+    pub(crate) sc: usize,
 }
 
 impl View {
@@ -174,6 +183,29 @@ fn matmul(
     rhs_rs: usize,
     rhs_cs: usize,
 ) {
+    matmul_with(
+        m, n, k, dst, dst_rs, accumulate, lhs, lhs_rs, lhs_cs, rhs, rhs_rs, rhs_cs, false,
+    );
+}
+
+/// [`matmul`], split across rayon's threads by `gemm` itself when `parallel` (and the product
+/// is large enough for `gemm` to bother).
+#[allow(clippy::too_many_arguments)]
+fn matmul_with(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: &[f32],
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+    rhs_cs: usize,
+    parallel: bool,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -211,7 +243,11 @@ fn matmul(
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            if parallel && rayon::current_num_threads() > 1 {
+                gemm::Parallelism::Rayon(rayon::current_num_threads())
+            } else {
+                gemm::Parallelism::None
+            },
         )
     }
 }
@@ -295,6 +331,48 @@ fn col2im_add(dcol: &[f32], g: &Geom, p0: usize, np: usize, gx: &mut [f32]) {
             let src = &row[ky * kc + kx_lo * cin..ky * kc + kx_hi * cin];
             for (d, s) in gx[base..base + src.len()].iter_mut().zip(src) {
                 *d += s;
+            }
+        }
+    }
+}
+
+/// Runs `f` with the contiguous f32 data of each CPU tensor in `ts`, borrowed (no copy);
+/// an error for a tensor that is not a contiguous f32 CPU tensor.
+pub(crate) fn with_cpu_f32<R>(
+    ts: &[&Tensor],
+    f: impl FnOnce(&[&[f32]]) -> R,
+) -> candle_core::Result<R> {
+    let guards: Vec<_> = ts.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(ts.len());
+    for (s, l) in &guards {
+        match &**s {
+            candle_core::Storage::Cpu(c) => slices.push(contiguous(c, l, "tensor")?),
+            _ => bail!("expected a CPU tensor"),
+        }
+    }
+    Ok(f(&slices))
+}
+
+/// Zeroes the input gradient `gxb` of image `bi` where the op's input `x` (view `v`) is not
+/// positive: d relu(x) / dx = [x > 0].
+fn mask_relu_grad(x: &[f32], v: View, g: &Geom, bi: usize, gxb: &mut [f32]) {
+    if v.sc == 1 && v.sw == g.cin && v.sh == g.w * g.cin {
+        // Contiguous image: one vectorisable pass.
+        let xb = &x[v.off + bi * v.sb..][..gxb.len()];
+        for (d, s) in gxb.iter_mut().zip(xb) {
+            // A select, not a conditional store, so that it vectorises.
+            *d = if *s <= 0.0 { 0.0 } else { *d };
+        }
+        return;
+    }
+    for yy in 0..g.h {
+        for xx in 0..g.w {
+            let base = v.off + bi * v.sb + yy * v.sh + xx * v.sw;
+            let row = &mut gxb[(yy * g.w + xx) * g.cin..(yy * g.w + xx + 1) * g.cin];
+            for (c, d) in row.iter_mut().enumerate() {
+                if x[base + c * v.sc] <= 0.0 {
+                    *d = 0.0;
+                }
             }
         }
     }
@@ -523,33 +601,70 @@ impl ConvBwd {
             }
         });
         if let (Some(gxb), true) = (gxb, self.relu_input) {
-            // d relu(x) / dx = [x > 0]
-            if v.sc == 1 && v.sw == g.cin && v.sh == g.w * g.cin {
-                // Contiguous image: one vectorisable pass.
-                let xb = &x[v.off + bi * v.sb..][..gxb.len()];
-                for (d, s) in gxb.iter_mut().zip(xb) {
-                    if *s <= 0.0 {
-                        *d = 0.0;
-                    }
-                }
-                return;
-            }
-            for yy in 0..g.h {
-                for xx in 0..g.w {
-                    let base = v.off + bi * v.sb + yy * v.sh + xx * v.sw;
-                    let row = &mut gxb[(yy * g.w + xx) * g.cin..(yy * g.w + xx + 1) * g.cin];
-                    for (c, d) in row.iter_mut().enumerate() {
-                        if x[base + c * v.sc] <= 0.0 {
-                            *d = 0.0;
-                        }
-                    }
-                }
+            mask_relu_grad(x, v, g, bi, gxb);
+        }
+    }
+
+    /// All images at once, for small maps: one im2col of the whole batch, then one
+    /// (multi-threaded) product for the weight gradient over all `B * Ho * Wo` pixels, and one
+    /// for the input gradient, instead of a short product per image (`k` = the pixels of one
+    /// image, 16 for a 4x4 map) that re-reads and re-writes the whole weight-gradient
+    /// accumulator for every image.
+    fn run_batched(
+        &self,
+        x: &[f32],
+        v: View,
+        wm: &[f32],
+        gy: &[f32],
+        g: &Geom,
+        cout: usize,
+    ) -> Vec<f32> {
+        let (pp, kkc) = (g.pixels(), g.kkc());
+        let nw = kkc * cout;
+        let hwc = g.h * g.w * g.cin;
+        let nx = if self.need_gx { g.b * hwc } else { 0 };
+        let m = g.b * pp;
+        let mut out = vec![0f32; nx + nw + cout];
+        let (gx, rest) = out.split_at_mut(nx);
+        let (gw, gb) = rest.split_at_mut(nw);
+        let mut col = vec![0f32; m * kkc];
+        col.par_chunks_mut((pp * kkc).max(1))
+            .enumerate()
+            .for_each(|(bi, c)| im2col(x, v, g, bi, 0, pp, self.relu_input, c));
+        // dW[kkc x cout] = col^T[kkc x m] * g[m x cout]
+        matmul_with(
+            kkc, cout, m, gw, cout, false, &col, 1, kkc, gy, cout, 1, true,
+        );
+        for row in gy.chunks_exact(cout.max(1)) {
+            for (d, s) in gb.iter_mut().zip(row) {
+                *d += s;
             }
         }
+        if self.need_gx {
+            // dcol[m x kkc] = g[m x cout] * W^T
+            matmul_with(
+                m, kkc, cout, &mut col, kkc, false, gy, cout, 1, wm, 1, cout, true,
+            );
+            gx.par_chunks_mut(hwc.max(1))
+                .enumerate()
+                .for_each(|(bi, gxb)| {
+                    col2im_add(&col[bi * pp * kkc..(bi + 1) * pp * kkc], g, 0, pp, gxb);
+                    if self.relu_input {
+                        mask_relu_grad(x, v, g, bi, gxb);
+                    }
+                });
+        }
+        out
     }
 
     /// All images: `[gx (if need_gx) | gw | gb]`.
     fn run(&self, x: &[f32], v: View, wm: &[f32], gy: &[f32], g: &Geom, cout: usize) -> Vec<f32> {
+        if g.pixels() <= BATCHED_BWD_MAX_PIXELS
+            && g.b > 1
+            && g.b * g.pixels() * g.kkc() <= BATCHED_BWD_MAX_FLOATS
+        {
+            return self.run_batched(x, v, wm, gy, g, cout);
+        }
         let g = *g;
         let nw = g.kkc() * cout;
         let hwc = g.h * g.w * g.cin;

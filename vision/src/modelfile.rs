@@ -48,7 +48,7 @@ pub(crate) fn save_with(
     let mut meta = metadata(net.spec())?;
     meta.extend(extra_meta);
     let mut tensors: Vec<(String, Tensor)> = net
-        .named_vars()
+        .vars_unshared() // read only
         .into_iter()
         .map(|(k, v)| (k, v.as_tensor().to_device(&Device::Cpu)))
         .map(|(k, t)| t.map(|t| (k, t)))
@@ -268,7 +268,7 @@ pub(crate) fn from_tensors(
     allow_missing_head: bool,
 ) -> Result<LocNet> {
     let net = LocNet::new(spec, device, 0)?;
-    let vars = net.named_vars();
+    let vars = net.vars_unshared(); // written before the network is returned
     let is_head =
         |n: &str| n.starts_with("classifier") || n.starts_with("head") || n.starts_with("hidden");
     let bad = |p: P| VisionError::model_file(path, p);

@@ -86,6 +86,13 @@ impl SgdMomentum {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
+            if let Some((v, b)) = fused_update_cpu(p, var.as_tensor(), g, buf.as_ref()) {
+                var.set(&Tensor::from_vec(v, var.shape(), var.device())?)?;
+                if p.momentum != 0.0 {
+                    *buf = Some(Tensor::from_vec(b, var.shape(), var.device())?);
+                }
+                continue;
+            }
             let mut d = if p.weight_decay != 0.0 {
                 (g + (var.as_tensor() * p.weight_decay)?)?
             } else {
@@ -165,4 +172,77 @@ impl StepLr {
         let steps = epoch.saturating_sub(self.start_epoch) / self.step_size.max(1);
         self.lr0 * self.gamma.powi(steps as i32)
     }
+}
+
+/// The update of [`SgdMomentum::step`] for one variable in one multi-threaded pass over plain
+/// slices (contiguous f32 CPU tensors; `None` otherwise, and the caller uses Candle's ops):
+/// `(new value, new momentum buffer)`, the buffer empty without momentum. The same f32
+/// operations in the same order as the Candle expression (`x * s` is Candle's `affine`,
+/// `x * s + 0`), so the same numbers; it saves a dozen tensor passes (and Candle's thread
+/// hand-offs) per variable and step.
+fn fused_update_cpu(
+    p: SgdParams,
+    var: &Tensor,
+    g: &Tensor,
+    buf: Option<&Tensor>,
+) -> Option<(Vec<f32>, Vec<f32>)> {
+    use rayon::prelude::*;
+    if !var.device().is_cpu() || var.dtype() != candle_core::DType::F32 {
+        return None;
+    }
+    let g = g.contiguous().ok()?;
+    let mut ts = vec![var, &g];
+    ts.extend(buf);
+    let (wd, mu, damp, lr) = (
+        p.weight_decay as f32,
+        p.momentum as f32,
+        (1.0 - p.dampening) as f32,
+        p.lr as f32,
+    );
+    let affine = |x: f32, s: f32| x * s + 0.0;
+    crate::kernels::with_cpu_f32(&ts, |s| {
+        let (v, g) = (s[0], s[1]);
+        let b = s.get(2).copied();
+        if g.len() != v.len() || b.is_some_and(|b| b.len() != v.len()) {
+            return None;
+        }
+        let n = v.len();
+        let mut new_v = vec![0f32; n];
+        let mut new_b = vec![0f32; if p.momentum != 0.0 { n } else { 0 }];
+        const CHUNK: usize = 1 << 14;
+        let one = |i0: usize, nv: &mut [f32], nb: &mut [f32]| {
+            for j in 0..nv.len() {
+                let i = i0 + j;
+                let mut d = if wd != 0.0 {
+                    g[i] + affine(v[i], wd)
+                } else {
+                    g[i]
+                };
+                if p.momentum != 0.0 {
+                    let bb = match b {
+                        None => d,
+                        Some(b) => affine(b[i], mu) + affine(d, damp),
+                    };
+                    d = if p.nesterov { d + affine(bb, mu) } else { bb };
+                    nb[j] = bb;
+                }
+                nv[j] = v[i] - affine(d, lr);
+            }
+        };
+        if p.momentum != 0.0 {
+            new_v
+                .par_chunks_mut(CHUNK)
+                .zip(new_b.par_chunks_mut(CHUNK))
+                .enumerate()
+                .for_each(|(c, (nv, nb))| one(c * CHUNK, nv, nb));
+        } else {
+            new_v
+                .par_chunks_mut(CHUNK)
+                .enumerate()
+                .for_each(|(c, nv)| one(c * CHUNK, nv, &mut []));
+        }
+        Some((new_v, new_b))
+    })
+    .ok()
+    .flatten()
 }

@@ -19,7 +19,7 @@ use crate::data::{AugmentFn, ColourJitter, Samples};
 use crate::error::{Result, VisionError};
 use crate::eval::{predict_all, summarise_errors};
 use crate::modelfile::{self, OPTIM_PREFIX};
-use crate::models::{Architecture, LocNet, ModelSpec, Normalisation, Provenance};
+use crate::models::{Architecture, LocNet, ModelSpec, Normalisation, Provenance, images_to_tensor};
 use crate::optim::{SgdMomentum, SgdParams, StepLr};
 use crate::plot;
 
@@ -231,32 +231,55 @@ pub fn train(
             format!("epoch {}/{}", epoch + 1, config.epochs),
         );
         let (mut loss_sum, mut seen) = (0f64, 0usize);
-        for (bi, idx) in batches.iter().enumerate() {
-            let (images, targets) = load_batch(train, idx, &config, epoch, hooks.augment)?;
-            let xs = net.preprocess(&images)?;
-            let ys = Tensor::from_vec(targets, (idx.len(), 4), &device)?;
-            let loss = l1_loss(&net.forward_t(&xs, true)?, &ys)?;
-            let l = loss.to_scalar::<f32>()?;
-            if !l.is_finite() {
-                bar.abandon();
-                return Err(VisionError::Diverged {
-                    epoch,
-                    batch: bi,
-                    loss: l,
-                });
+        let (hw, norm) = (net.input_hw(), net.spec().normalisation);
+        let augment = hooks.augment;
+        std::thread::scope(|scope| -> Result<()> {
+            // The data pipeline runs one batch ahead on its own thread (its decoding and
+            // augmentation fill the gaps of the step); the batches, and so the results, are
+            // those of loading them in order.
+            let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(Tensor, Tensor)>>(1);
+            let (batches, config, device) = (&batches, &config, &device);
+            scope.spawn(move || {
+                for idx in batches {
+                    let batch = load_batch(train, idx, config, epoch, augment).and_then(
+                        |(images, targets)| {
+                            let xs = images_to_tensor(&images, hw, &norm, device)?;
+                            let ys = Tensor::from_vec(targets, (idx.len(), 4), device)?;
+                            Ok((xs, ys))
+                        },
+                    );
+                    if tx.send(batch).is_err() {
+                        break; // the step stopped (an error)
+                    }
+                }
+            });
+            for (bi, batch) in rx.iter().enumerate() {
+                let (xs, ys) = batch?;
+                let n = ys.dim(0)?;
+                let loss = l1_loss(&net.forward_t(&xs, true)?, &ys)?;
+                let l = loss.to_scalar::<f32>()?;
+                if !l.is_finite() {
+                    bar.abandon();
+                    return Err(VisionError::Diverged {
+                        epoch,
+                        batch: bi,
+                        loss: l,
+                    });
+                }
+                opt.backward_step(&loss)?;
+                loss_sum += l as f64 * n as f64;
+                seen += n;
+                let rate = seen as f32 / t0.elapsed().as_secs_f32().max(1e-6);
+                bar.set_message(format!(
+                    "loss {:.4} | {:.1} img/s | lr {:.2e}",
+                    loss_sum / seen as f64,
+                    rate,
+                    lr
+                ));
+                bar.inc(1);
             }
-            opt.backward_step(&loss)?;
-            loss_sum += l as f64 * idx.len() as f64;
-            seen += idx.len();
-            let rate = seen as f32 / t0.elapsed().as_secs_f32().max(1e-6);
-            bar.set_message(format!(
-                "loss {:.4} | {:.1} img/s | lr {:.2e}",
-                loss_sum / seen as f64,
-                rate,
-                lr
-            ));
-            bar.inc(1);
-        }
+            Ok(())
+        })?;
         let train_secs = t0.elapsed().as_secs_f32();
         bar.finish_and_clear();
         let (val_loss, val_pos, val_head) = if val.is_empty() {

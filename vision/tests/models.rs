@@ -252,3 +252,78 @@ fn seeded_initialisation_is_reproducible() {
     assert!(max_abs_diff(&a.forward(&xs).unwrap(), &c.forward(&xs).unwrap()) > 0.0);
     let _ = DType::F32;
 }
+
+#[test]
+fn compact_inference_path_is_forward_bit_for_bit() {
+    // The shipped architecture (stride-1 layers, a hidden layer) and the default one, batch 1
+    // (split across threads inside each layer) and batch 3 (split over images).
+    let shipped = CompactConfig {
+        widths: vec![16, 32, 64, 64, 64, 128, 128, 128],
+        strides: Some(vec![2, 2, 2, 1, 2, 1, 2, 1]),
+        hidden: 256,
+        input_hw: [64, 96],
+        ..Default::default()
+    };
+    let default = CompactConfig {
+        input_hw: [64, 64],
+        ..Default::default()
+    };
+    for config in [shipped, default] {
+        let [h, w] = config.input_hw;
+        let net = LocNet::new(
+            ModelSpec {
+                architecture: Architecture::Compact(config),
+                ..Default::default()
+            },
+            &Device::Cpu,
+            7,
+        )
+        .unwrap();
+        for b in [1, 3] {
+            let xs = input(b, h, w, b as u64);
+            let a = net.forward(&xs).unwrap().to_vec2::<f32>().unwrap();
+            let f = net.infer(&xs).unwrap().to_vec2::<f32>().unwrap();
+            assert_eq!(a, f, "batch {b}");
+        }
+    }
+}
+
+#[test]
+fn shipped_model_inference_path_is_forward_bit_for_bit() {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/compact.safetensors");
+    let net = LocNet::load(&path, &Device::Cpu).unwrap();
+    let [h, w] = net.input_hw();
+    for b in [1, 4] {
+        let xs = input(b, h, w, 11 + b as u64);
+        let a = net.forward(&xs).unwrap().to_vec2::<f32>().unwrap();
+        let f = net.infer(&xs).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(a, f, "batch {b}");
+    }
+}
+
+#[test]
+fn vgg_inference_path_is_forward_bit_for_bit() {
+    let net = vgg(16, VggHead::Classifier, [32, 48]);
+    for b in [1, 3] {
+        let xs = input(b, 32, 48, 5 + b as u64);
+        let a = net.forward(&xs).unwrap().to_vec2::<f32>().unwrap();
+        let f = net.infer(&xs).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(a, f, "batch {b}");
+    }
+}
+
+#[test]
+fn inference_after_the_weights_change_uses_the_new_weights() {
+    // The packed-kernel cache of `infer` must not outlive a change through the Var handles.
+    let net = compact([32, 32], vec![8, 16], 0);
+    let xs = input(1, 32, 32, 3);
+    let before = net.infer(&xs).unwrap().to_vec2::<f32>().unwrap();
+    for (_, v) in net.named_vars() {
+        v.set(&(v.as_tensor() * 0.5).unwrap()).unwrap();
+    }
+    let after = net.infer(&xs).unwrap().to_vec2::<f32>().unwrap();
+    let reference = net.forward(&xs).unwrap().to_vec2::<f32>().unwrap();
+    assert_ne!(before, after);
+    assert_eq!(after, reference);
+}

@@ -26,12 +26,15 @@
 //! `[Cout, Cin, 3, 3]`, `convs.{i}.bias`, optional `hidden.{weight,bias}`, `head.{weight,bias}`;
 //! `vision/bench/pytorch_compact.py` builds the same module with the same names.
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::conv::{Conv, ConvBackend};
-use crate::kernels::{StackConv, conv_out_size, conv_stack_nhwc};
+use crate::kernels::{
+    InferLayer, StackConv, View, conv_chain_relu, conv_out_size, conv_stack_nhwc, linear,
+    with_cpu_f32,
+};
 
 /// Configuration of [`Compact`].
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -192,6 +195,89 @@ impl Compact {
             x = h.forward(&x)?.relu()?;
         }
         self.head.forward(&x)
+    }
+
+    /// `[B, 3, H, W]` (normalised) -> `[B, 4]`, for inference only: the same numbers as
+    /// [`Compact::forward`] (tested bit for bit), without an autograd graph. On the CPU with
+    /// the `Fast` backend it runs on plain buffers ([`crate::kernels`]' inference chain: no
+    /// Candle op per layer, activations in a reused per-thread arena, batch 1 split across
+    /// the threads); otherwise it is `forward`.
+    pub fn infer(&self, xs: &Tensor) -> Result<Tensor> {
+        self.infer_packed(xs, None)
+    }
+
+    /// The convolution kernels in the layout [`Compact::infer_packed`] wants (CPU tensors).
+    pub(crate) fn pack_weights(&self) -> Result<Vec<Vec<f32>>> {
+        self.convs.iter().map(Conv::packed_nhwc).collect()
+    }
+
+    /// [`Compact::infer`] with the kernels already packed by [`Compact::pack_weights`] (from
+    /// the current weights: the caller sees to that), or packed for this call when `None`.
+    pub(crate) fn infer_packed(&self, xs: &Tensor, packed: Option<&[Vec<f32>]>) -> Result<Tensor> {
+        if self.config.backend != ConvBackend::Fast || !matches!(xs.device(), Device::Cpu) {
+            return self.forward(xs);
+        }
+        let xs = xs.contiguous()?;
+        let (b, c, h, w) = xs.dims4()?;
+        if c != 3 {
+            candle_core::bail!("compact: expected 3 input channels, got {c}");
+        }
+        let fresh;
+        let packed = match packed {
+            Some(p) if p.len() == self.convs.len() => p,
+            _ => {
+                fresh = self.pack_weights()?;
+                &fresh[..]
+            }
+        };
+        let fcs: Vec<&Linear> = self.hidden.iter().chain([&self.head]).collect();
+        let mut ts: Vec<&Tensor> = vec![&xs];
+        ts.extend(self.convs.iter().map(Conv::bias));
+        for l in &fcs {
+            ts.push(l.weight());
+            match l.bias() {
+                Some(b) => ts.push(b),
+                None => candle_core::bail!("compact: a linear layer without a bias"),
+            }
+        }
+        let nconv = self.convs.len();
+        let out = with_cpu_f32(&ts, |s| {
+            let layers: Vec<InferLayer> = self
+                .convs
+                .iter()
+                .zip(packed)
+                .zip(&s[1..1 + nconv])
+                .map(|((conv, w), b)| InferLayer::Conv(conv.infer_conv(w, b)))
+                .collect();
+            // The NCHW input seen as NHWC through its strides (no copy).
+            let plane = h * w;
+            let view = View {
+                off: 0,
+                sb: 3 * plane,
+                sh: w,
+                sw: 1,
+                sc: plane,
+            };
+            conv_chain_relu(s[0], view, [b, h, w, 3], &layers, |feat, (fh, fw, fc)| {
+                // Flatten in NCHW order, as `forward` (and PyTorch) do.
+                let (px, flat) = (fh * fw, fh * fw * fc);
+                let mut x = vec![0f32; b * flat];
+                for (xb, fb) in x.chunks_exact_mut(flat).zip(feat.chunks_exact(flat)) {
+                    for (p, row) in fb.chunks_exact(fc).enumerate() {
+                        for (ch, v) in row.iter().enumerate() {
+                            xb[ch * px + p] = *v;
+                        }
+                    }
+                }
+                for (i, wb) in s[1 + nconv..].chunks_exact(2).enumerate() {
+                    let mut y = vec![0f32; b * wb[1].len()];
+                    linear(&x, b, wb[0], wb[1], i + 1 < fcs.len(), &mut y);
+                    x = y;
+                }
+                x
+            })
+        })?;
+        Tensor::from_vec(out, (b, 4), xs.device())
     }
 
     /// The configuration it was built with.

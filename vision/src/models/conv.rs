@@ -4,7 +4,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use crate::kernels::{ConvSpec, StackConv, conv2d_nhwc};
+use crate::kernels::{ConvSpec, InferConv, StackConv, conv2d_nhwc};
 
 /// Which convolution implementation a model uses. Both give the same numbers (tested); they
 /// differ in speed and in activation layout.
@@ -62,6 +62,41 @@ impl Conv {
     /// The kernel in the custom ops' `[K, K, Cin, Cout]` layout (a copy).
     pub(crate) fn weight_nhwc(&self) -> Result<Tensor> {
         self.weight.permute((2, 3, 1, 0))?.contiguous()
+    }
+
+    /// The kernel packed into the custom ops' `[K, K, Cin, Cout]` layout, as a plain vector
+    /// (CPU tensors only).
+    pub(crate) fn packed_nhwc(&self) -> Result<Vec<f32>> {
+        let (cout, cin, k, _) = self.weight.dims4()?;
+        crate::kernels::with_cpu_f32(&[&self.weight], |s| {
+            let src = s[0];
+            let mut dst = vec![0f32; src.len()];
+            for co in 0..cout {
+                for ci in 0..cin {
+                    for t in 0..k * k {
+                        dst[(t * cin + ci) * cout + co] = src[(co * cin + ci) * k * k + t];
+                    }
+                }
+            }
+            dst
+        })
+    }
+
+    /// The bias, `[Cout]`.
+    pub(crate) fn bias(&self) -> &Tensor {
+        &self.bias
+    }
+
+    /// This layer in the inference chain, with kernel `w` from [`Conv::packed_nhwc`] and
+    /// bias `b` (this layer's, as a slice).
+    pub(crate) fn infer_conv<'a>(&self, w: &'a [f32], b: &'a [f32]) -> InferConv<'a> {
+        InferConv {
+            w,
+            b,
+            k: self.weight.dim(3).unwrap_or(1),
+            stride: self.stride,
+            pad: self.pad,
+        }
     }
 
     /// This layer in a [`crate::kernels::conv_stack_nhwc`], with `w` from

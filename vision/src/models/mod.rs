@@ -193,6 +193,35 @@ pub struct LocNet {
     spec: ModelSpec,
     varmap: VarMap,
     device: Device,
+    packed: PackCache,
+}
+
+/// The compact network's kernels packed for [`LocNet::infer`], once. Sound because the only
+/// ways to change the weights from outside are the `Var` handles of [`LocNet::varmap`] and
+/// [`LocNet::named_vars`]: the first call of either switches the cache off for good (every
+/// `infer` then packs from the current weights, as it would without a cache). So a network
+/// loaded for flying packs once; one being trained never uses a stale packing.
+#[derive(Default)]
+struct PackCache {
+    vars_shared: std::sync::atomic::AtomicBool,
+    packed: std::sync::OnceLock<Vec<Vec<f32>>>,
+}
+
+impl PackCache {
+    fn share(&self) {
+        self.vars_shared
+            .store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+    fn get(&self, pack: impl FnOnce() -> Result<Vec<Vec<f32>>>) -> Result<Option<&[Vec<f32>]>> {
+        if self.vars_shared.load(std::sync::atomic::Ordering::SeqCst) {
+            return Ok(None);
+        }
+        if let Some(p) = self.packed.get() {
+            return Ok(Some(p));
+        }
+        let p = pack()?;
+        Ok(Some(self.packed.get_or_init(|| p)))
+    }
 }
 
 impl std::fmt::Debug for LocNet {
@@ -220,6 +249,7 @@ impl LocNet {
             spec,
             varmap,
             device: device.clone(),
+            packed: PackCache::default(),
         })
     }
 
@@ -238,13 +268,23 @@ impl LocNet {
         &self.device
     }
 
-    /// The trainable variables, by name.
+    /// The trainable variables, by name. (Handing them out switches off the packed-weight
+    /// cache of [`LocNet::infer`]: the caller may change them.)
     pub fn varmap(&self) -> &VarMap {
+        self.packed.share();
         &self.varmap
     }
 
-    /// Named variables sorted by name (a stable order for optimisers and checkpoints).
+    /// Named variables sorted by name (a stable order for optimisers and checkpoints). (Handing
+    /// them out switches off the packed-weight cache of [`LocNet::infer`].)
     pub fn named_vars(&self) -> Vec<(String, Var)> {
+        self.packed.share();
+        self.vars_unshared()
+    }
+
+    /// [`LocNet::named_vars`] for this crate's own use, where the handles are only read, or
+    /// written before the network's first `infer` (loading): keeps the cache on.
+    pub(crate) fn vars_unshared(&self) -> Vec<(String, Var)> {
         let data = self.varmap.data().lock().unwrap_or_else(|e| e.into_inner());
         let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
@@ -289,6 +329,42 @@ impl LocNet {
         })
     }
 
+    /// `[B, 3, H, W]` normalised images -> `[B, 4]` raw outputs, for inference only (no
+    /// gradients flow back through the result): the same numbers as [`LocNet::forward`], faster
+    /// on the CPU (see [`Compact::infer`]; VGG-16 the same way). The convolution kernels are
+    /// packed into the kernels' layout once, on the first call, unless the weights were handed
+    /// out ([`LocNet::varmap`], [`LocNet::named_vars`]: then on every call).
+    pub fn infer(&self, xs: &Tensor) -> Result<Tensor> {
+        let (_, c, h, w) = xs.dims4()?;
+        let [eh, ew] = self.input_hw();
+        if c != 3 || h != eh || w != ew {
+            return Err(VisionError::WrongInputSize {
+                expected_h: eh,
+                expected_w: ew,
+                got_h: h,
+                got_w: w,
+            });
+        }
+        Ok(match &self.net {
+            Net::Compact(n) => {
+                let packed = if matches!(self.device, Device::Cpu) {
+                    self.packed.get(|| Ok(n.pack_weights()?))?
+                } else {
+                    None
+                };
+                n.infer_packed(xs, packed)?
+            }
+            Net::Vgg16(n) => {
+                let packed = if matches!(self.device, Device::Cpu) {
+                    self.packed.get(|| Ok(n.pack_weights()?))?
+                } else {
+                    None
+                };
+                n.infer_packed(xs, packed)?
+            }
+        })
+    }
+
     /// Converts images to a normalised `[B, 3, H, W]` tensor on the model's device, resizing
     /// (bilinear) any that are not the model's input size.
     pub fn preprocess(&self, images: &[RgbImage]) -> Result<Tensor> {
@@ -311,7 +387,7 @@ impl LocNet {
 
     /// Estimates the pose in each image, with the norm of the predicted `(cos, sin)` vector.
     pub fn predict_with_norm(&self, images: &[RgbImage]) -> Result<Vec<(Pose2, f32)>> {
-        let out = self.forward(&self.preprocess(images)?)?;
+        let out = self.infer(&self.preprocess(images)?)?;
         outputs_to_poses(&out)
     }
 

@@ -19,12 +19,12 @@
 //!
 //! Known limitation: dropout (full-classifier layout, training only) uses Candle's unseeded RNG.
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::conv::{Conv, ConvBackend};
-use crate::kernels::max_pool2x2_nhwc;
+use crate::kernels::{InferLayer, View, conv_chain_relu, max_pool2x2_nhwc, with_cpu_f32};
 
 /// torchvision cfg "D": channel counts, 0 = max-pool.
 const CFG_D: [usize; 18] = [
@@ -171,7 +171,81 @@ impl Vgg16 {
                 x
             }
         };
-        let x = adaptive_avg_pool2d(&feats, 7, 7)?.flatten_from(1)?;
+        self.head(&feats, train)
+    }
+
+    /// The convolution kernels packed for [`Vgg16::infer_packed`] (CPU tensors).
+    pub(crate) fn pack_weights(&self) -> Result<Vec<Vec<f32>>> {
+        self.features
+            .iter()
+            .filter_map(|l| match l {
+                Layer::Conv(c) => Some(c.packed_nhwc()),
+                Layer::Pool => None,
+            })
+            .collect()
+    }
+
+    /// `[B, 3, H, W]` -> `[B, 4]` for inference only: the numbers of [`Vgg16::forward`]
+    /// (tested bit for bit), the features computed by the inference chain of
+    /// [`crate::kernels`] on the CPU with the `Fast` backend (kernels `packed` by
+    /// [`Vgg16::pack_weights`] from the current weights, or packed for this call when `None`).
+    pub(crate) fn infer_packed(&self, xs: &Tensor, packed: Option<&[Vec<f32>]>) -> Result<Tensor> {
+        if self.config.backend != ConvBackend::Fast || !matches!(xs.device(), Device::Cpu) {
+            return self.forward(xs);
+        }
+        let xs = xs.contiguous()?;
+        let (b, c, h, w) = xs.dims4()?;
+        if c != 3 {
+            candle_core::bail!("vgg16: expected 3 input channels, got {c}");
+        }
+        let convs: Vec<&Conv> = self
+            .features
+            .iter()
+            .filter_map(|l| match l {
+                Layer::Conv(c) => Some(c),
+                Layer::Pool => None,
+            })
+            .collect();
+        let fresh;
+        let packed = match packed {
+            Some(p) if p.len() == convs.len() => p,
+            _ => {
+                fresh = self.pack_weights()?;
+                &fresh[..]
+            }
+        };
+        let mut ts: Vec<&Tensor> = vec![&xs];
+        ts.extend(convs.iter().map(|c| c.bias()));
+        let (data, (fh, fw, fc)) = with_cpu_f32(&ts, |s| {
+            let mut i = 0;
+            let layers: Vec<InferLayer> = self
+                .features
+                .iter()
+                .map(|l| match l {
+                    Layer::Conv(c) => {
+                        i += 1;
+                        InferLayer::Conv(c.infer_conv(&packed[i - 1], s[i]))
+                    }
+                    Layer::Pool => InferLayer::Pool,
+                })
+                .collect();
+            let plane = h * w;
+            let view = View {
+                off: 0,
+                sb: 3 * plane,
+                sh: w,
+                sw: 1,
+                sc: plane,
+            };
+            conv_chain_relu(s[0], view, [b, h, w, 3], &layers, |f, d| (f.to_vec(), d))
+        })?;
+        let feats = Tensor::from_vec(data, (b, fh, fw, fc), xs.device())?.permute((0, 3, 1, 2))?;
+        self.head(&feats, false)
+    }
+
+    /// Average pool to 7x7, flatten, classifier (dropout when `train`, full classifier only).
+    fn head(&self, feats: &Tensor, train: bool) -> Result<Tensor> {
+        let x = adaptive_avg_pool2d(feats, 7, 7)?.flatten_from(1)?;
         match self.classifier.as_slice() {
             [fc] => fc.forward(&x),
             [fc0, fc3, fc6] => {

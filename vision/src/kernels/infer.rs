@@ -1,0 +1,295 @@
+//! Inference-only forward pass of a convolution chain on plain f32 buffers.
+//!
+//! No autograd graph, no Candle op per layer: the activations of a whole pass live in a
+//! per-thread arena of two ping-pong buffers that grows to the largest layer once and is
+//! reused by every later call (no allocation per call in steady state), each layer is
+//! `conv(relu(x)) + b` with the bias as the product's initial value and the ReLU applied while
+//! im2col copies (as [`super::conv2d_nhwc`] does), and the work split suits the batch:
+//!
+//! * at least as many images as threads: one task per (image, tile of output pixels), each a
+//!   single-threaded `gemm` (as [`super::conv2d_nhwc`]);
+//! * fewer images (batch 1, the flying case): the im2col of a tile is split across the threads
+//!   by rows, then one `gemm` call splits the product across them (over output channels and
+//!   pixels) — so a single image uses every core instead of one.
+//!
+//! The numbers are those of [`super::conv2d_nhwc`] chained with ReLUs (tested bit for bit):
+//! the same im2col layout, the same `gemm` products; only who computes which tile differs.
+
+use rayon::prelude::*;
+use std::cell::RefCell;
+
+use super::{Geom, View, geom, im2col, matmul_with};
+
+/// One layer of [`conv_chain_relu`].
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum InferLayer<'a> {
+    /// A convolution (whose input goes through a ReLU unless it is the chain's input).
+    Conv(InferConv<'a>),
+    /// 2x2 max-pool, stride 2 (as [`super::max_pool2x2_nhwc`]; it commutes with the ReLU).
+    Pool,
+}
+
+/// A convolution of [`conv_chain_relu`].
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct InferConv<'a> {
+    /// Kernel, `[K, K, Cin, Cout]` row-major.
+    pub w: &'a [f32],
+    /// Bias, `[Cout]`.
+    pub b: &'a [f32],
+    /// Kernel size.
+    pub k: usize,
+    /// Stride (both axes).
+    pub stride: usize,
+    /// Zero padding (both axes, both sides).
+    pub pad: usize,
+}
+
+#[derive(Default)]
+struct Arena {
+    /// Ping-pong activation buffers.
+    act: [Vec<f32>; 2],
+    /// Shared im2col buffer of the few-images path.
+    col: Vec<f32>,
+    /// The input gathered into contiguous NHWC.
+    input: Vec<f32>,
+}
+
+thread_local! {
+    static ARENA: RefCell<Arena> = RefCell::new(Arena::default());
+}
+
+fn grow(v: &mut Vec<f32>, n: usize) {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+}
+
+/// `relu(conv_n(... relu(conv_0(x))))` for an input view `v` of `x` with `dims`
+/// `[B, H, W, Cin]`: calls `f` with the last layer's output, contiguous `[B, Ho, Wo, Cout]`,
+/// and its `(Ho, Wo, Cout)`. Layers must fit (checked by the caller: `Cin` of each layer is
+/// the `Cout` of the one before, kernels no larger than the padded input).
+pub(crate) fn conv_chain_relu<R>(
+    x: &[f32],
+    v: View,
+    dims: [usize; 4],
+    layers: &[InferLayer],
+    f: impl FnOnce(&[f32], (usize, usize, usize)) -> R,
+) -> R {
+    ARENA.with(|cell| {
+        let mut arena = cell.borrow_mut();
+        let Arena { act, col, input } = &mut *arena;
+        let [b, mut h, mut w, mut cin] = dims;
+        // A strided input (an NCHW tensor seen as NHWC) is gathered into NHWC once: im2col
+        // then copies whole pixel runs instead of single values.
+        let (x, v) = if v.sc != 1 || v.sw != cin || v.sh != w * cin || v.sb != h * w * cin {
+            let n = b * h * w * cin;
+            grow(input, n);
+            gather_nhwc(x, v, dims, &mut input[..n]);
+            let g = geom(&dims, 1, 1, 0);
+            (&input[..n], contiguous_view(&g))
+        } else {
+            (x, v)
+        };
+        let mut cur: Option<usize> = None; // index of the buffer holding the input
+        for layer in layers {
+            let dst = cur.map_or(0, |c| 1 - c);
+            let l = match layer {
+                InferLayer::Conv(l) => l,
+                InferLayer::Pool => {
+                    let (ho, wo) = (h / 2, w / 2);
+                    let n = b * ho * wo * cin;
+                    grow(&mut act[dst], n);
+                    let (a0, a1) = act.split_at_mut(1);
+                    let (src, out) = if dst == 0 {
+                        (&a1[0][..], &mut a0[0][..n])
+                    } else {
+                        (&a0[0][..], &mut a1[0][..n])
+                    };
+                    match cur {
+                        None => max_pool2(x, [b, h, w, cin], out),
+                        Some(_) => max_pool2(src, [b, h, w, cin], out),
+                    }
+                    cur = Some(dst);
+                    (h, w) = (ho, wo);
+                    continue;
+                }
+            };
+            let cout = l.b.len();
+            let g = geom(&[b, h, w, cin], l.k, l.stride, l.pad);
+            let n = g.b * g.pixels() * cout;
+            grow(&mut act[dst], n);
+            let (a0, a1) = act.split_at_mut(1);
+            let (src, out) = if dst == 0 {
+                (&a1[0][..], &mut a0[0][..n])
+            } else {
+                (&a0[0][..], &mut a1[0][..n])
+            };
+            // The ReLU of each layer's output is applied as the next layer reads it (im2col;
+            // as `conv2d_nhwc` does) and, for the last layer, in one pass before `f`.
+            match cur {
+                None => conv_layer(x, v, &g, false, l, out, col),
+                Some(_) => conv_layer(src, contiguous_view(&g), &g, true, l, out, col),
+            }
+            cur = Some(dst);
+            (h, w, cin) = (g.ho, g.wo, cout);
+        }
+        match cur {
+            Some(c) => {
+                let last = &mut act[c][..b * h * w * cin];
+                if last.len() >= PAR_MIN_FLOATS {
+                    last.par_chunks_mut(PAR_MIN_FLOATS).for_each(relu_in_place);
+                } else {
+                    relu_in_place(last);
+                }
+                f(last, (h, w, cin))
+            }
+            None => {
+                // No layers: the input itself (copied to contiguous NHWC).
+                let n = b * h * w * cin;
+                grow(&mut act[0], n);
+                let out = &mut act[0][..n];
+                gather_nhwc(x, v, [b, h, w, cin], out);
+                f(out, (h, w, cin))
+            }
+        }
+    })
+}
+
+/// Copies view `v` of `x` (`dims` `[B, H, W, C]`) into contiguous NHWC `out`.
+fn gather_nhwc(x: &[f32], v: View, dims: [usize; 4], out: &mut [f32]) {
+    let [_, h, w, c] = dims;
+    if h * w * c == 0 {
+        return;
+    }
+    for (bi, ob) in out.chunks_exact_mut(h * w * c).enumerate() {
+        for (yy, orow) in ob.chunks_exact_mut(w * c).enumerate() {
+            let row = v.off + bi * v.sb + yy * v.sh;
+            for ch in 0..c {
+                let src = row + ch * v.sc;
+                for (xx, o) in orow.iter_mut().skip(ch).step_by(c).enumerate() {
+                    *o = x[src + xx * v.sw];
+                }
+            }
+        }
+    }
+}
+
+/// 2x2 max-pool, stride 2, of contiguous NHWC `x` (`dims`) into `out` `[B, H/2, W/2, C]`: the
+/// values of [`super::max_pool2x2_nhwc`].
+fn max_pool2(x: &[f32], dims: [usize; 4], out: &mut [f32]) {
+    let [_, h, w, c] = dims;
+    let (ho, wo) = (h / 2, w / 2);
+    if out.is_empty() {
+        return;
+    }
+    out.par_chunks_mut(wo * c).enumerate().for_each(|(row, o)| {
+        let (bi, oy) = (row / ho, row % ho);
+        let r0 = ((bi * h + 2 * oy) * w) * c;
+        let r1 = r0 + w * c;
+        for ox in 0..wo {
+            for ch in 0..c {
+                let i = 2 * ox * c + ch;
+                let q = [x[r0 + i], x[r0 + i + c], x[r1 + i], x[r1 + i + c]];
+                o[ox * c + ch] = q[super::argmax4(q)];
+            }
+        }
+    });
+}
+
+fn contiguous_view(g: &Geom) -> View {
+    View {
+        off: 0,
+        sb: g.h * g.w * g.cin,
+        sh: g.w * g.cin,
+        sw: g.cin,
+        sc: 1,
+    }
+}
+
+/// Below this many f32s, a pass (im2col of a tile, a ReLU) is not worth a rayon fork-join.
+const PAR_MIN_FLOATS: usize = 1 << 15;
+
+/// Bias into every row of `ot` (`[np, cout]`), then `ot += col * w`.
+fn tile_product(np: usize, kkc: usize, col: &[f32], l: &InferConv, ot: &mut [f32], par: bool) {
+    let cout = l.b.len();
+    for row in ot.chunks_exact_mut(cout) {
+        row.copy_from_slice(l.b);
+    }
+    matmul_with(
+        np, cout, kkc, ot, cout, true, col, kkc, 1, l.w, cout, 1, par,
+    );
+}
+
+fn relu_in_place(v: &mut [f32]) {
+    for x in v {
+        *x = x.max(0.0);
+    }
+}
+
+fn conv_layer(
+    x: &[f32],
+    v: View,
+    g: &Geom,
+    relu_in: bool,
+    l: &InferConv,
+    out: &mut [f32],
+    col_buf: &mut Vec<f32>,
+) {
+    let cout = l.b.len();
+    let (pp, kkc, tile) = (g.pixels(), g.kkc(), g.tile());
+    let threads = rayon::current_num_threads().max(1);
+    if g.b >= threads || threads == 1 {
+        out.par_chunks_mut(pp * cout)
+            .enumerate()
+            .for_each(|(bi, ob)| {
+                ob.par_chunks_mut(tile * cout)
+                    .enumerate()
+                    .for_each(|(t, ot)| {
+                        let np = ot.len() / cout;
+                        super::with_scratch(np * kkc, |col| {
+                            im2col(x, v, g, bi, t * tile, np, relu_in, col);
+                            tile_product(np, kkc, col, l, ot, false);
+                        });
+                    });
+            });
+        return;
+    }
+    // Fewer images than threads: split each tile's im2col by rows, then let one gemm call
+    // split the product.
+    grow(col_buf, tile * kkc);
+    let rows_per_job = tile.div_ceil(2 * threads).max(1);
+    for (bi, ob) in out.chunks_exact_mut(pp * cout).enumerate() {
+        for (t, ot) in ob.chunks_mut(tile * cout).enumerate() {
+            let np = ot.len() / cout;
+            let col = &mut col_buf[..np * kkc];
+            if col.len() >= PAR_MIN_FLOATS {
+                col.par_chunks_mut(rows_per_job * kkc)
+                    .enumerate()
+                    .for_each(|(j, c)| {
+                        let p0 = t * tile + j * rows_per_job;
+                        im2col(x, v, g, bi, p0, c.len() / kkc, relu_in, c);
+                    });
+            } else {
+                im2col(x, v, g, bi, t * tile, np, relu_in, col);
+            }
+            tile_product(np, kkc, col, l, ot, true);
+        }
+    }
+}
+
+/// `dst[m x n] = x[m x k] * w^T + b`, `w` `[n, k]` row-major (a PyTorch `Linear`), with an
+/// optional ReLU; `dst` is overwritten. Same products as Candle's `Linear` (the bias is added
+/// after the product).
+pub(crate) fn linear(x: &[f32], m: usize, w: &[f32], b: &[f32], relu: bool, dst: &mut [f32]) {
+    let n = b.len();
+    let k = if n == 0 { 0 } else { w.len() / n };
+    matmul_with(m, n, k, dst, n, false, x, k, 1, w, 1, k, true);
+    for row in dst.chunks_exact_mut(n.max(1)) {
+        for (d, bb) in row.iter_mut().zip(b) {
+            *d += bb;
+            if relu {
+                *d = d.max(0.0);
+            }
+        }
+    }
+}
