@@ -282,7 +282,7 @@ fn conv_layer(
 /// after the product).
 pub(crate) fn linear(x: &[f32], m: usize, w: &[f32], b: &[f32], relu: bool, dst: &mut [f32]) {
     let n = b.len();
-    let k = if n == 0 { 0 } else { w.len() / n };
+    let k = w.len().checked_div(n).unwrap_or(0);
     matmul_with(m, n, k, dst, n, false, x, k, 1, w, 1, k, true);
     for row in dst.chunks_exact_mut(n.max(1)) {
         for (d, bb) in row.iter_mut().zip(b) {
