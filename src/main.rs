@@ -261,7 +261,7 @@ fn gcs_endpoints(given: Vec<EndpointSpec>) -> anyhow::Result<Vec<EndpointSpec>> 
 }
 
 fn main() -> ExitCode {
-    vision::kernels::retain_large_allocations();
+    vision::kernels::tune_process_at_startup();
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(

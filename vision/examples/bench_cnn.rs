@@ -65,7 +65,7 @@ fn bench_compact(
 }
 
 fn main() -> vision::Result<()> {
-    vision::kernels::retain_large_allocations(); // as `blimp` does
+    vision::kernels::tune_process_at_startup(); // as `blimp` does
     let args: Vec<String> = std::env::args().skip(1).collect();
     let which = args
         .iter()

@@ -121,6 +121,11 @@ pub(crate) struct View {
 }
 
 impl View {
+    /// Whether this is the contiguous NHWC layout of `g`'s input.
+    fn is_dense(&self, g: &Geom) -> bool {
+        self.sc == 1 && self.sw == g.cin && self.sh == g.w * g.cin && self.sb == g.h * g.w * g.cin
+    }
+
     fn of(l: &Layout) -> candle_core::Result<Self> {
         let s = l.stride();
         if s.len() != 4 {
@@ -133,6 +138,25 @@ impl View {
             sw: s[2],
             sc: s[3],
         })
+    }
+}
+
+/// Copies view `v` of `x` (`dims` `[B, H, W, C]`) into contiguous NHWC `out`.
+pub(crate) fn gather_nhwc(x: &[f32], v: View, dims: [usize; 4], out: &mut [f32]) {
+    let [_, h, w, c] = dims;
+    if h * w * c == 0 {
+        return;
+    }
+    for (bi, ob) in out.chunks_exact_mut(h * w * c).enumerate() {
+        for (yy, orow) in ob.chunks_exact_mut(w * c).enumerate() {
+            let row = v.off + bi * v.sb + yy * v.sh;
+            for ch in 0..c {
+                let src = row + ch * v.sc;
+                for (xx, o) in orow.iter_mut().skip(ch).step_by(c).enumerate() {
+                    *o = x[src + xx * v.sw];
+                }
+            }
+        }
     }
 }
 
@@ -860,6 +884,40 @@ pub fn retain_large_allocations() {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
     }
+}
+
+/// Start-up tuning for a program that runs these networks on the CPU: call it first thing in
+/// `main`, before any thread is started.
+///
+/// * [`retain_large_allocations`];
+/// * Candle's element-wise ops run on the calling thread (`CANDLE_NUM_THREADS=1`, unless that
+///   variable is already set). Candle 0.11 otherwise keeps its own pool of
+///   `RAYON_NUM_THREADS - 1` extra threads that spin between ops, next to rayon's pool (which
+///   the convolutions use): on two cores, a training step of the shipped network spent about a
+///   third of its time in that pool's barrier (BENCHMARKS.md, "CNN"); the element-wise work
+///   itself (optimiser, gradient sums) is small.
+///
+/// The variable is set only while the process has a single thread (read from
+/// `/proc/self/status` on Linux; elsewhere it is left alone), so that no other thread can be
+/// reading the environment.
+pub fn tune_process_at_startup() {
+    retain_large_allocations();
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() && single_threaded() {
+        // SAFETY: the process has one thread (checked just above), so nothing reads the
+        // environment concurrently.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
+}
+
+/// Whether this process has exactly one thread (Linux; `false` where unknown).
+fn single_threaded() -> bool {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("Threads:").map(|n| n.trim() == "1"))
+        })
+        .unwrap_or(false)
 }
 
 /// Checks that `t` is f32 (the only dtype the custom ops support).

@@ -18,7 +18,7 @@
 use rayon::prelude::*;
 use std::cell::RefCell;
 
-use super::{Geom, View, geom, im2col, matmul_with};
+use super::{Geom, View, gather_nhwc, geom, im2col, matmul_with};
 
 /// One layer of [`conv_chain_relu`].
 #[derive(Debug, Clone, Copy)]
@@ -81,7 +81,7 @@ pub(crate) fn conv_chain_relu<R>(
         let [b, mut h, mut w, mut cin] = dims;
         // A strided input (an NCHW tensor seen as NHWC) is gathered into NHWC once: im2col
         // then copies whole pixel runs instead of single values.
-        let (x, v) = if v.sc != 1 || v.sw != cin || v.sh != w * cin || v.sb != h * w * cin {
+        let (x, v) = if !v.is_dense(&geom(&dims, 1, 1, 0)) {
             let n = b * h * w * cin;
             grow(input, n);
             gather_nhwc(x, v, dims, &mut input[..n]);
@@ -153,25 +153,6 @@ pub(crate) fn conv_chain_relu<R>(
             }
         }
     })
-}
-
-/// Copies view `v` of `x` (`dims` `[B, H, W, C]`) into contiguous NHWC `out`.
-fn gather_nhwc(x: &[f32], v: View, dims: [usize; 4], out: &mut [f32]) {
-    let [_, h, w, c] = dims;
-    if h * w * c == 0 {
-        return;
-    }
-    for (bi, ob) in out.chunks_exact_mut(h * w * c).enumerate() {
-        for (yy, orow) in ob.chunks_exact_mut(w * c).enumerate() {
-            let row = v.off + bi * v.sb + yy * v.sh;
-            for ch in 0..c {
-                let src = row + ch * v.sc;
-                for (xx, o) in orow.iter_mut().skip(ch).step_by(c).enumerate() {
-                    *o = x[src + xx * v.sw];
-                }
-            }
-        }
-    }
 }
 
 /// 2x2 max-pool, stride 2, of contiguous NHWC `x` (`dims`) into `out` `[B, H/2, W/2, C]`: the

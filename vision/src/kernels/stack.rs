@@ -17,7 +17,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor, bail}
 
 use super::{
     ConvBwd, ConvSpec, Geom, View, contiguous, conv_forward, conv2d_nhwc, device_is_cpu,
-    ensure_f32, f32_slice, geom,
+    ensure_f32, f32_slice, gather_nhwc, geom,
 };
 
 /// One convolution of [`conv_stack_nhwc`]: kernel `w` `[K, K, Cin, Cout]` (PyTorch's
@@ -120,8 +120,17 @@ impl StackLayer {
 /// Forward op: (x, packed parameters) -> output of the last layer.
 struct ConvStack {
     layers: Arc<Vec<StackLayer>>,
-    /// Inputs of layers 1.. (outputs of layers ..n-1), saved by the forward pass.
-    saved: Mutex<Option<Arc<Vec<Vec<f32>>>>>,
+    /// What the forward pass keeps for the backward pass.
+    saved: Mutex<Option<Arc<Saved>>>,
+}
+
+/// Activations kept by [`ConvStack`]'s forward pass.
+struct Saved {
+    /// Inputs of layers 1.. (outputs of layers ..n-1).
+    acts: Vec<Vec<f32>>,
+    /// The op's input as contiguous NHWC, where it came as a strided view (an NCHW tensor
+    /// seen as NHWC): gathered once, so that im2col copies pixel runs in both passes.
+    input: Option<Vec<f32>>,
 }
 
 impl CustomOp2 for ConvStack {
@@ -139,17 +148,25 @@ impl CustomOp2 for ConvStack {
         let x = f32_slice(s1, "conv stack x")?;
         let params = contiguous(s2, l2, "conv stack parameters")?;
         let mut acts: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
+        let (v0, g0) = (View::of(l1)?, self.layers[0].g);
+        let input = (!v0.is_dense(&g0)).then(|| {
+            let mut buf = vec![0f32; g0.b * g0.h * g0.w * g0.cin];
+            gather_nhwc(x, v0, [g0.b, g0.h, g0.w, g0.cin], &mut buf);
+            buf
+        });
         for (i, l) in self.layers.iter().enumerate() {
             let (wm, bias) = l.weights(params);
-            let y = match acts.last() {
-                None => conv_forward(x, View::of(l1)?, &l.g, false, wm, bias),
-                Some(prev) => conv_forward(prev, l.view(), &l.g, i > 0, wm, bias),
+            let y = match (acts.last(), &input) {
+                (None, None) => conv_forward(x, v0, &l.g, false, wm, bias),
+                (None, Some(xin)) => conv_forward(xin, l.view(), &l.g, false, wm, bias),
+                (Some(prev), _) => conv_forward(prev, l.view(), &l.g, i > 0, wm, bias),
             };
             acts.push(y);
         }
         let out = acts.pop().unwrap_or_default();
         let last = self.layers[self.layers.len() - 1];
-        *self.saved.lock().unwrap_or_else(|e| e.into_inner()) = Some(Arc::new(acts));
+        *self.saved.lock().unwrap_or_else(|e| e.into_inner()) =
+            Some(Arc::new(Saved { acts, input }));
         Ok((
             CpuStorage::F32(out),
             Shape::from((last.g.b, last.g.ho, last.g.wo, last.cout)),
@@ -190,7 +207,7 @@ impl CustomOp2 for ConvStack {
 /// Backward op: (x, packed parameters, output gradient) -> `[gx (if need_gx) | g params]`.
 struct ConvStackBwd {
     layers: Arc<Vec<StackLayer>>,
-    saved: Arc<Vec<Vec<f32>>>,
+    saved: Arc<Saved>,
     need_gx: bool,
 }
 
@@ -231,10 +248,10 @@ impl CustomOp3 for ConvStackBwd {
                 need_gx: need,
             };
             let gy_i = g_out.as_deref().unwrap_or(gy);
-            let mut r = if i == 0 {
-                bwd.run(x, View::of(l1)?, wm, gy_i, &l.g, l.cout)
-            } else {
-                bwd.run(&self.saved[i - 1], l.view(), wm, gy_i, &l.g, l.cout)
+            let mut r = match (i, &self.saved.input) {
+                (0, None) => bwd.run(x, View::of(l1)?, wm, gy_i, &l.g, l.cout),
+                (0, Some(xin)) => bwd.run(xin, l.view(), wm, gy_i, &l.g, l.cout),
+                _ => bwd.run(&self.saved.acts[i - 1], l.view(), wm, gy_i, &l.g, l.cout),
             };
             let nx = if need {
                 l.g.b * l.g.h * l.g.w * l.g.cin
