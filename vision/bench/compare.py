@@ -64,6 +64,7 @@ def main():
     hog = None
     if a.loaded:
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    load_before = os.getloadavg()[0]
     samples = {}  # (net, what) -> list of (ours, torch)
     try:
         for rnd in range(a.rounds):
@@ -83,7 +84,8 @@ def main():
             hog.kill()
             hog.wait()
     med = statistics.median
-    print(f"\n{'loaded (one busy core beside it)' if a.loaded else 'idle'}, {a.threads} threads, "
+    print(f"\n{'one busy-looping process added' if a.loaded else 'no load added'} (1-minute load "
+          f"average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after), {a.threads} threads, "
           f"medians of {a.rounds} alternating rounds (vgg16: {min(a.vgg_rounds, a.rounds)})\n")
     print("| network, work | ours | PyTorch | ratio (median of rounds) |")
     print("|---|---|---|---|")
