@@ -97,6 +97,62 @@ pub fn paper_mission(laps: u32, height_m: f64) -> (Vec<RawItem>, Vec<u16>) {
     (items, vec![first, close])
 }
 
+/// How far the flown path strayed from the mission's legs: the true position's horizontal
+/// distance from the nearest edge of the polygon through the waypoints, over the samples
+/// between the arrival at the first corner and the arrival at the last (so takeoff and
+/// landing do not count).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct CrossTrack {
+    /// Mean distance, m.
+    pub mean_m: f64,
+    /// 95th percentile, m.
+    pub p95_m: f64,
+    /// Largest distance, m.
+    pub max_m: f64,
+    /// Samples.
+    pub n: usize,
+}
+
+/// The cross-track figure of `log` against the closed polygon through `waypoints_ned_m`, over
+/// the samples with `from_s <= t_s <= to_s`; `None` without waypoints or samples there.
+pub fn cross_track(
+    log: &FlightLog,
+    waypoints_ned_m: &[[f64; 3]],
+    from_s: f64,
+    to_s: f64,
+) -> Option<CrossTrack> {
+    let mut d: Vec<f64> = log
+        .samples
+        .iter()
+        .filter(|s| (from_s..=to_s).contains(&s.t_s))
+        .filter_map(|s| autopilot::distance_to_path_m(s.truth_ned_m, waypoints_ned_m, true))
+        .collect();
+    if d.is_empty() {
+        return None;
+    }
+    d.sort_by(f64::total_cmp);
+    let n = d.len();
+    Some(CrossTrack {
+        mean_m: d.iter().sum::<f64>() / n as f64,
+        p95_m: d[((0.95 * (n - 1) as f64).round() as usize).min(n - 1)],
+        max_m: d[n - 1],
+        n,
+    })
+}
+
+/// The cross-track figure of the paper's square: from the first arrival at the first corner
+/// to the last arrival at the closing corner (`lap_seqs` as from [`paper_mission`]).
+pub fn square_cross_track(log: &FlightLog, lap_seqs: &[u16], height_m: f64) -> Option<CrossTrack> {
+    let marks: Vec<f64> = log
+        .reached
+        .iter()
+        .filter(|(_, s)| lap_seqs.contains(s))
+        .map(|(t, _)| *t)
+        .collect();
+    let (first, last) = (marks.first()?, marks.last()?);
+    cross_track(log, &square_corners(height_m), *first, *last)
+}
+
 /// What to fly.
 #[derive(Clone, Debug)]
 pub struct ExperimentOptions {
@@ -256,6 +312,11 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
         lap_times_s: lap_times(&sitl.log, &lap_seqs),
         arrivals: sitl.log.reached.iter().map(|(t, s)| (*s, *t)).collect(),
         table_ii: table_ii(&sitl.log),
+        cross_track: if custom {
+            None
+        } else {
+            square_cross_track(&sitl.log, &lap_seqs, height)
+        },
         paper_table_ii: PAPER,
     };
     let waypoints = if custom {

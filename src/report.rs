@@ -403,6 +403,8 @@ pub struct FlightReport {
     pub arrivals: Vec<(u16, f64)>,
     /// Localization errors in flight.
     pub table_ii: TableII,
+    /// How far the true path strayed from the square's edges (the built-in mission only).
+    pub cross_track: Option<crate::experiment::CrossTrack>,
     /// The paper's Table II for comparison.
     pub paper_table_ii: PaperTableII,
 }
@@ -537,6 +539,15 @@ impl FlightReport {
             h.mean, h.std, h.median, h.p95, p.heading_deg
         );
         let _ = writeln!(s, "\n{} samples in flight.\n", t.three_d_m.n);
+        if let Some(x) = &self.cross_track {
+            let _ = writeln!(
+                s,
+                "Path: the true position strays from the square's edges by {:.1} cm on average (p95 {:.1} cm, max {:.1} cm) between the first and the last corner.\n",
+                x.mean_m * 100.0,
+                x.p95_m * 100.0,
+                x.max_m * 100.0
+            );
+        }
         let l = &self.localizer;
         if l.frames > 0 {
             let ms = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.1} ms"));

@@ -41,12 +41,16 @@ impl Default for AutopilotConfig {
                 output_limit: 0.09,
                 angular: false,
             },
+            // The torque limit stays within what the two forward motors give as a pure couple
+            // (2 x 0.0354 N reverse x 0.05 m = 0.00354 N*m): beyond it the mixer, keeping
+            // the torque, adds forward thrust, and a turn on the spot would drive the blimp
+            // off its point.
             heading: PidConfig {
                 kp: 0.006,
                 ki: 0.0,
                 kd: 0.010,
                 integral_limit: 0.001,
-                output_limit: 0.004,
+                output_limit: 0.0035,
                 angular: true,
             },
             mixer: MixerConfig::default(),
@@ -61,8 +65,18 @@ impl Default for AutopilotConfig {
 pub struct GuidanceConfig {
     /// Default waypoint acceptance radius, m (the paper: 0.25 m).
     pub acceptance_radius_m: f64,
-    /// Within this distance of a station-keeping point the blimp keeps its heading and
-    /// corrects along its axis (forward or reverse) instead of turning to face the point, m.
+    /// How mission legs are flown: along the line from the previous waypoint (default) or, as
+    /// in the paper, pointing at the next waypoint.
+    pub steering: Steering,
+    /// Look-ahead of line following: the blimp steers at the point this far ahead of its
+    /// projection on the leg, so it turns back onto the line by `atan(cross_track /
+    /// lookahead)`, m.
+    pub lookahead_m: f64,
+    /// Station keeping: once this close to the point, the blimp stops turning towards it,
+    /// holds its heading and corrects only along its axis (forward or reverse thrust), m.
+    pub station_capture_m: f64,
+    /// Station keeping: the blimp keeps its heading while it stays within this distance of the
+    /// point; beyond it, it turns and flies back (a new approach), m.
     pub station_radius_m: f64,
     /// Cruise speed cap, m/s.
     pub cruise_speed_mps: f64,
@@ -98,10 +112,13 @@ impl Default for GuidanceConfig {
     fn default() -> Self {
         Self {
             acceptance_radius_m: 0.25,
-            station_radius_m: 0.3,
+            steering: Steering::LineFollowing,
+            lookahead_m: 1.2,
+            station_capture_m: 0.08,
+            station_radius_m: 0.2,
             cruise_speed_mps: 0.25,
             approach_gain_per_s: 0.5,
-            drift_gain: 1.0,
+            drift_gain: 3.0,
             max_drift_correction_rad: 60f64.to_radians(),
             speed_gain_n_per_mps: 0.4,
             fade_start_rad: 15f64.to_radians(),
@@ -111,6 +128,38 @@ impl Default for GuidanceConfig {
             yaw_tolerance_rad: 5f64.to_radians(),
             descent_rate_mps: 0.2,
             landed_height_m: 0.08,
+        }
+    }
+}
+
+/// How mission legs are steered.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Steering {
+    /// The paper's navigator: the nose points at the next waypoint (with a drift correction),
+    /// so a blimp pushed off the leg flies a curve to the waypoint. Parameter value 0.
+    PointAtWaypoint,
+    /// Line following with a look-ahead (pure pursuit, as PX4's and ArduPilot's navigators):
+    /// the blimp flies the leg from the previous waypoint to the next. Parameter value 1.
+    #[default]
+    LineFollowing,
+}
+
+impl Steering {
+    /// The parameter value (NAV_GUIDANCE): 0 point at the waypoint, 1 line following.
+    pub fn index(self) -> i32 {
+        match self {
+            Steering::PointAtWaypoint => 0,
+            Steering::LineFollowing => 1,
+        }
+    }
+
+    /// The steering for a parameter value; `None` for a value other than 0 or 1.
+    pub fn from_index(index: i32) -> Option<Self> {
+        match index {
+            0 => Some(Steering::PointAtWaypoint),
+            1 => Some(Steering::LineFollowing),
+            _ => None,
         }
     }
 }
@@ -130,5 +179,18 @@ mod tests {
         assert_eq!(partial.guidance.cruise_speed_mps, 0.4);
         assert_eq!(partial.height, cfg.height);
         assert!(toml::from_str::<AutopilotConfig>("[guidance]\ncruise_sped = 0.4\n").is_err());
+        let paper: AutopilotConfig =
+            toml::from_str("[guidance]\nsteering = \"point_at_waypoint\"\n").expect("steering");
+        assert_eq!(paper.guidance.steering, Steering::PointAtWaypoint);
+        assert!(toml::from_str::<AutopilotConfig>("[guidance]\nsteering = \"zigzag\"\n").is_err());
+    }
+
+    #[test]
+    fn steering_parameter_values() {
+        for s in [Steering::PointAtWaypoint, Steering::LineFollowing] {
+            assert_eq!(Steering::from_index(s.index()), Some(s));
+        }
+        assert_eq!(Steering::from_index(2), None);
+        assert_eq!(Steering::from_index(-1), None);
     }
 }

@@ -2,10 +2,12 @@
 //! height -> vertical force, heading -> yaw torque) and the mixer, one [`Autopilot::update`]
 //! per control step.
 
+use std::f64::consts::{FRAC_PI_2, PI};
 use std::time::Duration;
 
 use crate::angle::{bearing_rad, horizontal_distance_m, wrap_pi};
-use crate::config::AutopilotConfig;
+use crate::config::{AutopilotConfig, Steering};
+use crate::guidance::Leg;
 use crate::mixer::{MixerOutput, Wrench, mix};
 use crate::navigator::{NavEvent, NavPose, NavSettings, Navigator, Step, Target};
 use crate::pid::{Pid, PidOutput};
@@ -115,6 +117,8 @@ pub struct Autopilot {
     station: Option<Target>,
     guided: Option<Target>,
     land_height_sp_m: Option<f64>,
+    descend_since: Option<Duration>,
+    descending: bool,
     home_ned_m: [f64; 3],
     rally_ned_m: Vec<[f64; 3]>,
     speed_override_mps: Option<f64>,
@@ -124,6 +128,7 @@ pub struct Autopilot {
     last_now: Option<Duration>,
     last_mix: MixerOutput,
     governor_limited: bool,
+    keeper: Option<Keeper>,
     paused: bool,
     horizontal_inhibit: bool,
 }
@@ -145,12 +150,15 @@ impl Autopilot {
             station: None,
             guided: None,
             land_height_sp_m: None,
+            descend_since: None,
+            descending: false,
             home_ned_m: [0.0; 3],
             rally_ned_m: Vec::new(),
             speed_override_mps: None,
             last_now: None,
             last_mix: MixerOutput::default(),
             governor_limited: false,
+            keeper: None,
             paused: false,
             horizontal_inhibit: false,
         }
@@ -352,6 +360,7 @@ impl Autopilot {
         }
         if mode == Mode::Land || mode == Mode::Return {
             self.land_height_sp_m = None;
+            self.descend_since = None;
         }
         if mode == Mode::Return {
             let from = pose.map_or(self.home_ned_m, |p| p.position_ned_m);
@@ -389,6 +398,7 @@ impl Autopilot {
         self.heading.reset();
         self.last_mix = MixerOutput::default();
         self.governor_limited = false;
+        self.keeper = None;
     }
 
     /// One control step at time `now` with the current pose estimate.
@@ -403,7 +413,7 @@ impl Autopilot {
         }
         let target = self.target(now, pose, dt_s, &mut out.events);
         out.target = Some(target);
-        let demand = self.control(target, pose, dt_s, &mut out);
+        let demand = self.control(now, target, pose, dt_s, &mut out);
         let mixed = mix(&self.config.mixer, demand);
         self.last_mix = mixed;
         out.controls = mixed.controls;
@@ -450,7 +460,7 @@ impl Autopilot {
                         events.push(Event::ModeChanged(Mode::Hold));
                     }
                 }
-                self.descend_profile(t, pose, dt_s)
+                self.descend_profile(now, t, pose, dt_s)
             }
             Mode::Return => {
                 let mut nav_events = Vec::new();
@@ -465,7 +475,7 @@ impl Autopilot {
                 if nav_events.contains(&NavEvent::Complete) {
                     self.finish_landing(events);
                 }
-                self.descend_profile(t, pose, dt_s)
+                self.descend_profile(now, t, pose, dt_s)
             }
             Mode::Land => {
                 let xy = match station {
@@ -479,7 +489,7 @@ impl Autopilot {
                 {
                     self.finish_landing(events);
                 }
-                self.descend_profile(Target::Descend { xy_ned_m: xy }, pose, dt_s)
+                self.descend_profile(now, Target::Descend { xy_ned_m: xy }, pose, dt_s)
             }
         }
     }
@@ -488,24 +498,47 @@ impl Autopilot {
         self.disarm();
         self.mode = Mode::Hold;
         self.station = None;
+        self.descend_since = None;
+        self.descending = false;
         events.push(Event::Landed);
     }
 
-    /// Turns a descend target into a station target with a height setpoint that ramps down.
-    fn descend_profile(&mut self, target: Target, pose: &PoseEstimate, dt_s: f64) -> Target {
+    /// Turns a descend target into a station target with a height setpoint that ramps down
+    /// once the blimp holds the point (so it lands on the spot), at once while horizontal
+    /// thrust is inhibited (no position to hold), and at the latest [`DESCEND_WAIT_S`] after
+    /// the descent was asked for.
+    fn descend_profile(
+        &mut self,
+        now: Duration,
+        target: Target,
+        pose: &PoseEstimate,
+        dt_s: f64,
+    ) -> Target {
         match target {
             Target::Descend { xy_ned_m } => {
                 let rate = self.config.guidance.descent_rate_mps;
+                let since = *self.descend_since.get_or_insert(now);
+                let holding = self.keeper.is_some_and(|k| {
+                    matches!(k.phase, Phase::Hold { .. })
+                        && (k.xy_ned_m[0] - xy_ned_m[0]).hypot(k.xy_ned_m[1] - xy_ned_m[1])
+                            < SAME_POINT_M
+                });
+                let go = holding
+                    || self.horizontal_inhibit
+                    || now.saturating_sub(since).as_secs_f64() >= DESCEND_WAIT_S;
+                self.descending = go;
                 let h = self.land_height_sp_m.unwrap_or(pose.height_m());
-                let h = (h - rate * dt_s).max(-0.2);
+                let h = if go { (h - rate * dt_s).max(-0.2) } else { h };
                 self.land_height_sp_m = Some(h);
                 Target::Station {
                     position_ned_m: [xy_ned_m[0], xy_ned_m[1], -h],
-                    yaw_rad: Some(pose.yaw_rad),
+                    yaw_rad: None,
                 }
             }
             t => {
                 self.land_height_sp_m = None;
+                self.descend_since = None;
+                self.descending = false;
                 t
             }
         }
@@ -513,75 +546,63 @@ impl Autopilot {
 
     fn control(
         &mut self,
+        now: Duration,
         target: Target,
         pose: &PoseEstimate,
         dt_s: f64,
         out: &mut ControlOutput,
     ) -> Wrench {
-        let g = self.config.guidance;
-        let (position, station_yaw, travelling) = match target {
-            Target::Travel { position_ned_m } => (position_ned_m, None, true),
+        let (position, cmd) = match target {
+            Target::Travel {
+                position_ned_m,
+                from_ned_m,
+            } => {
+                self.keeper = None;
+                (
+                    position_ned_m,
+                    self.travel(position_ned_m, from_ned_m, pose),
+                )
+            }
             Target::Station {
                 position_ned_m,
                 yaw_rad,
-            } => (position_ned_m, yaw_rad, false),
-            Target::Descend { xy_ned_m } => (
-                [xy_ned_m[0], xy_ned_m[1], pose.position_ned_m[2]],
-                None,
-                false,
+            } => (
+                position_ned_m,
+                self.keep_station(now, position_ned_m, yaw_rad, pose),
             ),
+            Target::Descend { xy_ned_m } => {
+                let p = [xy_ned_m[0], xy_ned_m[1], pose.position_ned_m[2]];
+                (p, self.keep_station(now, p, None, pose))
+            }
         };
-        let distance_m = horizontal_distance_m(pose.position_ned_m, position);
-        let bearing = bearing_rad(pose.position_ned_m, position);
-        let near = !travelling && distance_m <= g.station_radius_m;
-        // Steer the velocity, not just the nose: aim at the target, offset against the
-        // sideways drift (a blimp keeps sliding after a turn). The offset is bounded so the
-        // blimp never turns away from the target.
-        let v = pose.velocity_ned_mps;
-        let cross_mps = -v[0] * bearing.sin() + v[1] * bearing.cos();
-        let v_aim = self
-            .cruise_speed_mps()
-            .min(g.approach_gain_per_s * distance_m)
-            .max(0.02);
-        let drift_correction = (-g.drift_gain * cross_mps)
-            .atan2(v_aim)
-            .clamp(-g.max_drift_correction_rad, g.max_drift_correction_rad);
-        let yaw_sp = if near || distance_m < 1e-3 {
-            station_yaw.unwrap_or(pose.yaw_rad)
-        } else {
-            wrap_pi(bearing + drift_correction)
-        };
-        // Signed distance along the body axis: positive ahead. While travelling this is the
-        // distance itself once the blimp faces the target.
-        let along_m = distance_m * wrap_pi(bearing - pose.yaw_rad).cos();
-        let heading_error = wrap_pi(yaw_sp - pose.yaw_rad);
+        let g = self.config.guidance;
+        let heading_error = wrap_pi(cmd.yaw_sp - pose.yaw_rad);
 
         let sat = self.last_mix;
         let mut fwd_sat = sat.forward;
         if self.governor_limited {
             fwd_sat.upper = true;
         }
-        // Rate of -along: the velocity component towards the target.
-        let (ub_n, ub_e) = (bearing.cos(), bearing.sin());
-        let closing_mps = pose.velocity_ned_mps[0] * ub_n + pose.velocity_ned_mps[1] * ub_e;
-        let d = self
-            .distance
-            .update_with_rate(0.0, -along_m, closing_mps, dt_s, fwd_sat);
-        let fade = fade(heading_error.abs(), g.fade_start_rad, g.fade_end_rad);
-        let mut forward = if near { d.output } else { d.output * fade };
-        // Speed governor: cap the forward force so the blimp cruises at the cruise speed.
+        // Forward speed: the rate of -along (the blimp closes on a point ahead of it).
         let v_fwd = pose.velocity_ned_mps[0] * pose.yaw_rad.cos()
             + pose.velocity_ned_mps[1] * pose.yaw_rad.sin();
-        let v_max = self
-            .cruise_speed_mps()
-            .min(g.approach_gain_per_s * distance_m);
-        let cap = g.speed_gain_n_per_mps * (v_max - v_fwd);
+        let d = self
+            .distance
+            .update_with_rate(0.0, -cmd.along_m, v_fwd, dt_s, fwd_sat);
+        let mut forward = if cmd.fade {
+            d.output * fade(heading_error.abs(), g.fade_start_rad, g.fade_end_rad)
+        } else {
+            d.output
+        };
+        // Speed governor: the forward force keeps the speed along the axis within the band the
+        // guidance allows (braking with reverse thrust above it, pushing below it).
+        let (lo_mps, hi_mps) = cmd.speed_band_mps;
+        let cap = g.speed_gain_n_per_mps * (hi_mps - v_fwd);
         self.governor_limited = forward > cap;
         if forward > cap {
             forward = cap;
         }
-        let floor_cap = -g.speed_gain_n_per_mps * (self.cruise_speed_mps() + v_fwd);
-        forward = forward.max(floor_cap);
+        forward = forward.max(g.speed_gain_n_per_mps * (lo_mps - v_fwd));
         if self.horizontal_inhibit {
             forward = 0.0;
         }
@@ -590,9 +611,9 @@ impl Autopilot {
             .height
             .update(-position[2], pose.height_m(), dt_s, sat.up);
         let yaw_sp = if self.horizontal_inhibit {
-            station_yaw.unwrap_or(pose.yaw_rad)
+            self.inhibit_yaw(target, pose)
         } else {
-            yaw_sp
+            cmd.yaw_sp
         };
         let yaw =
             self.heading
@@ -606,6 +627,330 @@ impl Autopilot {
             yaw_nm: yaw.output,
         }
     }
+
+    /// The heading held while horizontal thrust is inhibited: the station's, else the current
+    /// one.
+    fn inhibit_yaw(&self, target: Target, pose: &PoseEstimate) -> f64 {
+        match (target, self.keeper) {
+            (
+                Target::Station {
+                    yaw_rad: Some(y), ..
+                },
+                _,
+            ) => y,
+            (
+                _,
+                Some(Keeper {
+                    phase: Phase::Hold { yaw_rad, .. },
+                    ..
+                }),
+            ) => yaw_rad,
+            _ => pose.yaw_rad,
+        }
+    }
+
+    /// Flying a mission leg to `position_ned_m`: along the leg from `from_ned_m` (line
+    /// following), or pointing at the waypoint (the paper's steering, and where there is no
+    /// leg).
+    fn travel(
+        &self,
+        position_ned_m: [f64; 3],
+        from_ned_m: Option<[f64; 3]>,
+        pose: &PoseEstimate,
+    ) -> Horizontal {
+        let g = self.config.guidance;
+        let distance_m = horizontal_distance_m(pose.position_ned_m, position_ned_m);
+        let bearing = bearing_rad(pose.position_ned_m, position_ned_m);
+        // Past the end of the leg without having reached the waypoint, the blimp turns
+        // straight for it (as PX4 does) rather than follow the line away.
+        let leg = from_ned_m
+            .filter(|_| g.steering == Steering::LineFollowing)
+            .map(|from| Leg::new(from, position_ned_m))
+            .filter(|leg| leg.to_go_m(pose.position_ned_m) > 0.0);
+        let course = leg
+            .and_then(|leg| leg.pursuit_course_rad(pose.position_ned_m, g.lookahead_m))
+            .unwrap_or(bearing);
+        let cruise = self.cruise_speed_mps();
+        let yaw_sp = if distance_m < 1e-3 {
+            pose.yaw_rad
+        } else {
+            wrap_pi(course + self.drift_correction(course, distance_m, pose))
+        };
+        Horizontal {
+            yaw_sp,
+            along_m: along_axis_m(pose, position_ned_m),
+            speed_band_mps: course_band(
+                course,
+                cruise.min(g.approach_gain_per_s * distance_m),
+                pose,
+            ),
+            fade: true,
+        }
+    }
+
+    /// Steer the velocity, not just the nose: the thrust direction turns against the velocity
+    /// across `course` (a blimp keeps sliding after a turn), bounded so the blimp never turns
+    /// away from where it is going, rad. None while the nose is more than the fade end off
+    /// the course (a corner): the blimp first turns onto it, braking along its axis, rather
+    /// than swing round the far side.
+    fn drift_correction(&self, course_rad: f64, distance_m: f64, pose: &PoseEstimate) -> f64 {
+        let g = self.config.guidance;
+        if wrap_pi(course_rad - pose.yaw_rad).abs() > g.fade_end_rad {
+            return 0.0;
+        }
+        let v = pose.velocity_ned_mps;
+        let cross_mps = -v[0] * course_rad.sin() + v[1] * course_rad.cos();
+        let v_aim = self
+            .cruise_speed_mps()
+            .min(g.approach_gain_per_s * distance_m)
+            .max(0.02);
+        (-g.drift_gain * cross_mps)
+            .atan2(v_aim)
+            .clamp(-g.max_drift_correction_rad, g.max_drift_correction_rad)
+    }
+
+    /// Keeping station at `position_ned_m` (its z is the height setpoint, handled apart): an
+    /// approach along the line from where the blimp was, then, within the capture radius, a
+    /// fixed heading (`yaw_rad`, else the heading on capture) with forward and reverse thrust
+    /// along the axis only. Beyond the station radius it approaches afresh.
+    fn keep_station(
+        &mut self,
+        now: Duration,
+        position_ned_m: [f64; 3],
+        yaw_rad: Option<f64>,
+        pose: &PoseEstimate,
+    ) -> Horizontal {
+        let g = self.config.guidance;
+        let p = pose.position_ned_m;
+        let xy = [position_ned_m[0], position_ned_m[1]];
+        let point = [xy[0], xy[1], p[2]];
+        let distance_m = horizontal_distance_m(p, point);
+        let slow = pose.velocity_ned_mps[0].hypot(pose.velocity_ned_mps[1]) <= SETTLED_MPS;
+        let hold = || Phase::Hold {
+            yaw_rad: pose.yaw_rad,
+            since: now,
+            settled: false,
+        };
+        // A new approach starts from here; a blimp already heading for the point (within the
+        // fade start) goes on without stopping to turn.
+        let approach = || {
+            let bearing = bearing_rad(p, point);
+            let behind = wrap_pi(bearing - pose.yaw_rad).abs() > FRAC_PI_2;
+            let reverse = behind && distance_m <= REVERSE_RADII * g.station_radius_m;
+            let want = if reverse {
+                wrap_pi(bearing + PI)
+            } else {
+                bearing
+            };
+            Phase::Approach {
+                leg: Leg::new(p, point),
+                reverse,
+                aligned: wrap_pi(want - pose.yaw_rad).abs() <= g.fade_start_rad,
+            }
+        };
+        let previous = self.keeper.filter(|k| {
+            let moved_m = (k.xy_ned_m[0] - xy[0]).hypot(k.xy_ned_m[1] - xy[1]);
+            moved_m < SAME_POINT_M
+                || (matches!(k.phase, Phase::Hold { .. }) && distance_m <= g.station_capture_m)
+        });
+        let phase = match previous.map(|k| k.phase) {
+            None if distance_m <= g.station_capture_m => hold(),
+            None => approach(),
+            Some(Phase::Approach { .. }) if distance_m <= g.station_capture_m => hold(),
+            Some(Phase::Approach { leg, .. })
+                if leg.to_go_m(p) < g.station_capture_m
+                    || distance_m > leg.length_m() + g.station_radius_m =>
+            {
+                // Beside the point, past it or pushed away: a new approach from here.
+                approach()
+            }
+            // Coming down, the blimp does not turn away to chase the point (the camera sees
+            // less and less of the room: a bad fix near the floor must not fly it off).
+            Some(Phase::Hold { .. }) if distance_m > g.station_radius_m && !self.descending => {
+                approach()
+            }
+            // Once it has stopped, it turns to the heading asked for (turning while it still
+            // moves would leave it sliding sideways, which it cannot brake).
+            Some(Phase::Hold {
+                yaw_rad: held,
+                since,
+                settled: was,
+            }) => {
+                let settled = was || (slow && now.saturating_sub(since).as_secs_f64() >= SETTLE_S);
+                Phase::Hold {
+                    yaw_rad: if settled {
+                        yaw_rad.unwrap_or(held)
+                    } else {
+                        held
+                    },
+                    since,
+                    settled,
+                }
+            }
+            Some(Phase::Approach {
+                reverse,
+                aligned: false,
+                ..
+            }) => {
+                // Turn first, then go: thrust while turning would curve the path, and the
+                // blimp cannot brake the sideways drift that leaves. The leg starts where the
+                // blimp is once it has turned.
+                let bearing = bearing_rad(p, point);
+                let want = if reverse {
+                    wrap_pi(bearing + PI)
+                } else {
+                    bearing
+                };
+                Phase::Approach {
+                    leg: Leg::new(p, point),
+                    reverse,
+                    aligned: wrap_pi(want - pose.yaw_rad).abs() <= ALIGNED_RAD
+                        && pose.yaw_rate_radps.abs() <= ALIGNED_RATE_RADPS,
+                }
+            }
+            Some(phase) => phase,
+        };
+        self.keeper = Some(Keeper {
+            xy_ned_m: xy,
+            phase,
+        });
+        let cruise = self.cruise_speed_mps();
+        let speed_mps = cruise.min(g.approach_gain_per_s * distance_m);
+        match phase {
+            Phase::Hold { yaw_rad, .. } => Horizontal {
+                yaw_sp: yaw_rad,
+                along_m: along_axis_m(pose, point),
+                // Turning on the spot: brake along the axis, no push (a push while the nose
+                // swings would leave the blimp sliding sideways).
+                speed_band_mps: if wrap_pi(yaw_rad - pose.yaw_rad).abs() > HOLD_TURNING_RAD {
+                    (0.0, 0.0)
+                } else {
+                    (-cruise, cruise)
+                },
+                fade: false,
+            },
+            Phase::Approach {
+                leg,
+                reverse,
+                aligned,
+            } => {
+                // Within a look-ahead of the point the heading stops chasing: straight on
+                // along the leg (corrections there would swing the nose on every bit of
+                // position noise and make the blimp miss the point sideways).
+                let near = distance_m <= g.station_radius_m.max(g.lookahead_m);
+                let course = match (near, leg.bearing_rad()) {
+                    (true, Some(b)) => b,
+                    _ => leg
+                        .pursuit_course_rad(p, g.lookahead_m)
+                        .unwrap_or_else(|| bearing_rad(p, point)),
+                };
+                let thrust = if aligned && !near {
+                    wrap_pi(course + self.drift_correction(course, distance_m, pose))
+                } else {
+                    course
+                };
+                Horizontal {
+                    yaw_sp: if reverse {
+                        wrap_pi(thrust + PI)
+                    } else {
+                        thrust
+                    },
+                    along_m: along_axis_m(pose, point),
+                    speed_band_mps: if aligned {
+                        course_band(course, speed_mps, pose)
+                    } else {
+                        (0.0, 0.0)
+                    },
+                    fade: true,
+                }
+            }
+        }
+    }
+}
+
+/// A descent waits at most this long for the blimp to hold its point, s.
+const DESCEND_WAIT_S: f64 = 20.0;
+
+/// A station point that moved less than this is the same point (a setpoint stream), m.
+const SAME_POINT_M: f64 = 1e-3;
+
+/// A station point behind the blimp within this many station radii is approached tail first
+/// (reverse thrust) rather than turning round.
+const REVERSE_RADII: f64 = 2.0;
+
+/// Slower than this, and at least [`SETTLE_S`] after capture, the blimp counts as stopped on
+/// its point, m/s.
+const SETTLED_MPS: f64 = 0.03;
+
+/// See [`SETTLED_MPS`], s.
+const SETTLE_S: f64 = 3.0;
+
+/// An approach starts moving once the nose is this close to the leg's bearing, rad.
+const ALIGNED_RAD: f64 = 0.05;
+
+/// ... and turning slower than this, rad/s.
+const ALIGNED_RATE_RADPS: f64 = 0.05;
+
+/// Holding a point, the blimp is turning on the spot while its heading is this far off, rad.
+const HOLD_TURNING_RAD: f64 = 0.1;
+
+/// What the horizontal guidance asks of the distance and heading loops.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Horizontal {
+    /// Heading setpoint, rad.
+    yaw_sp: f64,
+    /// Distance to the point along the body axis, positive ahead, m.
+    along_m: f64,
+    /// Speeds along the body axis the forward force keeps to, `(lowest, highest)`, m/s
+    /// (negative: backing up).
+    speed_band_mps: (f64, f64),
+    /// Fade the forward force out with the heading error (travelling, not holding).
+    fade: bool,
+}
+
+/// Station keeping state.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Keeper {
+    /// The point kept, local NED north and east, m.
+    xy_ned_m: [f64; 2],
+    /// What the blimp is doing about it.
+    phase: Phase,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Phase {
+    /// Flying to the point along the leg from where the approach began; `reverse`: tail first;
+    /// `aligned`: the turn onto the leg is done (until then, no thrust but braking).
+    Approach {
+        leg: Leg,
+        reverse: bool,
+        aligned: bool,
+    },
+    /// On the point since `since`: this heading held, thrust along the axis only;
+    /// `settled`: it has stopped (and may turn to the heading asked for).
+    Hold {
+        yaw_rad: f64,
+        since: Duration,
+        settled: bool,
+    },
+}
+
+/// The band of speeds along the body axis for flying `course_rad` at `speed_mps`: between zero
+/// and the desired velocity's component along the axis, so the blimp brakes (reverse thrust)
+/// when it moves along its axis faster than the course asks, and does not back away from a
+/// course ahead of it, m/s.
+fn course_band(course_rad: f64, speed_mps: f64, pose: &PoseEstimate) -> (f64, f64) {
+    let v = speed_mps * wrap_pi(course_rad - pose.yaw_rad).cos();
+    (v.min(0.0), v.max(0.0))
+}
+
+/// Distance from the blimp to `point` along its body axis, positive ahead, m.
+fn along_axis_m(pose: &PoseEstimate, point: [f64; 3]) -> f64 {
+    let (dn, de) = (
+        point[0] - pose.position_ned_m[0],
+        point[1] - pose.position_ned_m[1],
+    );
+    dn * pose.yaw_rad.cos() + de * pose.yaw_rad.sin()
 }
 
 /// 1 below `start`, 0 at and beyond `end`, linear between.
@@ -625,5 +970,146 @@ fn nav_settings(c: &AutopilotConfig) -> NavSettings {
         height_tolerance_m: c.guidance.height_tolerance_m,
         yaw_tolerance_rad: c.guidance.yaw_tolerance_rad,
         landed_height_m: c.guidance.landed_height_m,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DT: Duration = Duration::from_millis(33);
+
+    fn pose(x: f64, y: f64, h: f64, yaw: f64) -> PoseEstimate {
+        PoseEstimate {
+            position_ned_m: [x, y, -h],
+            yaw_rad: yaw,
+            ..PoseEstimate::default()
+        }
+    }
+
+    /// The heading setpoint of an update, rad.
+    fn yaw_sp(ap: &Autopilot, out: &ControlOutput, p: &PoseEstimate) -> f64 {
+        wrap_pi(p.yaw_rad + out.heading_terms.p / ap.config().heading.kp)
+    }
+
+    fn on_leg(steering: Steering) -> f64 {
+        let mut cfg = AutopilotConfig::default();
+        cfg.guidance.steering = steering;
+        let mut ap = Autopilot::new(cfg);
+        let wp = |seq, x| Step::Waypoint {
+            seq,
+            target_ned_m: [x, 0.0, -1.5],
+            acceptance_radius_m: None,
+            hold_s: 0.0,
+            yaw_rad: None,
+        };
+        ap.set_mission(vec![wp(0, 0.0), wp(1, 3.0)]);
+        let start = pose(0.0, 0.0, 1.5, 0.0);
+        ap.arm(&start);
+        ap.start_mission(None).expect("mission");
+        ap.update(DT, &start);
+        // Pushed 0.4 m east of the leg from (0, 0) to (3, 0), facing along it.
+        let off = pose(1.0, 0.4, 1.5, 0.0);
+        let out = ap.update(DT * 2, &off);
+        yaw_sp(&ap, &out, &off)
+    }
+
+    #[test]
+    fn line_following_turns_back_to_the_leg_the_paper_points_at_the_waypoint() {
+        let line = on_leg(Steering::LineFollowing);
+        let paper = on_leg(Steering::PointAtWaypoint);
+        let at_waypoint = (-0.4f64).atan2(2.0);
+        assert!(
+            (paper - at_waypoint).abs() < 1e-6,
+            "{paper} vs {at_waypoint}"
+        );
+        // Back towards the line by atan(0.4 / look-ahead), more than the waypoint's bearing.
+        let back = (-0.4f64).atan2(AutopilotConfig::default().guidance.lookahead_m);
+        assert!((line - back).abs() < 1e-6, "{line} vs {back}");
+        assert!(line < paper - 0.1, "{line} {paper}");
+    }
+
+    #[test]
+    fn on_the_point_the_heading_is_held_and_the_blimp_backs_up() {
+        let mut ap = Autopilot::new(AutopilotConfig::default());
+        let p = pose(0.0, 0.0, 1.5, 0.3);
+        ap.arm(&p);
+        // 5 cm behind the blimp: inside the capture radius.
+        ap.set_guided_target([-0.05 * 0.3f64.cos(), -0.05 * 0.3f64.sin(), -1.5], None);
+        ap.update(DT, &p);
+        let out = ap.update(DT * 2, &p);
+        assert!(
+            (yaw_sp(&ap, &out, &p) - 0.3).abs() < 1e-9,
+            "heading chases: {out:?}"
+        );
+        assert!(out.demand.forward_n < 0.0, "no reverse thrust: {out:?}");
+        // 5 cm to the side: nothing to do along the axis, and still no turn.
+        ap.set_guided_target([-0.05 * 0.3f64.sin(), 0.05 * 0.3f64.cos(), -1.5], None);
+        let out = ap.update(DT * 3, &p);
+        assert!((yaw_sp(&ap, &out, &p) - 0.3).abs() < 1e-9, "{out:?}");
+        assert!(out.demand.forward_n.abs() < 1e-3, "{out:?}");
+    }
+
+    #[test]
+    fn a_far_point_is_turned_to_before_the_blimp_moves() {
+        let mut ap = Autopilot::new(AutopilotConfig::default());
+        let p = pose(0.0, 0.0, 1.5, 0.0);
+        ap.arm(&p);
+        ap.set_guided_target([0.0, 1.0, -1.5], Some(0.0));
+        let out = ap.update(DT, &p);
+        let out2 = ap.update(DT * 2, &p);
+        for o in [&out, &out2] {
+            assert!(
+                (yaw_sp(&ap, o, &p) - FRAC_PI_2).abs() < 1e-6,
+                "not turning to the point: {o:?}"
+            );
+            assert!(
+                o.demand.forward_n.abs() < 1e-9,
+                "moves while turning: {o:?}"
+            );
+        }
+        // Facing it: off it goes.
+        let facing = pose(0.0, 0.0, 1.5, FRAC_PI_2);
+        let out = ap.update(DT * 3, &facing);
+        assert!(out.demand.forward_n > 0.0, "{out:?}");
+    }
+
+    #[test]
+    fn a_landing_waits_until_the_blimp_holds_its_point() {
+        let mut ap = Autopilot::new(AutopilotConfig::default());
+        let away = pose(0.2, 0.0, 1.5, 0.0);
+        ap.arm(&away);
+        ap.set_mode(Mode::Return, &away).expect("return");
+        // 0.2 m from home: inside the acceptance radius, so the return descends over home,
+        // but the blimp is not on it yet.
+        let mut t = Duration::ZERO;
+        let height_sp =
+            |ap: &mut Autopilot, p: &PoseEstimate, t: Duration| match ap.update(t, p).target {
+                Some(Target::Station { position_ned_m, .. }) => -position_ned_m[2],
+                other => panic!("{other:?}"),
+            };
+        for _ in 0..30 {
+            t += DT;
+            assert!((height_sp(&mut ap, &away, t) - 1.5).abs() < 1e-9);
+        }
+        // On the point: the height setpoint ramps down.
+        let home = pose(0.01, 0.0, 1.5, 0.0);
+        t += DT;
+        let first = height_sp(&mut ap, &home, t);
+        for _ in 0..30 {
+            t += DT;
+        }
+        let later = height_sp(&mut ap, &home, t);
+        assert!(later < first - 0.15, "{first} -> {later}");
+        // Held away for longer than the wait: it comes down anyway.
+        let mut ap = Autopilot::new(AutopilotConfig::default());
+        ap.arm(&away);
+        ap.set_mode(Mode::Return, &away).expect("return");
+        let mut t = Duration::ZERO;
+        for _ in 0..((DESCEND_WAIT_S + 2.0) / DT.as_secs_f64()) as usize {
+            t += DT;
+            height_sp(&mut ap, &away, t);
+        }
+        assert!(height_sp(&mut ap, &away, t + DT) < 1.4);
     }
 }

@@ -29,14 +29,16 @@ mod angle;
 mod config;
 mod controller;
 mod estimator;
+mod guidance;
 mod mixer;
 mod navigator;
 mod pid;
 
 pub use angle::{bearing_rad, horizontal_distance_m, wrap_pi};
-pub use config::{AutopilotConfig, GuidanceConfig};
+pub use config::{AutopilotConfig, GuidanceConfig, Steering};
 pub use controller::{Autopilot, ControlOutput, Event, Mode, PoseEstimate, Refusal};
 pub use estimator::{Estimator, EstimatorConfig, Fix};
+pub use guidance::{Leg, distance_to_path_m};
 pub use mixer::{MixerConfig, MixerOutput, ThrustCurve, Wrench, mix};
 pub use navigator::{NavEvent, NavPose, NavSettings, Navigator, Step, Target};
 pub use pid::{Pid, PidConfig, PidOutput, Saturation};

@@ -105,10 +105,14 @@ impl Step {
 /// Where the controllers should go now.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Target {
-    /// Fly towards a point, facing it.
+    /// Fly towards a point, facing it: along the leg from `from_ned_m` (line following), or
+    /// straight at it where there is no leg.
     Travel {
         /// Target point, local NED.
         position_ned_m: [f64; 3],
+        /// Start of the leg (the previous waypoint, or where the blimp was when the step
+        /// began), local NED; `None` for no leg.
+        from_ned_m: Option<[f64; 3]>,
     },
     /// Keep station at a point with a heading.
     Station {
@@ -170,6 +174,11 @@ pub struct Navigator {
     phase: Phase,
     jumps_done: Vec<u16>,
     last_target: Option<Target>,
+    /// Start of the current step's leg.
+    leg_start_ned_m: Option<[f64; 3]>,
+    /// The next leg starts where the blimp is, not at the previous target (after a jump in
+    /// the mission by DO_SET_MISSION_CURRENT).
+    leg_from_pose: bool,
     home_ned_m: [f64; 3],
     cruise_speed_mps: Option<f64>,
     settings: NavSettings,
@@ -195,6 +204,8 @@ impl Navigator {
             phase: Phase::Start,
             jumps_done: vec![0; n],
             last_target: None,
+            leg_start_ned_m: None,
+            leg_from_pose: false,
             home_ned_m,
             cruise_speed_mps: None,
             settings,
@@ -228,6 +239,7 @@ impl Navigator {
             Some(i) => {
                 self.index = i;
                 self.phase = Phase::Start;
+                self.leg_from_pose = true;
                 self.jumps_done.iter_mut().for_each(|j| *j = 0);
                 true
             }
@@ -251,12 +263,13 @@ impl Navigator {
             }
             if self.phase == Phase::Start {
                 self.phase = Phase::Approach;
+                self.leg_start_ned_m = Some(self.leg_start(pose));
                 events.push(NavEvent::Current(self.steps[self.index].seq()));
             }
             match self.step_once(now, pose, events) {
                 Some(target) => {
                     self.last_target = Some(match target {
-                        Target::Travel { position_ned_m } => Target::Station {
+                        Target::Travel { position_ned_m, .. } => Target::Station {
                             position_ned_m,
                             yaw_rad: None,
                         },
@@ -271,6 +284,27 @@ impl Navigator {
             position_ned_m: pose.position_ned_m,
             yaw_rad: Some(pose.yaw_rad),
         })
+    }
+
+    /// Where the leg of the step now starting begins: the previous target, or the blimp's
+    /// position for a return, after DO_SET_MISSION_CURRENT and at the start.
+    fn leg_start(&mut self, pose: NavPose) -> [f64; 3] {
+        let from_pose = std::mem::take(&mut self.leg_from_pose)
+            || matches!(self.steps[self.index], Step::ReturnToLaunch { .. });
+        match self.last_target {
+            Some(Target::Station { position_ned_m, .. }) if !from_pose => position_ned_m,
+            Some(Target::Descend { xy_ned_m }) if !from_pose => {
+                [xy_ned_m[0], xy_ned_m[1], pose.position_ned_m[2]]
+            }
+            _ => pose.position_ned_m,
+        }
+    }
+
+    fn travel(&self, position_ned_m: [f64; 3]) -> Target {
+        Target::Travel {
+            position_ned_m,
+            from_ned_m: self.leg_start_ned_m,
+        }
     }
 
     fn advance(&mut self, events: &mut Vec<NavEvent>, reached: bool) {
@@ -363,9 +397,7 @@ impl Navigator {
                 let dist = horizontal_distance_m(pose.position_ned_m, [home[0], home[1], 0.0]);
                 if dist > s.acceptance_radius_m && matches!(self.phase, Phase::Approach) {
                     let z = pose.position_ned_m[2];
-                    return Some(Target::Travel {
-                        position_ned_m: [home[0], home[1], z],
-                    });
+                    return Some(self.travel([home[0], home[1], z]));
                 }
                 self.phase = Phase::Holding { since: now };
                 self.land_at(pose, home, events)
@@ -444,6 +476,11 @@ impl Navigator {
                     events.push(NavEvent::Reached(self.steps[self.index].seq()));
                     match hold_s {
                         Some(h) if h <= 0.0 => {
+                            // The next leg starts here.
+                            self.last_target = Some(Target::Station {
+                                position_ned_m: target,
+                                yaw_rad: None,
+                            });
                             self.index += 1;
                             self.phase = Phase::Start;
                             return None;
@@ -455,9 +492,7 @@ impl Navigator {
                         yaw_rad: yaw_rad.or(Some(pose.yaw_rad)),
                     })
                 } else {
-                    Some(Target::Travel {
-                        position_ned_m: target,
-                    })
+                    Some(self.travel(target))
                 }
             }
             Phase::Holding { since } => {
@@ -479,9 +514,7 @@ impl Navigator {
                     yaw_rad: yaw_rad.or(held),
                 })
             }
-            _ => Some(Target::Travel {
-                position_ned_m: target,
-            }),
+            _ => Some(self.travel(target)),
         }
     }
 
@@ -535,10 +568,12 @@ mod tests {
         let mut nav = Navigator::new(vec![wp(0, 1.0, 0.0), wp(1, 1.0, 1.0)], [0.0; 3], settings());
         let mut ev = Vec::new();
         let t = nav.update(Duration::ZERO, pose(0.0, 0.0), &mut ev);
+        // The first leg starts where the blimp is.
         assert_eq!(
             t,
             Target::Travel {
-                position_ned_m: [1.0, 0.0, -1.8]
+                position_ned_m: [1.0, 0.0, -1.8],
+                from_ned_m: Some([0.0, 0.0, -1.8]),
             }
         );
         assert_eq!(ev, vec![NavEvent::Current(0)]);
@@ -546,10 +581,12 @@ mod tests {
         // Inside the 0.25 m radius of item 0.
         let t = nav.update(Duration::from_secs(1), pose(0.8, 0.0), &mut ev);
         assert_eq!(ev, vec![NavEvent::Reached(0), NavEvent::Current(1)]);
+        // The next leg starts at the waypoint just reached, not where the blimp was.
         assert_eq!(
             t,
             Target::Travel {
-                position_ned_m: [1.0, 1.0, -1.8]
+                position_ned_m: [1.0, 1.0, -1.8],
+                from_ned_m: Some([1.0, 0.0, -1.8]),
             }
         );
         ev.clear();
@@ -605,7 +642,7 @@ mod tests {
             let target = nav.update(t, pose(0.0, 0.0), &mut ev);
             // Teleport onto whatever the target is.
             let p = match target {
-                Target::Travel { position_ned_m } | Target::Station { position_ned_m, .. } => {
+                Target::Travel { position_ned_m, .. } | Target::Station { position_ned_m, .. } => {
                     position_ned_m
                 }
                 Target::Descend { .. } => unreachable!(),
@@ -684,6 +721,42 @@ mod tests {
         for i in 0..10 {
             nav.update(Duration::from_secs(i), pose(0.0, 0.0), &mut ev);
         }
+    }
+
+    #[test]
+    fn legs_after_a_jump_a_set_current_and_for_a_return() {
+        let steps = vec![
+            wp(0, 1.0, 0.0),
+            wp(1, 1.0, 1.0),
+            Step::Jump {
+                seq: 2,
+                target_seq: 0,
+                repeat: 1,
+            },
+            Step::ReturnToLaunch { seq: 3 },
+        ];
+        let mut nav = Navigator::new(steps, [0.0; 3], settings());
+        let mut ev = Vec::new();
+        let from = |t: Target| match t {
+            Target::Travel { from_ned_m, .. } => from_ned_m,
+            other => panic!("not travelling: {other:?}"),
+        };
+        nav.update(Duration::ZERO, pose(0.0, 0.0), &mut ev);
+        nav.update(Duration::from_secs(1), pose(1.0, 0.0), &mut ev);
+        // Item 1 reached: the jump leads back to item 0 along the leg from item 1.
+        let t = nav.update(Duration::from_secs(2), pose(1.0, 1.0), &mut ev);
+        assert_eq!(from(t), Some([1.0, 1.0, -1.8]));
+        // A jump in the mission from outside: the leg starts where the blimp is.
+        assert!(nav.set_current(1));
+        let t = nav.update(Duration::from_secs(3), pose(0.3, -0.4), &mut ev);
+        assert_eq!(from(t), Some([0.3, -0.4, -1.8]));
+        // (set_current re-armed the jump: one more lap.)
+        nav.update(Duration::from_secs(4), pose(1.0, 1.0), &mut ev);
+        nav.update(Duration::from_secs(5), pose(1.0, 0.0), &mut ev);
+        // The return starts where the blimp is when it begins, not at the last waypoint.
+        let t = nav.update(Duration::from_secs(6), pose(1.1, 0.9), &mut ev);
+        assert_eq!(nav.current_seq(), Some(3));
+        assert_eq!(from(t), Some([1.1, 0.9, -1.8]));
     }
 
     #[test]

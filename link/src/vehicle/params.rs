@@ -170,6 +170,25 @@ const TABLE: &[ParamDef] = &[
     real!("FS_BATT_CRIT", 0.0, 100.0, failsafe.battery_critical_pct),
     action!("FS_BATT_ACTION", battery_action),
     action!("FS_GNDL_ACTION", gondola_action),
+    ParamDef {
+        name: "NAV_GUIDANCE",
+        kind: ParamKind::Int,
+        min: 0.0,
+        max: 1.0,
+        get: |s| f64::from(s.autopilot.guidance.steering.index()),
+        set: |s, v| {
+            if let Some(steering) = autopilot::Steering::from_index(v as i32) {
+                s.autopilot.guidance.steering = steering;
+            }
+        },
+    },
+    real!("NAV_LOOKAHEAD", 0.1, 5.0, autopilot.guidance.lookahead_m),
+    real!(
+        "NAV_STA_CAPT",
+        0.02,
+        1.0,
+        autopilot.guidance.station_capture_m
+    ),
     real!("TEL_POSE_HZ", 1.0, 100.0, pose_rate_hz),
     real!("GF_MAX_HGT", 0.2, 10.0, limits.max_height_m),
     real!("GF_MARGIN", 0.0, 1.5, limits.wall_margin_m),
