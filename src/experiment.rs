@@ -100,7 +100,9 @@ pub fn paper_mission(laps: u32, height_m: f64) -> (Vec<RawItem>, Vec<u16>) {
 /// How far the flown path strayed from the mission's legs: the true position's horizontal
 /// distance from the nearest edge of the polygon through the waypoints, over the samples
 /// between the arrival at the first corner and the arrival at the last (so takeoff and
-/// landing do not count).
+/// landing do not count). Computed over the log's plot samples: every control period while
+/// fewer than [`crate::report::PLOT_SAMPLES`] were recorded (about 11 minutes of flight),
+/// evenly thinned beyond.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct CrossTrack {
     /// Mean distance, m.
@@ -403,6 +405,21 @@ pub fn compare(
         "| lap time | {} | {} | 55 s |\n",
         lap(&raw),
         lap(&cnn)
+    ));
+    let path = |r: &FlightReport| {
+        r.cross_track.map_or("-".into(), |x| {
+            format!(
+                "{:.1} / {:.1} / {:.1} cm",
+                x.mean_m * 100.0,
+                x.p95_m * 100.0,
+                x.max_m * 100.0
+            )
+        })
+    };
+    s.push_str(&format!(
+        "| cross-track (mean / p95 / max) | {} | {} | - |\n",
+        path(&raw),
+        path(&cnn)
     ));
     s.push_str(&format!(
         "| mission | {} | {} | |\n",

@@ -72,6 +72,20 @@ pub struct GuidanceConfig {
     /// projection on the leg, so it turns back onto the line by `atan(cross_track /
     /// lookahead)`, m.
     pub lookahead_m: f64,
+    /// Line following at a corner (a leg that starts where the previous one ended): the blimp
+    /// keeps to the leg it came on until it is this far short of the corner, then turns onto
+    /// the next leg, m.
+    pub corner_turn_m: f64,
+    /// Line following: the speed cap at the corner's turn; approaching it the cap is
+    /// `min(cruise, corner_speed + approach_gain * (distance to the end - corner_turn))`, m/s.
+    pub corner_speed_mps: f64,
+    /// Line following: gain of the cross-track integral (against a steady drift), which
+    /// shifts the line steered to by `xt_integral * integral of cross-track dt`, at most 0.2
+    /// m; 0 for none, 1/s.
+    pub xt_integral_per_s: f64,
+    /// Line following: time constant of the low-pass on the velocity the drift correction
+    /// reads (a camera fix's velocity is noisy); 0 for none, s.
+    pub drift_filter_s: f64,
     /// Station keeping: once this close to the point, the blimp stops turning towards it,
     /// holds its heading and corrects only along its axis (forward or reverse thrust), m.
     pub station_capture_m: f64,
@@ -114,9 +128,13 @@ impl Default for GuidanceConfig {
             acceptance_radius_m: 0.25,
             steering: Steering::LineFollowing,
             lookahead_m: 1.2,
+            corner_turn_m: 0.15,
+            corner_speed_mps: 0.15,
+            xt_integral_per_s: 0.0,
+            drift_filter_s: 0.0,
             station_capture_m: 0.08,
             station_radius_m: 0.2,
-            cruise_speed_mps: 0.25,
+            cruise_speed_mps: 0.3,
             approach_gain_per_s: 0.5,
             drift_gain: 3.0,
             max_drift_correction_rad: 60f64.to_radians(),

@@ -129,6 +129,10 @@ pub struct Autopilot {
     last_mix: MixerOutput,
     governor_limited: bool,
     keeper: Option<Keeper>,
+    corner: Corner,
+    /// The horizontal velocity low-passed for the drift correction of line following, NED,
+    /// m/s; `None` until the first armed update.
+    drift_velocity_ned_mps: Option<[f64; 2]>,
     paused: bool,
     horizontal_inhibit: bool,
 }
@@ -159,6 +163,8 @@ impl Autopilot {
             last_mix: MixerOutput::default(),
             governor_limited: false,
             keeper: None,
+            corner: Corner::default(),
+            drift_velocity_ned_mps: None,
             paused: false,
             horizontal_inhibit: false,
         }
@@ -399,6 +405,8 @@ impl Autopilot {
         self.last_mix = MixerOutput::default();
         self.governor_limited = false;
         self.keeper = None;
+        self.corner = Corner::default();
+        self.drift_velocity_ned_mps = None;
     }
 
     /// One control step at time `now` with the current pose estimate.
@@ -411,6 +419,15 @@ impl Autopilot {
         if !self.armed {
             return out;
         }
+        let v = [pose.velocity_ned_mps[0], pose.velocity_ned_mps[1]];
+        let tau_s = self.config.guidance.drift_filter_s;
+        self.drift_velocity_ned_mps = Some(match self.drift_velocity_ned_mps {
+            Some(lp) if tau_s > 0.0 => {
+                let a = dt_s / (tau_s + dt_s);
+                [lp[0] + a * (v[0] - lp[0]), lp[1] + a * (v[1] - lp[1])]
+            }
+            _ => v,
+        });
         let target = self.target(now, pose, dt_s, &mut out.events);
         out.target = Some(target);
         let demand = self.control(now, target, pose, dt_s, &mut out);
@@ -556,11 +573,12 @@ impl Autopilot {
             Target::Travel {
                 position_ned_m,
                 from_ned_m,
+                before_ned_m,
             } => {
                 self.keeper = None;
                 (
                     position_ned_m,
-                    self.travel(position_ned_m, from_ned_m, pose),
+                    self.travel(position_ned_m, from_ned_m, before_ned_m, pose, dt_s),
                 )
             }
             Target::Station {
@@ -651,39 +669,103 @@ impl Autopilot {
 
     /// Flying a mission leg to `position_ned_m`: along the leg from `from_ned_m` (line
     /// following), or pointing at the waypoint (the paper's steering, and where there is no
-    /// leg).
+    /// leg). With line following, a leg that starts where the leg from `before_ned_m` ended
+    /// is a corner: the blimp keeps to the leg it came on, slowing down, until it is
+    /// [`GuidanceConfig::corner_turn_m`](crate::GuidanceConfig) short of the corner, then turns
+    /// onto the new leg and accelerates along it.
     fn travel(
-        &self,
+        &mut self,
         position_ned_m: [f64; 3],
         from_ned_m: Option<[f64; 3]>,
+        before_ned_m: Option<[f64; 3]>,
         pose: &PoseEstimate,
+        dt_s: f64,
     ) -> Horizontal {
         let g = self.config.guidance;
-        let distance_m = horizontal_distance_m(pose.position_ned_m, position_ned_m);
-        let bearing = bearing_rad(pose.position_ned_m, position_ned_m);
+        let p = pose.position_ned_m;
+        let distance_m = horizontal_distance_m(p, position_ned_m);
+        let bearing = bearing_rad(p, position_ned_m);
+        let cruise = self.cruise_speed_mps();
+        if g.steering != Steering::LineFollowing {
+            self.corner = Corner::default();
+            let yaw_sp = if distance_m < 1e-3 {
+                pose.yaw_rad
+            } else {
+                wrap_pi(bearing + self.drift_correction(bearing, distance_m, pose))
+            };
+            return Horizontal {
+                yaw_sp,
+                along_m: along_axis_m(pose, position_ned_m),
+                speed_band_mps: course_band(
+                    bearing,
+                    cruise.min(g.approach_gain_per_s * distance_m),
+                    pose,
+                ),
+                fade: true,
+            };
+        }
+        let leg = from_ned_m.map(|from| Leg::new(from, position_ned_m));
+        if self.corner.leg != leg {
+            self.corner = Corner {
+                leg,
+                turned: false,
+                integral_m_s: 0.0,
+            };
+        }
+        // Short of the corner on the leg the blimp came on: stay on that leg.
+        let previous = before_ned_m
+            .zip(from_ned_m)
+            .map(|(b, a)| Leg::new(b, a))
+            .filter(|prev| {
+                !self.corner.turned
+                    && prev.to_go_m(p) > g.corner_turn_m
+                    && horizontal_distance_m(p, prev.to_ned_m) <= CORNER_REACH_M
+            });
+        if previous.is_none() {
+            self.corner.turned = true;
+        }
         // Past the end of the leg without having reached the waypoint, the blimp turns
         // straight for it (as PX4 does) rather than follow the line away.
-        let leg = from_ned_m
-            .filter(|_| g.steering == Steering::LineFollowing)
-            .map(|from| Leg::new(from, position_ned_m))
-            .filter(|leg| leg.to_go_m(pose.position_ned_m) > 0.0);
-        let course = leg
-            .and_then(|leg| leg.pursuit_course_rad(pose.position_ned_m, g.lookahead_m))
-            .unwrap_or(bearing);
-        let cruise = self.cruise_speed_mps();
+        let (flown, end_m) = match previous {
+            Some(prev) => (Some(prev), prev.to_go_m(p)),
+            None => (leg.filter(|l| l.to_go_m(p) > 0.0), distance_m),
+        };
+        let course = match flown {
+            Some(l) => {
+                let xt = l.cross_track_m(p);
+                let course_now = l.bearing_rad().unwrap_or(bearing);
+                // The integral of the cross-track error (against a steady drift) runs while
+                // the blimp is on the leg's course, not while it turns onto it.
+                if previous.is_none()
+                    && wrap_pi(course_now - pose.yaw_rad).abs() <= g.fade_start_rad
+                {
+                    let limit = XT_INTEGRAL_MAX_M / g.xt_integral_per_s.max(1e-9);
+                    self.corner.integral_m_s =
+                        (self.corner.integral_m_s + xt * dt_s).clamp(-limit, limit);
+                }
+                let offset_m = xt
+                    + if previous.is_none() {
+                        g.xt_integral_per_s * self.corner.integral_m_s
+                    } else {
+                        0.0
+                    };
+                wrap_pi(course_now + (-offset_m).atan2(g.lookahead_m))
+            }
+            None => bearing,
+        };
+        // Slow down for the end of the leg: at the corner's turn, the corner speed.
+        let speed_mps = cruise
+            .min(g.corner_speed_mps + g.approach_gain_per_s * (end_m - g.corner_turn_m).max(0.0));
         let yaw_sp = if distance_m < 1e-3 {
             pose.yaw_rad
         } else {
-            wrap_pi(course + self.drift_correction(course, distance_m, pose))
+            let v = self.drift_velocity_ned_mps.unwrap_or(v_ne(pose));
+            wrap_pi(course + self.drift_correction_with(course, speed_mps, v, pose))
         };
         Horizontal {
             yaw_sp,
             along_m: along_axis_m(pose, position_ned_m),
-            speed_band_mps: course_band(
-                course,
-                cruise.min(g.approach_gain_per_s * distance_m),
-                pose,
-            ),
+            speed_band_mps: course_band(course, speed_mps, pose),
             fade: true,
         }
     }
@@ -695,17 +777,29 @@ impl Autopilot {
     /// than swing round the far side.
     fn drift_correction(&self, course_rad: f64, distance_m: f64, pose: &PoseEstimate) -> f64 {
         let g = self.config.guidance;
+        let v_aim = self
+            .cruise_speed_mps()
+            .min(g.approach_gain_per_s * distance_m);
+        self.drift_correction_with(course_rad, v_aim, v_ne(pose), pose)
+    }
+
+    /// [`Self::drift_correction`] for a speed `v_aim_mps` along the course and a horizontal
+    /// velocity `velocity_ne_mps` (north, east), rad.
+    fn drift_correction_with(
+        &self,
+        course_rad: f64,
+        v_aim_mps: f64,
+        velocity_ne_mps: [f64; 2],
+        pose: &PoseEstimate,
+    ) -> f64 {
+        let g = self.config.guidance;
         if wrap_pi(course_rad - pose.yaw_rad).abs() > g.fade_end_rad {
             return 0.0;
         }
-        let v = pose.velocity_ned_mps;
+        let v = velocity_ne_mps;
         let cross_mps = -v[0] * course_rad.sin() + v[1] * course_rad.cos();
-        let v_aim = self
-            .cruise_speed_mps()
-            .min(g.approach_gain_per_s * distance_m)
-            .max(0.02);
         (-g.drift_gain * cross_mps)
-            .atan2(v_aim)
+            .atan2(v_aim_mps.max(0.02))
             .clamp(-g.max_drift_correction_rad, g.max_drift_correction_rad)
     }
 
@@ -868,6 +962,25 @@ impl Autopilot {
     }
 }
 
+/// A corner is flown as one only this close to it (farther, the blimp was elsewhere: it flies
+/// the new leg), m.
+const CORNER_REACH_M: f64 = 1.0;
+
+/// The cross-track integral shifts the line by at most this much, m.
+const XT_INTEGRAL_MAX_M: f64 = 0.2;
+
+/// Line following state: the leg flown, whether its corner is turned, the cross-track
+/// integral.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Corner {
+    /// The leg this state is for.
+    leg: Option<Leg>,
+    /// The turn onto this leg has begun (the blimp does not go back to the previous leg).
+    turned: bool,
+    /// Integral of the cross-track error along this leg, m*s.
+    integral_m_s: f64,
+}
+
 /// A descent waits at most this long for the blimp to hold its point, s.
 const DESCEND_WAIT_S: f64 = 20.0;
 
@@ -942,6 +1055,11 @@ enum Phase {
 fn course_band(course_rad: f64, speed_mps: f64, pose: &PoseEstimate) -> (f64, f64) {
     let v = speed_mps * wrap_pi(course_rad - pose.yaw_rad).cos();
     (v.min(0.0), v.max(0.0))
+}
+
+/// The horizontal velocity of `pose`, `[north, east]`, m/s.
+fn v_ne(pose: &PoseEstimate) -> [f64; 2] {
+    [pose.velocity_ned_mps[0], pose.velocity_ned_mps[1]]
 }
 
 /// Distance from the blimp to `point` along its body axis, positive ahead, m.
@@ -1027,6 +1145,48 @@ mod tests {
         let back = (-0.4f64).atan2(AutopilotConfig::default().guidance.lookahead_m);
         assert!((line - back).abs() < 1e-6, "{line} vs {back}");
         assert!(line < paper - 0.1, "{line} {paper}");
+    }
+
+    #[test]
+    fn a_corner_is_turned_short_of_it_on_the_leg_flown_in() {
+        // GIVEN legs (0, 0) -> (2, 0) -> (2, 2) and a turn 0.1 m short of the corner,
+        let mut cfg = AutopilotConfig::default();
+        cfg.guidance.corner_turn_m = 0.1;
+        let mut ap = Autopilot::new(cfg);
+        let wp = |seq, x, y| Step::Waypoint {
+            seq,
+            target_ned_m: [x, y, -1.5],
+            acceptance_radius_m: None,
+            hold_s: 0.0,
+            yaw_rad: None,
+        };
+        ap.set_mission(vec![wp(0, 0.0, 0.0), wp(1, 2.0, 0.0), wp(2, 2.0, 2.0)]);
+        let start = pose(0.0, 0.0, 1.5, 0.0);
+        ap.arm(&start);
+        ap.start_mission(None).expect("mission");
+        ap.update(DT, &start);
+        // WHEN the corner (2, 0) is reached 0.2 m short of it, THEN the blimp keeps to the
+        // first leg, north,
+        let short = pose(1.8, 0.02, 1.5, 0.0);
+        let out = ap.update(DT * 2, &short);
+        assert_eq!(ap.current_item(), Some(2));
+        let along_first = (-0.02f64).atan2(1.2);
+        assert!(
+            (yaw_sp(&ap, &out, &short) - along_first).abs() < 1e-6,
+            "{out:?}"
+        );
+        // and 0.05 m short of it turns onto the second leg, east (0.05 m right of it),
+        let turn = pose(1.95, 0.0, 1.5, 0.0);
+        let out = ap.update(DT * 3, &turn);
+        let onto_second = FRAC_PI_2 - 0.05f64.atan2(1.2);
+        assert!(
+            (yaw_sp(&ap, &out, &turn) - onto_second).abs() < 1e-6,
+            "{out:?}"
+        );
+        // and does not turn back to the first leg once it has begun the turn.
+        let out = ap.update(DT * 4, &short);
+        let second = FRAC_PI_2 - 0.2f64.atan2(1.2);
+        assert!((yaw_sp(&ap, &out, &short) - second).abs() < 1e-6, "{out:?}");
     }
 
     #[test]

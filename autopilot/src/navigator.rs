@@ -113,6 +113,9 @@ pub enum Target {
         /// Start of the leg (the previous waypoint, or where the blimp was when the step
         /// began), local NED; `None` for no leg.
         from_ned_m: Option<[f64; 3]>,
+        /// Start of the leg flown before this one when it ended where this one starts (the
+        /// corner at `from_ned_m` is then a turn from that leg onto this one), local NED.
+        before_ned_m: Option<[f64; 3]>,
     },
     /// Keep station at a point with a heading.
     Station {
@@ -176,6 +179,10 @@ pub struct Navigator {
     last_target: Option<Target>,
     /// Start of the current step's leg.
     leg_start_ned_m: Option<[f64; 3]>,
+    /// Start of the leg before the current one, when it ended where the current one starts.
+    before_ned_m: Option<[f64; 3]>,
+    /// The last leg travelled, `(from, to)`, local NED.
+    last_leg: Option<([f64; 3], [f64; 3])>,
     /// The next leg starts where the blimp is, not at the previous target (after a jump in
     /// the mission by DO_SET_MISSION_CURRENT).
     leg_from_pose: bool,
@@ -205,6 +212,8 @@ impl Navigator {
             jumps_done: vec![0; n],
             last_target: None,
             leg_start_ned_m: None,
+            before_ned_m: None,
+            last_leg: None,
             leg_from_pose: false,
             home_ned_m,
             cruise_speed_mps: None,
@@ -263,11 +272,25 @@ impl Navigator {
             }
             if self.phase == Phase::Start {
                 self.phase = Phase::Approach;
-                self.leg_start_ned_m = Some(self.leg_start(pose));
+                let start = self.leg_start(pose);
+                self.before_ned_m = self
+                    .last_leg
+                    .filter(|(_, to)| horizontal_distance_m(*to, start) < 1e-6)
+                    .map(|(from, _)| from);
+                self.leg_start_ned_m = Some(start);
                 events.push(NavEvent::Current(self.steps[self.index].seq()));
             }
             match self.step_once(now, pose, events) {
                 Some(target) => {
+                    self.last_leg = match target {
+                        Target::Travel {
+                            position_ned_m,
+                            from_ned_m: Some(from),
+                            ..
+                        } => Some((from, position_ned_m)),
+                        Target::Travel { .. } => None,
+                        _ => self.last_leg,
+                    };
                     self.last_target = Some(match target {
                         Target::Travel { position_ned_m, .. } => Target::Station {
                             position_ned_m,
@@ -304,6 +327,7 @@ impl Navigator {
         Target::Travel {
             position_ned_m,
             from_ned_m: self.leg_start_ned_m,
+            before_ned_m: self.before_ned_m,
         }
     }
 
@@ -574,6 +598,7 @@ mod tests {
             Target::Travel {
                 position_ned_m: [1.0, 0.0, -1.8],
                 from_ned_m: Some([0.0, 0.0, -1.8]),
+                before_ned_m: None,
             }
         );
         assert_eq!(ev, vec![NavEvent::Current(0)]);
@@ -581,12 +606,14 @@ mod tests {
         // Inside the 0.25 m radius of item 0.
         let t = nav.update(Duration::from_secs(1), pose(0.8, 0.0), &mut ev);
         assert_eq!(ev, vec![NavEvent::Reached(0), NavEvent::Current(1)]);
-        // The next leg starts at the waypoint just reached, not where the blimp was.
+        // The next leg starts at the waypoint just reached, not where the blimp was, and
+        // follows the first leg there (a corner).
         assert_eq!(
             t,
             Target::Travel {
                 position_ned_m: [1.0, 1.0, -1.8],
                 from_ned_m: Some([1.0, 0.0, -1.8]),
+                before_ned_m: Some([0.0, 0.0, -1.8]),
             }
         );
         ev.clear();
