@@ -691,7 +691,9 @@ impl Autopilot {
             let yaw_sp = if distance_m < 1e-3 {
                 pose.yaw_rad
             } else {
-                wrap_pi(bearing + self.drift_correction(bearing, distance_m, pose))
+                let v = self.drift_velocity_ned_mps.unwrap_or(v_ne(pose));
+                let v_aim = cruise.min(g.approach_gain_per_s * distance_m);
+                wrap_pi(bearing + self.drift_correction_with(bearing, v_aim, v, pose))
             };
             return Horizontal {
                 yaw_sp,
