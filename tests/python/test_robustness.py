@@ -289,6 +289,11 @@ def test_a_15_percent_lossy_link_still_uploads_sets_and_downloads(bridge_factory
                 if msg is None:
                     continue
                 if msg.get_type() == "MISSION_ACK":
+                    if msg.type == mav.MAV_MISSION_ERROR:
+                        # The vehicle gave up after its retries (six losses in a row, or this
+                        # client stalled on a loaded machine): start the upload again, as
+                        # QGroundControl does. The old plan stays until one succeeds.
+                        break
                     assert msg.type == mav.MAV_MISSION_ACCEPTED, msg
                     done = True
                     break
