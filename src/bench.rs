@@ -323,6 +323,7 @@ pub fn sim_speed(
             plan: None,
             localization,
             model: None,
+            room: None,
             zenoh: None,
         },
         laps: 1,
@@ -483,6 +484,7 @@ fn truth_serve(
         plan: None,
         localization: crate::localization::LocalizationMode::Truth,
         model: None,
+        room: None,
         zenoh: None,
     })
 }

@@ -267,12 +267,11 @@ impl Localizer for CnnLocalizer {
 }
 
 impl CnnLocalizer {
-    /// The CNN looking through the simulated wireless camera at the default room, with a scene
+    /// The CNN looking through the simulated wireless camera at `room`, with a scene
     /// variation and frame effects drawn from `seed` (a session the network has not seen).
-    pub fn simulated(model: &Path, seed: u64) -> anyhow::Result<Self> {
+    pub fn simulated(model: &Path, room: Room, seed: u64) -> anyhow::Result<Self> {
         let net = load_model(model)?;
         let [h, w] = net.input_hw();
-        let room = Room::default();
         let scene = SceneVariation::sample(&room, seed ^ 0x5e55_1011);
         let camera = CameraModel::with_size(w as u32, h as u32);
         let effects = Effects::wireless();

@@ -16,7 +16,15 @@ use plotters::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use sim::render::{CameraModel, Effects, Pose, Room, SceneVariation, render_frame};
+use sim::render::{CameraModel, Effects, Pose, Room, RoomFamily, SceneVariation, render_frame};
+
+/// Reads and checks a room file.
+pub fn read_room(path: &Path) -> anyhow::Result<Room> {
+    Room::from_toml(
+        &std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
+    )
+    .with_context(|| format!("room file {}", path.display()))
+}
 
 /// `blimp dataset` arguments.
 #[derive(Clone, Debug, clap::Args)]
@@ -53,8 +61,19 @@ pub struct DatasetArgs {
     #[arg(long, default_value = "jpeg")]
     pub format: ImageFormat,
     /// Room file (TOML); default: the shipped room.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "random_rooms")]
     pub room: Option<PathBuf>,
+    /// Shoot every session in its own randomised room instead of one room: N training rooms
+    /// (one session each, replacing --train-sessions) and --test-sessions test rooms drawn
+    /// from a separate stream, so no test room is a training room. Each session's room is
+    /// written to DIR/rooms/session-NNNN.toml (a room file `--room` and `blimp adapt` read).
+    #[arg(long, value_name = "N")]
+    pub random_rooms: Option<usize>,
+    /// The ranges random rooms are drawn from (TOML, every field optional: length_m, width_m,
+    /// height_m, flight_area_m, ambient, panels_per_wall, furniture, people); default: rooms
+    /// of 4.5-8 m x 4-7 m x 2.4-3.6 m around the 3 m flight area.
+    #[arg(long, value_name = "FILE", requires = "random_rooms")]
+    pub room_family: Option<PathBuf>,
     /// Fraction of frames with a wireless-camera glitch.
     #[arg(long, default_value_t = 0.03)]
     pub glitch_rate: f64,
@@ -188,11 +207,28 @@ fn plan(total: usize, sessions: usize, first: u32) -> Vec<(u32, usize)> {
 /// Renders the dataset into `out`.
 pub fn generate(args: &DatasetArgs, out: &Path) -> anyhow::Result<()> {
     let room = match &args.room {
-        Some(p) => Room::from_toml(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )
-        .with_context(|| format!("room file {}", p.display()))?,
+        Some(p) => read_room(p)?,
         None => Room::default(),
+    };
+    let family = match (&args.random_rooms, &args.room_family) {
+        (None, _) => None,
+        (Some(0), _) => anyhow::bail!("--random-rooms must be at least 1"),
+        (Some(_), None) => Some(RoomFamily::default()),
+        (Some(_), Some(p)) => {
+            let f: RoomFamily = toml::from_str(
+                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            )
+            .with_context(|| format!("room family file {}", p.display()))?;
+            f.validate()
+                .with_context(|| format!("room family file {}", p.display()))?;
+            Some(f)
+        }
+    };
+    // The room of each session: the one room, or a random room of the family per session
+    // (training and test rooms from separate seed streams).
+    let room_of = |stream: u64, session: u32| match &family {
+        None => room.clone(),
+        Some(f) => f.sample(mix(args.seed, 20 + stream, u64::from(session))),
     };
     let mut camera = match &args.camera {
         Some(p) => toml::from_str::<CameraModel>(
@@ -232,7 +268,27 @@ pub fn generate(args: &DatasetArgs, out: &Path) -> anyhow::Result<()> {
     };
     let mut info = DatasetInfo::new(image, "rendered");
     info.camera = table(&camera)?;
-    info.room = table(&room)?;
+    info.room = match &family {
+        None => table(&room)?,
+        Some(f) => {
+            let mut t = toml::Table::new();
+            t.insert(
+                "name".into(),
+                format!("random rooms ({} training)", args.random_rooms.unwrap_or(0)).into(),
+            );
+            t.insert("flight_area_m".into(), toml::Value::Float(f.flight_area_m));
+            t.insert("family".into(), toml::Value::Table(table(f)?));
+            t.insert(
+                "rooms".into(),
+                "rooms/session-NNNN.toml, one per session".into(),
+            );
+            t
+        }
+    };
+    if family.is_some() {
+        std::fs::create_dir_all(out.join("rooms"))
+            .with_context(|| format!("creating {}", out.join("rooms").display()))?;
+    }
     let mut generator = toml::Table::new();
     generator.insert("seed".into(), toml::Value::Integer(args.seed as i64));
     generator.insert(
@@ -247,7 +303,8 @@ pub fn generate(args: &DatasetArgs, out: &Path) -> anyhow::Result<()> {
     );
     generator.insert("effects".into(), toml::Value::Table(table(&effects)?));
     let mut variations = toml::Table::new();
-    let train_plan = plan(args.train, args.train_sessions, 0);
+    let train_sessions = args.random_rooms.unwrap_or(args.train_sessions);
+    let train_plan = plan(args.train, train_sessions, 0);
     let first_test = train_plan.len() as u32;
     let test_plan = plan(args.test, args.test_sessions, first_test);
     let mut train_scenes = Vec::new();
@@ -257,13 +314,20 @@ pub fn generate(args: &DatasetArgs, out: &Path) -> anyhow::Result<()> {
         let mut done = 0usize;
         let mut next_report = 0.1;
         for &(session, n) in plan {
+            let room = room_of(stream, session);
+            if family.is_some() {
+                let path = out.join("rooms").join(format!("session-{session:04}.toml"));
+                std::fs::write(&path, room.to_toml())
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            let room = &room;
             let mut scene =
-                SceneVariation::sample(&room, mix(args.seed, stream, u64::from(session)));
+                SceneVariation::sample(room, mix(args.seed, stream, u64::from(session)));
             let mut salt = 0;
             while stream == 2 && train_scenes.contains(&scene) {
                 salt += 1;
                 scene = SceneVariation::sample(
-                    &room,
+                    room,
                     mix(args.seed, stream + 100 * salt, u64::from(session)),
                 );
             }
@@ -279,7 +343,7 @@ pub fn generate(args: &DatasetArgs, out: &Path) -> anyhow::Result<()> {
             );
             for block in (0..n).collect::<Vec<_>>().chunks(threads * 16) {
                 let encoded = render_block(
-                    block, &poses, &room, &scene, &camera, &effects, args, session, stream, threads,
+                    block, &poses, room, &scene, &camera, &effects, args, session, stream, threads,
                 )?;
                 for (i, bytes) in block.iter().zip(encoded) {
                     let (t, pose) = poses[*i];

@@ -2,6 +2,7 @@
 //! software-in-the-loop wiring, the paper's experiment and its report. The `blimp` binary is a
 //! thin CLI over this library.
 
+pub mod adapt;
 pub mod bench;
 pub mod bridge;
 pub mod camera;

@@ -49,6 +49,9 @@ enum Command {
     Record(blimp::record::RecordArgs),
     /// Train the localization CNN on a dataset (the paper's recipe by default).
     Train(blimp::train_cmd::TrainArgs),
+    /// Adapt the CNN to a new room: from a recorded dataset (or the room's file) to a model
+    /// that flies there, within a time budget (README "Fly in your own room").
+    Adapt(blimp::adapt::AdaptArgs),
     /// Evaluate a model on a dataset's test split (the paper's Table I).
     Eval(blimp::train_cmd::EvalArgs),
     /// Occlusion sensitivity: slide a black patch over test images (the paper's Fig. 5).
@@ -71,6 +74,10 @@ struct SimArgs {
     /// Model file for `cnn` and `raw` (default: models/compact.safetensors, shipped).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// Room file the simulated camera sees (default: the shipped room); fly a model adapted
+    /// to that room with `--model` (README "Fly in your own room").
+    #[arg(long)]
+    room: Option<PathBuf>,
     /// Laps of the square.
     #[arg(long, default_value_t = 1)]
     laps: u32,
@@ -342,6 +349,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     .transpose()?,
                 localization: args.localization,
                 model: args.model.clone(),
+                room: args.room.as_deref().map(blimp::dataset_cmd::read_room).transpose()?,
                 zenoh: Some(zenoh),
             };
             if args.serve {
@@ -458,6 +466,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Dataset(args) => blimp::dataset_cmd::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Record(args) => blimp::record::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Train(args) => blimp::train_cmd::train(&args).map(|()| ExitCode::SUCCESS),
+        Command::Adapt(args) => blimp::adapt::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => blimp::train_cmd::eval(&args).map(|()| ExitCode::SUCCESS),
         Command::Ablate(args) => blimp::train_cmd::ablate(&args).map(|()| ExitCode::SUCCESS),
         Command::Average(args) => blimp::train_cmd::average(&args).map(|()| ExitCode::SUCCESS),

@@ -69,6 +69,10 @@ pub struct SitlOptions {
     pub localization: LocalizationMode,
     /// Model file for `raw` and `cnn` (default: the shipped model).
     pub model: Option<PathBuf>,
+    /// The room the simulated camera sees (default: the shipped room). Only the camera's
+    /// view: the dynamics, the laser's floor and the geofence (`[vehicle.room]`) are the
+    /// configuration's.
+    pub room: Option<sim::render::Room>,
     /// Zenoh mirror of everything the vehicle sends; `None` for no mirror.
     pub zenoh: Option<link::mirror::MirrorConfig>,
 }
@@ -135,7 +139,11 @@ impl Sitl {
                         .model
                         .clone()
                         .unwrap_or_else(crate::cnn::default_model_path);
-                    Box::new(crate::cnn::CnnLocalizer::simulated(&model, opts.seed)?)
+                    Box::new(crate::cnn::CnnLocalizer::simulated(
+                        &model,
+                        opts.room.clone().unwrap_or_default(),
+                        opts.seed,
+                    )?)
                 }
             },
             tick: 0,

@@ -47,6 +47,11 @@ impl SplitSamples {
         })
     }
 
+    /// The samples, in the split's order.
+    pub fn into_samples(self) -> Vec<Sample> {
+        self.samples
+    }
+
     /// The room the frames show, as the dataset describes it (for a model's metadata).
     pub fn room(&self) -> &str {
         &self.room
@@ -150,6 +155,23 @@ pub struct TrainArgs {
     /// Where to train: `cpu` or `cuda[:N]` (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Learning-rate schedule: `step` (`--gamma` every epoch, the paper's) or `cosine`
+    /// (annealed from `--lr` to `--lr`/100 over `--epochs`).
+    #[arg(long, value_enum, default_value = "step")]
+    pub schedule: ScheduleArg,
+    /// Train only the layers whose names start with these prefixes, comma separated (e.g.
+    /// `hidden,head`; the convolutions are `convs.0` to `convs.5`); default: every layer.
+    #[arg(long, value_delimiter = ',')]
+    pub train_only: Vec<String>,
+}
+
+/// `--schedule`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ScheduleArg {
+    /// Step decay by `--gamma` every epoch.
+    Step,
+    /// Cosine annealing over `--epochs`.
+    Cosine,
 }
 
 /// Where `--keep-epochs` keeps the checkpoint of 1-based epoch `n` of model file `out`.
@@ -222,6 +244,11 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
             None => args.data.display().to_string(),
         },
         room: train.room().to_string(),
+        schedule: match args.schedule {
+            ScheduleArg::Step => vision::LrSchedule::Step,
+            ScheduleArg::Cosine => vision::LrSchedule::Cosine,
+        },
+        train_only: args.train_only.clone(),
         ..TrainConfig::default()
     };
     config.sgd.lr = args.lr;
@@ -250,6 +277,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         on_epoch: Some(&mut on_epoch),
         augment: (args.glitches > 0.0).then_some(&glitches as &vision::AugmentFn),
         device,
+        deadline: None,
     };
     let report = vision::train(config, &train, &val, &args.out, hooks)?;
     println!(

@@ -22,6 +22,7 @@ fn options(seed: u64, laps: u32, out: &std::path::Path) -> ExperimentOptions {
             plan: None,
             localization: blimp::localization::LocalizationMode::Truth,
             model: None,
+            room: None,
             zenoh: None,
         },
         laps,

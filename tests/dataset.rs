@@ -28,6 +28,8 @@ fn args(out: &Path) -> DatasetArgs {
         camera: Some(camera_file(out)),
         format: ImageFormat::Png,
         room: None,
+        random_rooms: None,
+        room_family: None,
         glitch_rate: 0.2,
         clean: false,
         frame_interval: 0.2,
@@ -140,4 +142,58 @@ fn a_damaged_dataset_is_reported_with_file_and_line() {
         e.contains("train/poses.csv:4: image") && e.contains("does not exist"),
         "{e}"
     );
+}
+
+#[test]
+fn random_rooms_give_every_session_its_own_room_and_test_rooms_are_unseen() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let a = DatasetArgs {
+        random_rooms: Some(4),
+        train: 16,
+        ..args(dir.path())
+    };
+    generate(&a, dir.path()).expect("generate");
+    let ds = dataset::load(dir.path()).expect("load");
+    assert_eq!(ds.info.splits["train"].sessions, vec![0, 1, 2, 3], "one session per room");
+    assert_eq!(ds.info.splits["test"].sessions, vec![4, 5]);
+    let rooms: Vec<sim::render::Room> = (0..6)
+        .map(|s| {
+            let path = dir.path().join("rooms").join(format!("session-{s:04}.toml"));
+            blimp::dataset_cmd::read_room(&path).expect("a session's room file")
+        })
+        .collect();
+    for (i, r) in rooms.iter().enumerate() {
+        for other in &rooms[i + 1..] {
+            assert_ne!(r, other, "every session has its own room");
+        }
+    }
+    assert_eq!(ds.info.room["flight_area_m"].as_float(), Some(3.0));
+    // The same seed renders the same rooms and images.
+    let again = tempfile::tempdir().expect("tempdir");
+    generate(&a, again.path()).expect("generate again");
+    for s in 0..6 {
+        let f = format!("rooms/session-{s:04}.toml");
+        assert_eq!(
+            std::fs::read(dir.path().join(&f)).expect("room"),
+            std::fs::read(again.path().join(&f)).expect("room again")
+        );
+    }
+    let (one, two) = (
+        dataset::load(dir.path()).expect("load"),
+        dataset::load(again.path()).expect("load"),
+    );
+    let (x, y) = (one.split("test").expect("test"), two.split("test").expect("test"));
+    assert_eq!(
+        x.load_image(3).expect("image"),
+        y.load_image(3).expect("image")
+    );
+    // A room family the flight area does not fit in is refused, naming the problem.
+    let family = dir.path().join("family.toml");
+    std::fs::write(&family, "width_m = [2.0, 3.0]\nlength_m = [2.0, 3.0]\n").expect("family");
+    let bad = DatasetArgs {
+        room_family: Some(family),
+        ..a.clone()
+    };
+    let e = format!("{:#}", generate(&bad, again.path()).expect_err("too small"));
+    assert!(e.contains("flight area"), "{e}");
 }

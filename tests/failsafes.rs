@@ -29,6 +29,7 @@ fn sitl(config: Config, plan: Option<missions::plan::PlanFile>) -> Sitl {
         plan,
         localization: LocalizationMode::Truth,
         model: None,
+        room: None,
         zenoh: None,
     })
     .expect("sitl")

@@ -37,6 +37,7 @@ fn sitl(config: Config, localization: LocalizationMode, seed: u64) -> Sitl {
         plan: None,
         localization,
         model: None,
+        room: None,
         zenoh: None,
     })
     .expect("sitl")
@@ -376,6 +377,7 @@ fn square(
             plan: None,
             localization,
             model: None,
+            room: None,
             zenoh: None,
         },
         laps: 1,

@@ -55,5 +55,5 @@ pub use models::{
 };
 pub use optim::{SgdMomentum, SgdParams, StepLr};
 pub use train::{
-    EpochStats, TrainConfig, TrainHooks, TrainReport, checkpoint_path, l1_loss, train,
+    EpochStats, LrSchedule, TrainConfig, TrainHooks, TrainReport, checkpoint_path, l1_loss, train,
 };

@@ -60,6 +60,25 @@ pub struct TrainConfig {
     pub dataset: String,
     /// Room (scene) of the training data, stored with the model.
     pub room: String,
+    /// Learning-rate schedule (default: the paper's step decay).
+    pub schedule: LrSchedule,
+    /// Train only the variables whose names start with one of these prefixes (e.g. `head`,
+    /// `hidden`, `convs.5`), the others frozen at their initial values; empty: train all.
+    pub train_only: Vec<String>,
+}
+
+/// How the learning rate moves over the epochs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// `sgd.lr * lr_gamma ^ steps`, a step every `lr_step_epochs` from `lr_start_epoch`
+    /// (PyTorch's `StepLR`, the paper's recipe).
+    #[default]
+    Step,
+    /// Cosine annealing from `sgd.lr` at epoch 0 to `sgd.lr / 100` at the last epoch
+    /// (PyTorch's `CosineAnnealingLR` with `eta_min = lr / 100`): a run planned to a fixed
+    /// number of epochs, as `blimp adapt` does for its time budget.
+    Cosine,
 }
 
 impl Default for TrainConfig {
@@ -79,6 +98,8 @@ impl Default for TrainConfig {
             init: None,
             dataset: String::new(),
             room: String::new(),
+            schedule: LrSchedule::Step,
+            train_only: Vec::new(),
         }
     }
 }
@@ -93,6 +114,9 @@ pub struct TrainHooks<'a> {
     pub on_epoch: Option<&'a mut dyn FnMut(&EpochStats)>,
     /// Where to train (default: CPU).
     pub device: Device,
+    /// Stop before an epoch that would end after this instant (judged by the last epoch's
+    /// duration): a time budget. The model is the best epoch so far, as always.
+    pub deadline: Option<Instant>,
 }
 
 impl Default for TrainHooks<'_> {
@@ -102,6 +126,7 @@ impl Default for TrainHooks<'_> {
             augment: None,
             on_epoch: None,
             device: Device::Cpu,
+            deadline: None,
         }
     }
 }
@@ -143,6 +168,32 @@ pub struct TrainReport {
     pub curve_png: PathBuf,
     /// Epoch figures as JSON.
     pub history_json: PathBuf,
+}
+
+/// The variables of `net` that `prefixes` select (all when empty); a prefix that selects
+/// nothing is an error naming the network's layers.
+fn trainable(net: &LocNet, prefixes: &[String]) -> Result<Vec<(String, candle_core::Var)>> {
+    let vars = net.named_vars();
+    if prefixes.is_empty() {
+        return Ok(vars);
+    }
+    for p in prefixes {
+        if !vars.iter().any(|(name, _)| name.starts_with(p.as_str())) {
+            let mut layers: Vec<&str> = vars
+                .iter()
+                .filter_map(|(n, _)| n.rsplit_once('.').map(|(l, _)| l))
+                .collect();
+            layers.dedup();
+            return Err(VisionError::Config(format!(
+                "train_only: no variable starts with {p:?} (layers: {})",
+                layers.join(", ")
+            )));
+        }
+    }
+    Ok(vars
+        .into_iter()
+        .filter(|(name, _)| prefixes.iter().any(|p| name.starts_with(p.as_str())))
+        .collect())
 }
 
 /// L1 loss, mean over all elements (PyTorch's `nn.L1Loss()`).
@@ -208,7 +259,7 @@ pub fn train(
                 None => LocNet::new(spec, &device, config.seed)?,
                 Some(path) => init_from(path, spec, &device)?,
             };
-            let opt = SgdMomentum::new(net.named_vars(), config.sgd)?;
+            let opt = SgdMomentum::new(trainable(&net, &config.train_only)?, config.sgd)?;
             (net, opt, Vec::new(), None)
         }
     };
@@ -216,7 +267,14 @@ pub fn train(
 
     for epoch in start_epoch..config.epochs {
         let t0 = Instant::now();
-        let lr = sched.lr(epoch);
+        let lr = match config.schedule {
+            LrSchedule::Step => sched.lr(epoch),
+            LrSchedule::Cosine => {
+                let t = epoch as f64 / (config.epochs.max(2) - 1) as f64;
+                let min = config.sgd.lr / 100.0;
+                min + 0.5 * (config.sgd.lr - min) * (1.0 + (std::f64::consts::PI * t).cos())
+            }
+        };
         opt.set_learning_rate(lr);
         let mut order: Vec<usize> = (0..train.len()).collect();
         order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(
@@ -320,6 +378,15 @@ pub fn train(
         save_checkpoint(&net, &opt, &history, best, &ckpt)?;
         if let Some(cb) = hooks.on_epoch.as_mut() {
             cb(&stats);
+        }
+        if let Some(deadline) = hooks.deadline
+            && epoch + 1 < config.epochs
+            && Instant::now() + t0.elapsed() > deadline
+        {
+            if hooks.progress {
+                eprintln!("time budget spent: stopping after epoch {}", epoch + 1);
+            }
+            break;
         }
     }
 
@@ -479,7 +546,7 @@ fn resume(path: &Path, spec: ModelSpec, config: &TrainConfig, device: &Device) -
     };
     let mut net = modelfile::from_tensors(path, raw.spec, &raw.tensors, device, false)?;
     net.set_provenance(spec.provenance);
-    let mut opt = SgdMomentum::new(net.named_vars(), config.sgd)?;
+    let mut opt = SgdMomentum::new(trainable(&net, &config.train_only)?, config.sgd)?;
     let prefix = format!("{OPTIM_PREFIX}momentum.");
     for (name, t) in &raw.tensors {
         if let Some(var) = name.strip_prefix(&prefix) {

@@ -4,6 +4,8 @@
 //!   textured walls that each look different (so the heading is observable) and large
 //!   textureless regions, a door, windows, posters, ceiling lights, furniture as boxes and people
 //!   as cylinders; read from TOML ([`Room::from_toml`]), [`Room::default`] is the shipped room.
+//! - [`RoomFamily`]: randomised rooms (sizes, surfaces, posters, lights, furniture) for
+//!   pretraining a network that is not tied to one room; [`RoomFamily::sample`] draws one.
 //! - [`SceneVariation`]: what differs between recording sessions (furniture moved or removed,
 //!   people, light level and colour); [`SceneVariation::sample`] draws one from a seed.
 //! - [`CameraModel`]: intrinsics (224x224, 100 deg horizontal by default), mounting offset and
@@ -28,6 +30,7 @@
 
 mod camera;
 mod effects;
+mod family;
 mod raytrace;
 mod room;
 mod scene;
@@ -36,6 +39,7 @@ pub use camera::{CameraError, CameraFrame, CameraModel, Pose};
 pub use effects::{
     Effects, Glitch, GlitchWeights, SplitMix, add_noise, apply_glitch, box_blur, draw_glitch,
 };
+pub use family::RoomFamily;
 pub use image::RgbImage;
 pub use raytrace::render_with_gain;
 pub use room::{

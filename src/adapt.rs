@@ -1,0 +1,532 @@
+//! `blimp adapt`: from a dataset of a new room (recorded with `blimp record`, or rendered from
+//! the room's file) to a model that flies there, within a time budget.
+//!
+//! It decides what a user would otherwise have to: the starting point (the room-agnostic
+//! pretrained model `models/agnostic.safetensors` when it is there, else the shipped model),
+//! what to train (every layer, or only the fully connected layers for a small dataset), the
+//! validation split (a whole held-out session, as the test set will be), the augmentation
+//! (colour jitter and wireless-camera glitches), and the schedule (cosine annealing over as many
+//! epochs as the budget holds, measured on this machine before it starts). It refuses a dataset
+//! that is too small or that does not cover the flight area and the headings, saying which.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use vision::{InMemorySamples, Sample, Samples, TrainConfig, TrainHooks};
+
+use crate::train_cmd::{SplitSamples, glitch_augmentation, parse_device};
+
+/// Fewest training images `blimp adapt` accepts.
+pub const MIN_TRAIN_IMAGES: usize = 500;
+/// Least share of the flight area's 0.25 m cells the training poses must visit.
+pub const MIN_AREA_COVERAGE: f64 = 0.7;
+/// Fewest of the 36 ten-degree heading bins the training poses must visit.
+pub const MIN_HEADING_BINS: usize = 30;
+/// Below this many training images only the fully connected layers are trained.
+pub const HEAD_ONLY_BELOW: usize = 2_000;
+/// Most validation images (an even subsample of the held-out session beyond it).
+const MAX_VAL_IMAGES: usize = 800;
+
+/// `blimp adapt` arguments.
+#[derive(Clone, Debug, clap::Args)]
+pub struct AdaptArgs {
+    /// Dataset of the new room (`blimp record` or `blimp dataset`): its `train` split is
+    /// trained on (a session held out for validation); its `test` split, if any, is only
+    /// evaluated at the end.
+    #[arg(long, required_unless_present = "room")]
+    pub data: Option<PathBuf>,
+    /// Room file of the new room (README "Fly in your own room"): renders `--renders` images
+    /// of it to train on (zero-shot: a model before the first flight); with `--data`, the
+    /// renders and the recorded images are trained on together.
+    #[arg(long)]
+    pub room: Option<PathBuf>,
+    /// Model file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Time budget, minutes (rendering, training and evaluation together).
+    #[arg(long, default_value_t = 30.0)]
+    pub minutes: f64,
+    /// Starting point (default: models/agnostic.safetensors if present, else the shipped
+    /// models/compact.safetensors).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Images rendered of `--room` (training; a tenth more for its test split).
+    #[arg(long, default_value_t = 8_000)]
+    pub renders: usize,
+    /// Seed (rendering, shuffling, augmentation).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Where to train: `cpu` or `cuda[:N]` (a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+/// The starting point when `--init` is not given: the room-agnostic model if it ships, else
+/// the default room's.
+pub fn default_init() -> PathBuf {
+    let agnostic = crate::cnn::default_model_path().with_file_name("agnostic.safetensors");
+    if agnostic.exists() {
+        agnostic
+    } else {
+        crate::cnn::default_model_path()
+    }
+}
+
+/// Why a dataset cannot be adapted to, or `None` if it can: too few images, or poses that do
+/// not cover the flight area or the headings.
+pub fn refusal(samples: &[dataset::Sample], flight_area_m: f64) -> Option<String> {
+    if samples.len() < MIN_TRAIN_IMAGES {
+        return Some(format!(
+            "{} training images; blimp adapt needs at least {MIN_TRAIN_IMAGES} (record longer)",
+            samples.len()
+        ));
+    }
+    let c = dataset::coverage(samples, flight_area_m, 0.25);
+    let area = c.cells_covered as f64 / c.cells_total.max(1) as f64;
+    if area < MIN_AREA_COVERAGE {
+        return Some(format!(
+            "the poses visit {:.0}% of the flight area's {} cm cells (at least {:.0}% needed): walk the blimp over all of the {flight_area_m} m x {flight_area_m} m area",
+            100.0 * area,
+            (c.cell_m * 100.0).round(),
+            100.0 * MIN_AREA_COVERAGE
+        ));
+    }
+    if c.heading_bins_covered < MIN_HEADING_BINS {
+        return Some(format!(
+            "the poses face {} of 36 ten-degree heading bins (at least {MIN_HEADING_BINS} needed): turn the blimp all the way round as you walk",
+            c.heading_bins_covered
+        ));
+    }
+    None
+}
+
+/// Splits training samples into (train, validation): a whole session held out (the one whose
+/// size is nearest a tenth of the data) when there are three or more, else the last tenth of
+/// every session.
+pub fn hold_out(samples: Vec<Sample>) -> (Vec<Sample>, Vec<Sample>) {
+    let mut sessions: Vec<(String, usize)> = Vec::new();
+    for s in &samples {
+        match sessions.iter_mut().find(|(n, _)| *n == s.session) {
+            Some(e) => e.1 += 1,
+            None => sessions.push((s.session.clone(), 1)),
+        }
+    }
+    let tenth = samples.len() / 10;
+    if sessions.len() >= 3 {
+        let (held, _) = sessions
+            .iter()
+            .min_by_key(|(_, n)| n.abs_diff(tenth))
+            .cloned()
+            .unwrap_or_default();
+        return samples.into_iter().partition(|s| s.session != held);
+    }
+    let mut seen: Vec<(String, usize)> = Vec::new();
+    let (mut train, mut val) = (Vec::new(), Vec::new());
+    for s in samples {
+        let total = sessions
+            .iter()
+            .find(|(n, _)| *n == s.session)
+            .map_or(1, |e| e.1);
+        let k = match seen.iter_mut().find(|(n, _)| *n == s.session) {
+            Some(e) => {
+                e.1 += 1;
+                e.1
+            }
+            None => {
+                seen.push((s.session.clone(), 1));
+                1
+            }
+        };
+        if k > total - total / 10 {
+            val.push(s);
+        } else {
+            train.push(s);
+        }
+    }
+    (train, val)
+}
+
+/// At most `max` samples, evenly spaced.
+fn thin(samples: Vec<Sample>, max: usize) -> Vec<Sample> {
+    if samples.len() <= max {
+        return samples;
+    }
+    let step = samples.len() as f64 / max as f64;
+    (0..max)
+        .filter_map(|i| samples.get((i as f64 * step) as usize).cloned())
+        .collect()
+}
+
+/// The flight area of a dataset (its room table's `flight_area_m`, else 3 m).
+fn flight_area_m(info: &dataset::DatasetInfo) -> f64 {
+    info.room
+        .get("flight_area_m")
+        .and_then(|v| v.as_float())
+        .unwrap_or(3.0)
+}
+
+/// Loads a dataset's `train` split after checking it can be adapted to, and its `test`
+/// split if it has one.
+fn load_checked(root: &Path) -> anyhow::Result<(SplitSamples, Option<SplitSamples>)> {
+    let ds = dataset::load(root).with_context(|| format!("loading dataset {}", root.display()))?;
+    let train = ds
+        .split("train")
+        .with_context(|| format!("dataset {} has no `train` split", root.display()))?;
+    if let Some(why) = refusal(&train.samples, flight_area_m(&ds.info)) {
+        anyhow::bail!("dataset {} cannot be adapted to: {why}", root.display());
+    }
+    let test = match ds.split("test") {
+        Some(_) => Some(SplitSamples::load(root, "test")?),
+        None => None,
+    };
+    Ok((SplitSamples::load(root, "train")?, test))
+}
+
+/// Where `--room` renders go: `<out>.renders/` beside the model.
+pub fn renders_dir(out: &Path) -> PathBuf {
+    out.with_extension("renders")
+}
+
+/// The plan `blimp adapt` trains by.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plan {
+    /// Epochs.
+    pub epochs: usize,
+    /// Initial learning rate (cosine annealing to a hundredth).
+    pub lr: f64,
+    /// Layers trained (empty: all).
+    pub train_only: Vec<String>,
+    /// Measured training throughput, images/s.
+    pub images_per_s: f64,
+}
+
+/// Plans the training of `n_train` images (validating `n_val` every epoch) in `budget` on this
+/// machine, timing a few training steps of `net` (a copy: its weights change).
+pub fn plan(
+    net: &vision::LocNet,
+    n_train: usize,
+    n_val: usize,
+    budget: Duration,
+) -> anyhow::Result<Plan> {
+    let timing = vision::bench_train_step(net, 16, 2, 6).context("timing a training step")?;
+    // Loading and augmenting run beside the step; validation is a forward pass (about a
+    // third of a training step per image).
+    let ips = timing.images_per_s.max(1e-3);
+    let epoch_s = 1.08 * n_train as f64 / ips + n_val as f64 / (3.0 * ips);
+    let epochs = ((budget.as_secs_f64() / epoch_s).floor() as usize).clamp(1, 400);
+    let fc: Vec<String> = ["hidden", "head"]
+        .into_iter()
+        .filter(|p| {
+            net.named_vars()
+                .iter()
+                .any(|(n, _)| n.starts_with(&format!("{p}.")))
+        })
+        .map(String::from)
+        .collect();
+    let head_only = n_train < HEAD_ONLY_BELOW;
+    Ok(Plan {
+        epochs,
+        lr: if head_only { 0.005 } else { 0.002 },
+        train_only: if head_only { fc } else { Vec::new() },
+        images_per_s: ips,
+    })
+}
+
+/// One line of the paper's Table I.
+fn table_line(name: &str, r: &vision::EvalReport) -> String {
+    format!(
+        "| {name} | {} | {:.2} | {:.2} | {:.2} ({:.2}) | {:.2} ({:.2}) |",
+        r.n,
+        r.x_cm.mean,
+        r.y_cm.mean,
+        r.pos_cm.mean,
+        r.pos_cm.std,
+        r.heading_deg.mean,
+        r.heading_deg.std
+    )
+}
+
+/// Runs `blimp adapt`.
+pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    anyhow::ensure!(
+        args.minutes.is_finite() && args.minutes > 0.0 && args.minutes <= 24.0 * 60.0,
+        "--minutes must be in (0, 1440], got {}",
+        args.minutes
+    );
+    let budget = Duration::from_secs_f64(args.minutes * 60.0);
+    let deadline = started + budget;
+    let device = parse_device(&args.device)?;
+    let init = args.init.clone().unwrap_or_else(default_init);
+    let start = crate::cnn::load_model(&init)?;
+    let spec = start.spec().clone();
+    let [h, w] = start.input_hw();
+    eprintln!(
+        "starting point: {} ({}, trained on {})",
+        init.display(),
+        spec.architecture.name(),
+        spec.provenance.room
+    );
+
+    let mut train: Vec<Sample> = Vec::new();
+    let mut val: Vec<Sample> = Vec::new();
+    let mut tests: Vec<(String, SplitSamples)> = Vec::new();
+    let mut rooms = Vec::new();
+    let mut sources = Vec::new();
+    if let Some(room) = &args.room {
+        anyhow::ensure!(
+            args.renders >= MIN_TRAIN_IMAGES,
+            "--renders must be at least {MIN_TRAIN_IMAGES}"
+        );
+        let dir = renders_dir(&args.out);
+        let t0 = Instant::now();
+        eprintln!(
+            "rendering {} images of {} into {}",
+            args.renders,
+            room.display(),
+            dir.display()
+        );
+        crate::dataset_cmd::generate(&render_args(args, room, &dir, w, h), &dir)?;
+        eprintln!("rendered in {:.0} s", t0.elapsed().as_secs_f64());
+        let (tr, test) = load_checked(&dir)?;
+        rooms.push(tr.room().to_string());
+        sources.push(format!("{} renders of {}", tr.len(), room.display()));
+        train.extend(tr.into_samples());
+        // Renders only: the renders' own unseen sessions validate.
+        if let (None, Some(test)) = (&args.data, test) {
+            val = thin(test.into_samples(), MAX_VAL_IMAGES);
+        }
+    }
+    if let Some(data) = &args.data {
+        let (tr, test) = load_checked(data)?;
+        rooms.push(tr.room().to_string());
+        sources.push(format!("{} images of {}", tr.len(), data.display()));
+        let (t, v) = hold_out(tr.into_samples());
+        train.extend(t);
+        val = thin(v, MAX_VAL_IMAGES);
+        if let Some(test) = test {
+            tests.push((format!("test split of {}", data.display()), test));
+        }
+    }
+    anyhow::ensure!(!val.is_empty(), "no validation images could be held out");
+
+    let remaining = deadline.saturating_duration_since(Instant::now());
+    // Leave time for the final evaluations (a forward pass over validation and test sets).
+    let n_eval: usize = val.len() + tests.iter().map(|(_, t)| t.len()).sum::<usize>();
+    let probe = crate::cnn::load_model(&init)?;
+    let plan = plan(&probe, train.len(), val.len(), remaining.mul_f64(0.95))?;
+    let eval_s = n_eval as f64 / (3.0 * plan.images_per_s);
+    let plan = Plan {
+        epochs: ((plan.epochs as f64) * (1.0 - eval_s / remaining.as_secs_f64().max(1.0)))
+            .floor()
+            .max(1.0) as usize,
+        ..plan
+    };
+    eprintln!(
+        "plan: {} epochs of {} images ({} validation, a held-out session), {:.0} images/s measured, cosine lr from {} , training {}, colour jitter and 3% glitches",
+        plan.epochs,
+        train.len(),
+        val.len(),
+        plan.images_per_s,
+        plan.lr,
+        if plan.train_only.is_empty() {
+            "every layer".to_string()
+        } else {
+            format!("only {}", plan.train_only.join(", "))
+        }
+    );
+    let mut config = TrainConfig {
+        architecture: spec.architecture.clone(),
+        normalisation: spec.normalisation,
+        epochs: plan.epochs,
+        batch_size: 16,
+        seed: args.seed,
+        colour_jitter: Some(vision::ColourJitter {
+            brightness: 0.2,
+            contrast: 0.2,
+            saturation: 0.2,
+        }),
+        init: Some(init.clone()),
+        dataset: sources.join(" + "),
+        room: rooms.join(" + "),
+        schedule: vision::LrSchedule::Cosine,
+        train_only: plan.train_only.clone(),
+        ..TrainConfig::default()
+    };
+    config.sgd.lr = plan.lr;
+    if let Some(parent) = args.out.parent() {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
+    }
+    let glitches = glitch_augmentation(0.03);
+    let hooks = TrainHooks {
+        progress: true,
+        augment: Some(&glitches as &vision::AugmentFn),
+        on_epoch: None,
+        device,
+        deadline: Some(deadline - Duration::from_secs_f64(eval_s)),
+    };
+    let (train_set, val_set) = (InMemorySamples(train), InMemorySamples(val));
+    let report = vision::train(config, &train_set, &val_set, &args.out, hooks)?;
+
+    let net = crate::cnn::load_model(&args.out)?;
+    let mut table = vec![
+        "| set | images | x (cm) | y (cm) | 2D (cm) (std) | heading (deg) (std) |".to_string(),
+        "|---|---|---|---|---|---|".to_string(),
+        table_line(
+            "validation (held-out session)",
+            &vision::evaluate(&net, &val_set, 16, false)?,
+        ),
+    ];
+    for (name, set) in &tests {
+        table.push(table_line(name, &vision::evaluate(&net, set, 16, false)?));
+    }
+    table.push("| the paper (Table I) | 14,000 | 4.47 | 4.56 | 7.32 (6.49) | 1.53 (3.72) |".into());
+    let best = &report.epochs[report.best_epoch.min(report.epochs.len() - 1)];
+    let summary = format!(
+        "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), lr {} cosine, {}, {:.0} images/s\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
+        init.display(),
+        report_sources(&sources),
+        plan.epochs,
+        report.epochs.len(),
+        best.epoch + 1,
+        plan.lr,
+        if plan.train_only.is_empty() {
+            "every layer trained".to_string()
+        } else {
+            format!("only {} trained", plan.train_only.join(", "))
+        },
+        plan.images_per_s,
+        started.elapsed().as_secs_f64() / 60.0,
+        args.minutes,
+        table.join("\n"),
+        report.model.display(),
+        report.curve_png.display()
+    );
+    let md = args.out.with_extension("adapt.md");
+    std::fs::write(&md, &summary).with_context(|| format!("writing {}", md.display()))?;
+    println!("{summary}report: {}", md.display());
+    Ok(())
+}
+
+fn report_sources(sources: &[String]) -> String {
+    sources.join(" + ")
+}
+
+/// The `blimp dataset` arguments that render `--room` at the model's input size: ten
+/// training sessions and two test sessions with their own scene variations.
+fn render_args(
+    args: &AdaptArgs,
+    room: &Path,
+    dir: &Path,
+    w: usize,
+    h: usize,
+) -> crate::dataset_cmd::DatasetArgs {
+    crate::dataset_cmd::DatasetArgs {
+        out: Some(dir.to_path_buf()),
+        train: args.renders,
+        test: (args.renders / 10).max(100),
+        seed: args.seed,
+        train_sessions: 10,
+        test_sessions: 2,
+        width: Some(w as u32),
+        height: Some(h as u32),
+        camera: None,
+        format: dataset::ImageFormat::Jpeg,
+        room: Some(room.to_path_buf()),
+        random_rooms: None,
+        room_family: None,
+        glitch_rate: 0.03,
+        clean: false,
+        frame_interval: 0.2,
+        threads: None,
+        inspect: None,
+        plot: None,
+        quiet: true,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(session: &str, i: usize) -> Sample {
+        Sample {
+            image: sim::render::RgbImage::new(2, 2),
+            pose: vision::Pose2 {
+                x_m: i as f32,
+                y_m: 0.0,
+                yaw_rad: 0.0,
+            },
+            session: session.into(),
+        }
+    }
+
+    #[test]
+    fn a_whole_session_is_held_out_when_there_are_three() {
+        let mut all = Vec::new();
+        for (name, n) in [("0", 50), ("1", 11), ("2", 60)] {
+            all.extend((0..n).map(|i| sample(name, i)));
+        }
+        let (train, val) = hold_out(all);
+        assert_eq!(val.len(), 11);
+        assert!(val.iter().all(|s| s.session == "1"));
+        assert!(train.iter().all(|s| s.session != "1"));
+    }
+
+    #[test]
+    fn with_fewer_sessions_the_last_tenth_of_each_is_held_out() {
+        let all: Vec<Sample> = (0..100).map(|i| sample("0", i)).collect();
+        let (train, val) = hold_out(all);
+        assert_eq!((train.len(), val.len()), (90, 10));
+        assert!(val.iter().all(|s| s.pose.x_m >= 90.0));
+    }
+
+    fn pose(x: f64, y: f64, yaw: f64) -> dataset::Sample {
+        dataset::Sample {
+            file: String::new(),
+            timestamp_s: 0.0,
+            position_ned_m: [x, y, -1.5],
+            yaw_rad: yaw,
+            roll_rad: 0.0,
+            pitch_rad: 0.0,
+            session: 0,
+        }
+    }
+
+    #[test]
+    fn small_or_narrow_datasets_are_refused_with_the_reason() {
+        let few: Vec<_> = (0..100).map(|_| pose(0.0, 0.0, 0.0)).collect();
+        assert!(refusal(&few, 3.0).expect("too few").contains("at least 500"));
+        // A grid over the whole area, every heading: accepted.
+        let full: Vec<_> = (0..3600)
+            .map(|i| {
+                let (a, b) = ((i % 60) as f64 / 60.0, (i / 60) as f64 / 60.0);
+                let yaw = (i % 36) as f64 * 10f64.to_radians() - std::f64::consts::PI + 0.01;
+                pose(3.0 * a - 1.5 + 0.01, 3.0 * b - 1.5 + 0.01, yaw)
+            })
+            .collect();
+        assert_eq!(refusal(&full, 3.0), None);
+        // Only one corner of the area.
+        let corner: Vec<_> = full
+            .iter()
+            .map(|s| {
+                let mut s = s.clone();
+                s.position_ned_m[0] = s.position_ned_m[0] / 3.0 - 1.0;
+                s
+            })
+            .collect();
+        assert!(refusal(&corner, 3.0).expect("narrow").contains("flight area"));
+        // Every place, but facing one way.
+        let one_way: Vec<_> = full
+            .iter()
+            .map(|s| {
+                let mut s = s.clone();
+                s.yaw_rad = 0.3;
+                s
+            })
+            .collect();
+        assert!(refusal(&one_way, 3.0).expect("one heading").contains("heading"));
+    }
+}

@@ -1,0 +1,118 @@
+//! `blimp adapt` end to end with the real binary: render a small dataset of a room the shipped
+//! model has never seen, adapt to it in a few seconds, and check the model learned the room
+//! (its test error falls well below the starting point's); and the refusals of a dataset too
+//! small or too narrow.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn blimp() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_blimp"))
+}
+
+fn repainted_office() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("rooms/repainted-office.toml")
+}
+
+fn render(out: &Path, train: usize, extra: &[&str]) {
+    let status = blimp()
+        .args(["dataset", "--quiet", "--width", "128", "--height", "128"])
+        .args(["--train", &train.to_string(), "--test", "120", "--seed", "3"])
+        .args(["--train-sessions", "4"])
+        .arg("--room")
+        .arg(repainted_office())
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("run blimp dataset");
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+}
+
+/// Mean 2-D test error of a model on a dataset's test split, cm.
+fn test_error_cm(model: &Path, data: &Path) -> f32 {
+    let net = blimp::cnn::load_model(model).expect("model");
+    let test = blimp::train_cmd::SplitSamples::load(data, "test").expect("test split");
+    vision::evaluate(&net, &test, 16, false)
+        .expect("evaluate")
+        .pos_cm
+        .mean
+}
+
+#[test]
+fn adapting_to_a_new_room_learns_it_within_the_budget() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = dir.path().join("room");
+    render(&data, 900, &[]);
+    let model = dir.path().join("adapted.safetensors");
+    let out = blimp()
+        .args(["adapt", "--minutes", "0.5", "--seed", "2"])
+        .arg("--init")
+        .arg(blimp::cnn::default_model_path())
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(&model)
+        .output()
+        .expect("run blimp adapt");
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    assert!(stderr.contains("plan:"), "{stderr}");
+    assert!(
+        stdout.contains("validation (held-out session)") && stdout.contains("test split of"),
+        "the validation and test Table I: {stdout}"
+    );
+    assert!(stdout.contains("only hidden, head trained"), "{stdout}");
+    for f in ["adapted.curve.png", "adapted.history.json", "adapted.adapt.md"] {
+        assert!(dir.path().join(f).exists(), "{f} written");
+    }
+    let before = test_error_cm(&blimp::cnn::default_model_path(), &data);
+    let after = test_error_cm(&model, &data);
+    assert!(
+        after < 0.7 * before,
+        "adapted {after:.1} cm vs the shipped model's {before:.1} cm in the repainted room"
+    );
+}
+
+#[test]
+fn too_small_or_too_narrow_datasets_are_refused_with_the_reason() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let small = dir.path().join("small");
+    render(&small, 200, &[]);
+    let out = blimp()
+        .args(["adapt", "--minutes", "1"])
+        .arg("--data")
+        .arg(&small)
+        .arg("--out")
+        .arg(dir.path().join("m.safetensors"))
+        .output()
+        .expect("run blimp adapt");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("200 training images") && stderr.contains("at least 500"),
+        "{stderr}"
+    );
+    assert!(!dir.path().join("m.safetensors").exists(), "nothing written");
+
+    for bad in ["0", "-3", "nan", "1e9"] {
+        let out = blimp()
+            .arg("adapt")
+            .arg(format!("--minutes={bad}"))
+            .arg("--data")
+            .arg(&small)
+            .arg("--out")
+            .arg(dir.path().join("m.safetensors"))
+            .output()
+            .expect("run blimp adapt");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains("--minutes"), "{bad}: {stderr}");
+    }
+}
