@@ -498,7 +498,11 @@ mod tests {
     #[test]
     fn small_or_narrow_datasets_are_refused_with_the_reason() {
         let few: Vec<_> = (0..100).map(|_| pose(0.0, 0.0, 0.0)).collect();
-        assert!(refusal(&few, 3.0).expect("too few").contains("at least 500"));
+        assert!(
+            refusal(&few, 3.0)
+                .expect("too few")
+                .contains("at least 500")
+        );
         // A grid over the whole area, every heading: accepted.
         let full: Vec<_> = (0..3600)
             .map(|i| {
@@ -517,7 +521,11 @@ mod tests {
                 s
             })
             .collect();
-        assert!(refusal(&corner, 3.0).expect("narrow").contains("flight area"));
+        assert!(
+            refusal(&corner, 3.0)
+                .expect("narrow")
+                .contains("flight area")
+        );
         // Every place, but facing one way.
         let one_way: Vec<_> = full
             .iter()
@@ -527,6 +535,10 @@ mod tests {
                 s
             })
             .collect();
-        assert!(refusal(&one_way, 3.0).expect("one heading").contains("heading"));
+        assert!(
+            refusal(&one_way, 3.0)
+                .expect("one heading")
+                .contains("heading")
+        );
     }
 }

@@ -349,7 +349,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     .transpose()?,
                 localization: args.localization,
                 model: args.model.clone(),
-                room: args.room.as_deref().map(blimp::dataset_cmd::read_room).transpose()?,
+                room: args
+                    .room
+                    .as_deref()
+                    .map(blimp::dataset_cmd::read_room)
+                    .transpose()?,
                 zenoh: Some(zenoh),
             };
             if args.serve {

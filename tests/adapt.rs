@@ -17,7 +17,14 @@ fn repainted_office() -> PathBuf {
 fn render(out: &Path, train: usize, extra: &[&str]) {
     let status = blimp()
         .args(["dataset", "--quiet", "--width", "128", "--height", "128"])
-        .args(["--train", &train.to_string(), "--test", "120", "--seed", "3"])
+        .args([
+            "--train",
+            &train.to_string(),
+            "--test",
+            "120",
+            "--seed",
+            "3",
+        ])
         .args(["--train-sessions", "4"])
         .arg("--room")
         .arg(repainted_office())
@@ -70,7 +77,11 @@ fn adapting_to_a_new_room_learns_it_within_the_budget() {
         "the validation and test Table I: {stdout}"
     );
     assert!(stdout.contains("only hidden, head trained"), "{stdout}");
-    for f in ["adapted.curve.png", "adapted.history.json", "adapted.adapt.md"] {
+    for f in [
+        "adapted.curve.png",
+        "adapted.history.json",
+        "adapted.adapt.md",
+    ] {
         assert!(dir.path().join(f).exists(), "{f} written");
     }
     let before = test_error_cm(&blimp::cnn::default_model_path(), &data);
@@ -100,7 +111,10 @@ fn too_small_or_too_narrow_datasets_are_refused_with_the_reason() {
         stderr.contains("200 training images") && stderr.contains("at least 500"),
         "{stderr}"
     );
-    assert!(!dir.path().join("m.safetensors").exists(), "nothing written");
+    assert!(
+        !dir.path().join("m.safetensors").exists(),
+        "nothing written"
+    );
 
     for bad in ["0", "-3", "nan", "1e9"] {
         let out = blimp()
@@ -113,6 +127,9 @@ fn too_small_or_too_narrow_datasets_are_refused_with_the_reason() {
             .output()
             .expect("run blimp adapt");
         let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success() && stderr.contains("--minutes"), "{bad}: {stderr}");
+        assert!(
+            !out.status.success() && stderr.contains("--minutes"),
+            "{bad}: {stderr}"
+        );
     }
 }

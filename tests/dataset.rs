@@ -154,11 +154,18 @@ fn random_rooms_give_every_session_its_own_room_and_test_rooms_are_unseen() {
     };
     generate(&a, dir.path()).expect("generate");
     let ds = dataset::load(dir.path()).expect("load");
-    assert_eq!(ds.info.splits["train"].sessions, vec![0, 1, 2, 3], "one session per room");
+    assert_eq!(
+        ds.info.splits["train"].sessions,
+        vec![0, 1, 2, 3],
+        "one session per room"
+    );
     assert_eq!(ds.info.splits["test"].sessions, vec![4, 5]);
     let rooms: Vec<sim::render::Room> = (0..6)
         .map(|s| {
-            let path = dir.path().join("rooms").join(format!("session-{s:04}.toml"));
+            let path = dir
+                .path()
+                .join("rooms")
+                .join(format!("session-{s:04}.toml"));
             blimp::dataset_cmd::read_room(&path).expect("a session's room file")
         })
         .collect();
@@ -182,7 +189,10 @@ fn random_rooms_give_every_session_its_own_room_and_test_rooms_are_unseen() {
         dataset::load(dir.path()).expect("load"),
         dataset::load(again.path()).expect("load"),
     );
-    let (x, y) = (one.split("test").expect("test"), two.split("test").expect("test"));
+    let (x, y) = (
+        one.split("test").expect("test"),
+        two.split("test").expect("test"),
+    );
     assert_eq!(
         x.load_image(3).expect("image"),
         y.load_image(3).expect("image")

@@ -79,7 +79,10 @@ impl RoomFamily {
             );
         }
         if self.height_m[0] < 2.2 {
-            return bad("height_m", "must be at least 2.2 m (the blimp flies up to 2.5 m)");
+            return bad(
+                "height_m",
+                "must be at least 2.2 m (the blimp flies up to 2.5 m)",
+            );
         }
         let [a, b] = self.ambient;
         if !(0.0..=1.0).contains(&a) || !(0.0..=1.0).contains(&b) || a > b {
@@ -240,11 +243,7 @@ fn panels(rng: &mut ChaCha8Rng, room: &Room, id: WallId, n: usize) -> Vec<Panel>
         );
         let centre = rng.gen_range(-along / 2.0 + 0.3..along / 2.0 - 0.3);
         let look = colour(rng, [0.1, 0.95], [0.0, 0.9]);
-        let tex = texture(
-            rng,
-            &["flat", "noise", "stripes", "checker", "noise"],
-            0.9,
-        );
+        let tex = texture(rng, &["flat", "noise", "stripes", "checker", "noise"], 0.9);
         let (name, width_m, height_m, bottom_m, surface, emissive) = match kind {
             0 => (
                 "door",
@@ -439,7 +438,11 @@ mod tests {
             for b in &r.boxes {
                 let near_x = b.centre_m[0].abs() - b.size_m[0] / 2.0;
                 let near_y = b.centre_m[1].abs() - b.size_m[1] / 2.0;
-                assert!(near_x >= clear || near_y >= clear, "{} in the flight area", r.name);
+                assert!(
+                    near_x >= clear || near_y >= clear,
+                    "{} in the flight area",
+                    r.name
+                );
             }
         }
         assert_eq!(family.sample(7), rooms[7], "a pure function of the seed");
