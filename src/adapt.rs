@@ -366,6 +366,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         on_epoch: None,
         device,
         deadline: Some(deadline - Duration::from_secs_f64(eval_s)),
+        fit_epochs_to_deadline: true,
     };
     let (train_set, val_set) = (InMemorySamples(train), InMemorySamples(val));
     let report = vision::train(config, &train_set, &val_set, &args.out, hooks)?;

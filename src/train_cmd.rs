@@ -163,6 +163,11 @@ pub struct TrainArgs {
     /// `hidden,head`; the convolutions are `convs.0` to `convs.5`); default: every layer.
     #[arg(long, value_delimiter = ',')]
     pub train_only: Vec<String>,
+    /// Pretrain with one output layer per training session (one per room in a
+    /// `blimp dataset --random-rooms` dataset); the written model keeps its starting `head`
+    /// for `blimp adapt` to train on the new room. No validation: the model is the last epoch.
+    #[arg(long, conflicts_with = "resume")]
+    pub per_session_heads: bool,
 }
 
 /// `--schedule`.
@@ -249,6 +254,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
             ScheduleArg::Cosine => vision::LrSchedule::Cosine,
         },
         train_only: args.train_only.clone(),
+        per_session_heads: args.per_session_heads,
         ..TrainConfig::default()
     };
     config.sgd.lr = args.lr;
@@ -278,6 +284,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         augment: (args.glitches > 0.0).then_some(&glitches as &vision::AugmentFn),
         device,
         deadline: None,
+        fit_epochs_to_deadline: false,
     };
     let report = vision::train(config, &train, &val, &args.out, hooks)?;
     println!(

@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::data::{AugmentFn, ColourJitter, Samples};
+use crate::data::{AugmentFn, ColourJitter, Sample, Samples};
 use crate::error::{Result, VisionError};
 use crate::eval::{predict_all, summarise_errors};
 use crate::modelfile::{self, OPTIM_PREFIX};
@@ -65,6 +65,14 @@ pub struct TrainConfig {
     /// Train only the variables whose names start with one of these prefixes (e.g. `head`,
     /// `hidden`, `convs.5`), the others frozen at their initial values; empty: train all.
     pub train_only: Vec<String>,
+    /// Pretraining with one output layer per training session (per room, in a
+    /// `--random-rooms` dataset), each initialised from the network's `head`: the layers below
+    /// learn features that locate the camera in any room, while no single output has to serve
+    /// rooms whose frames disagree (scene-coordinate pretraining, as ACE does). The session
+    /// heads are dropped at the end: the model keeps its initial `head`, to be trained on the
+    /// new room. `compact` only; no validation (the validation sessions have no head; the
+    /// model is the last epoch); not with `resume`.
+    pub per_session_heads: bool,
 }
 
 /// How the learning rate moves over the epochs.
@@ -100,6 +108,7 @@ impl Default for TrainConfig {
             room: String::new(),
             schedule: LrSchedule::Step,
             train_only: Vec::new(),
+            per_session_heads: false,
         }
     }
 }
@@ -117,6 +126,11 @@ pub struct TrainHooks<'a> {
     /// Stop before an epoch that would end after this instant (judged by the last epoch's
     /// duration): a time budget. The model is the best epoch so far, as always.
     pub deadline: Option<Instant>,
+    /// With a deadline: after the first epoch, set the number of epochs to what the time
+    /// left holds at that epoch's pace (a quarter to four times `epochs`), so a schedule
+    /// planned on a guess of the speed fills the budget. The first epoch's rate is the same
+    /// whatever the total under both schedules.
+    pub fit_epochs_to_deadline: bool,
 }
 
 impl Default for TrainHooks<'_> {
@@ -127,6 +141,7 @@ impl Default for TrainHooks<'_> {
             on_epoch: None,
             device: Device::Cpu,
             deadline: None,
+            fit_epochs_to_deadline: false,
         }
     }
 }
@@ -168,6 +183,79 @@ pub struct TrainReport {
     pub curve_png: PathBuf,
     /// Epoch figures as JSON.
     pub history_json: PathBuf,
+}
+
+/// An empty sample set (the validation set of a per-session-heads run).
+struct NoSamples;
+
+impl Samples for NoSamples {
+    fn len(&self) -> usize {
+        0
+    }
+
+    fn get(&self, _: usize) -> Result<Sample> {
+        Err(VisionError::EmptySet("validation"))
+    }
+}
+
+/// One output layer per training session: weights `[G, 4, F]` and biases `[G, 4]`, each
+/// session's initialised from the network's `head`.
+struct SessionHeads {
+    /// Head index of every training sample.
+    of_sample: Vec<u32>,
+    weight: candle_core::Var,
+    bias: candle_core::Var,
+}
+
+impl SessionHeads {
+    fn new(net: &LocNet, train: &dyn Samples) -> Result<Self> {
+        let mut names: Vec<String> = Vec::new();
+        let mut of_sample = Vec::with_capacity(train.len());
+        for i in 0..train.len() {
+            let session = train.get(i)?.session;
+            let k = match names.iter().position(|n| *n == session) {
+                Some(k) => k,
+                None => {
+                    names.push(session);
+                    names.len() - 1
+                }
+            };
+            of_sample.push(k as u32);
+        }
+        let vars = net.named_vars();
+        let find = |name: &str| {
+            vars.iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, v)| v.as_tensor().clone())
+                .ok_or_else(|| VisionError::Config(format!("the network has no {name}")))
+        };
+        let (w, b) = (find("head.weight")?, find("head.bias")?);
+        let g = names.len();
+        let weight = candle_core::Var::from_tensor(&w.unsqueeze(0)?.repeat((g, 1, 1))?)?;
+        let bias = candle_core::Var::from_tensor(&b.unsqueeze(0)?.repeat((g, 1))?)?;
+        Ok(Self {
+            of_sample,
+            weight,
+            bias,
+        })
+    }
+
+    fn vars(&self) -> Vec<(String, candle_core::Var)> {
+        vec![
+            ("session_heads.weight".into(), self.weight.clone()),
+            ("session_heads.bias".into(), self.bias.clone()),
+        ]
+    }
+
+    /// The outputs of the samples `idx` (in `xs`), each through its session's head.
+    fn forward(&self, net: &LocNet, xs: &Tensor, idx: &[usize]) -> Result<Tensor> {
+        let f = net.features_t(xs)?;
+        let k: Vec<u32> = idx.iter().map(|&i| self.of_sample[i]).collect();
+        let k = Tensor::from_vec(k, idx.len(), xs.device())?;
+        let w = self.weight.as_tensor().index_select(&k, 0)?; // [B, 4, F]
+        let b = self.bias.as_tensor().index_select(&k, 0)?; // [B, 4]
+        Ok(w.matmul(&f.unsqueeze(2)?)?.squeeze(2)?.add(&b)?)
+    }
 }
 
 /// The variables of `net` that `prefixes` select (all when empty); a prefix that selects
@@ -264,13 +352,35 @@ pub fn train(
         }
     };
     let start_epoch = history.len();
+    let heads = if config.per_session_heads {
+        if config.resume.is_some() {
+            return Err(VisionError::Config(
+                "per-session heads are not checkpointed: start again rather than resume".into(),
+            ));
+        }
+        let heads = SessionHeads::new(&net, train)?;
+        opt = SgdMomentum::new(
+            trainable(&net, &config.train_only)?
+                .into_iter()
+                .chain(heads.vars())
+                .collect(),
+            config.sgd,
+        )?;
+        Some(heads)
+    } else {
+        None
+    };
+    let val: &dyn Samples = if heads.is_some() { &NoSamples } else { val };
 
-    for epoch in start_epoch..config.epochs {
+    // With `fit_epochs_to_deadline`, the first epoch's time re-plans the rest.
+    let mut total = config.epochs;
+    let mut epoch = start_epoch;
+    while epoch < total {
         let t0 = Instant::now();
         let lr = match config.schedule {
             LrSchedule::Step => sched.lr(epoch),
             LrSchedule::Cosine => {
-                let t = epoch as f64 / (config.epochs.max(2) - 1) as f64;
+                let t = epoch as f64 / (total.max(2) - 1) as f64;
                 let min = config.sgd.lr / 100.0;
                 min + 0.5 * (config.sgd.lr - min) * (1.0 + (std::f64::consts::PI * t).cos())
             }
@@ -286,7 +396,7 @@ pub fn train(
         let bar = progress_bar(
             hooks.progress,
             batches.len() as u64,
-            format!("epoch {}/{}", epoch + 1, config.epochs),
+            format!("epoch {}/{}", epoch + 1, total),
         );
         let (mut loss_sum, mut seen) = (0f64, 0usize);
         let (hw, norm) = (net.input_hw(), net.spec().normalisation);
@@ -314,7 +424,11 @@ pub fn train(
             for (bi, batch) in rx.iter().enumerate() {
                 let (xs, ys) = batch?;
                 let n = ys.dim(0)?;
-                let loss = l1_loss(&net.forward_t(&xs, true)?, &ys)?;
+                let pred = match &heads {
+                    None => net.forward_t(&xs, true)?,
+                    Some(h) => h.forward(&net, &xs, batches[bi])?,
+                };
+                let loss = l1_loss(&pred, &ys)?;
                 let l = loss.to_scalar::<f32>()?;
                 if !l.is_finite() {
                     bar.abandon();
@@ -366,9 +480,9 @@ pub fn train(
             seconds: t0.elapsed().as_secs_f32(),
         };
         if hooks.progress {
-            eprintln!("{}", describe(&stats, config.epochs));
+            eprintln!("{}", describe(&stats, total));
         }
-        tracing::info!(target: "vision::train", "{}", describe(&stats, config.epochs));
+        tracing::info!(target: "vision::train", "{}", describe(&stats, total));
         let score = stats.val_loss.unwrap_or(-(epoch as f32)); // no validation: keep the last
         if best.is_none_or(|(_, b)| score < b) {
             best = Some((epoch, score));
@@ -379,15 +493,30 @@ pub fn train(
         if let Some(cb) = hooks.on_epoch.as_mut() {
             cb(&stats);
         }
-        if let Some(deadline) = hooks.deadline
-            && epoch + 1 < config.epochs
-            && Instant::now() + t0.elapsed() > deadline
-        {
-            if hooks.progress {
-                eprintln!("time budget spent: stopping after epoch {}", epoch + 1);
+        if let Some(deadline) = hooks.deadline {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if hooks.fit_epochs_to_deadline && epoch == start_epoch {
+                // The first epoch ran at the schedule's first rate whatever the total, so the
+                // total can still change: as many epochs as the time left holds, from a
+                // quarter to four times the plan.
+                let fit = epoch + 1 + (left.as_secs_f64() / t0.elapsed().as_secs_f64()) as usize;
+                let planned = total;
+                total = fit.clamp((planned / 4).max(epoch + 1), planned * 4);
+                if hooks.progress && total != planned {
+                    eprintln!(
+                        "re-planned from the first epoch's {:.0} s: {total} epochs instead of {planned}",
+                        t0.elapsed().as_secs_f64()
+                    );
+                }
             }
-            break;
+            if epoch + 1 < total && t0.elapsed() > left {
+                if hooks.progress {
+                    eprintln!("time budget spent: stopping after epoch {}", epoch + 1);
+                }
+                break;
+            }
         }
+        epoch += 1;
     }
 
     let curve_png = out.with_extension("curve.png");

@@ -352,3 +352,75 @@ fn evaluation_reports_and_ablation_maps_are_written() {
     let png = image::open(&files[0]).unwrap();
     assert_eq!((png.width(), png.height()), (2 * 32 * 14, 32 * 14)); // two panels, zoomed to >= 448 px
 }
+
+/// The synthetic task in a "room" whose frame is the first one turned half round: the same
+/// images, the opposite positions (x, y) -> (-x, -y).
+fn turned_round(mut set: InMemorySamples, session: &str) -> InMemorySamples {
+    for s in &mut set.0 {
+        s.pose.x_m = -s.pose.x_m;
+        s.pose.y_m = -s.pose.y_m;
+        s.session = session.to_string();
+    }
+    set
+}
+
+#[test]
+fn per_session_heads_fit_rooms_whose_frames_disagree_and_keep_the_shared_head() {
+    // GIVEN two sessions showing the same images with opposite position labels (one room
+    // and the same room turned round): one shared output can only learn their mean
+    let dir = tempfile::tempdir().unwrap();
+    let mut both = synthetic(64, 1, "a").0;
+    both.extend(turned_round(synthetic(64, 1, "a"), "b").0);
+    let train = InMemorySamples(both);
+    let val = synthetic(16, 9, "v");
+    let shared = dir.path().join("shared.safetensors");
+    let report = |path: &std::path::Path, per_session_heads: bool| {
+        let cfg = TrainConfig {
+            per_session_heads,
+            colour_jitter: None,
+            ..config(6)
+        };
+        vision::train(cfg, &train, &val, path, TrainHooks::default()).unwrap()
+    };
+    let one = report(&shared, false);
+    // WHEN each session has its own head
+    let multi = dir.path().join("multi.safetensors");
+    let many = report(&multi, true);
+    // THEN they fit both sessions far better, skip the validation (its session has no head),
+    // and the written model keeps its initial head (to be trained on the new room)
+    let last = |r: &vision::TrainReport| r.epochs.last().unwrap().train_loss;
+    assert!(
+        last(&many) < 0.8 * last(&one),
+        "per-session {} vs shared {}",
+        last(&many),
+        last(&one)
+    );
+    assert!(many.epochs.iter().all(|e| e.val_loss.is_none()));
+    assert_eq!(many.best_epoch, 5, "the last epoch");
+    let head = |p: &std::path::Path| {
+        let net = vision::load(p, &Device::Cpu).unwrap();
+        net.named_vars()
+            .into_iter()
+            .filter(|(n, _)| n.starts_with("head."))
+            .flat_map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect::<Vec<f32>>()
+    };
+    let fresh = vision::LocNet::new(
+        vision::ModelSpec {
+            architecture: config(1).architecture,
+            normalisation: Default::default(),
+            provenance: Default::default(),
+        },
+        &Device::Cpu,
+        11,
+    )
+    .unwrap();
+    let initial: Vec<f32> = fresh
+        .named_vars()
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("head."))
+        .flat_map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+        .collect();
+    assert_eq!(head(&multi), initial, "the shared head is untouched");
+    assert_ne!(weights(&multi), weights(&shared));
+}

@@ -160,8 +160,9 @@ impl Compact {
         })
     }
 
-    /// `[B, 3, H, W]` (normalised) -> `[B, 4]` = `(x, y, cos psi, sin psi)`.
-    pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+    /// `[B, 3, H, W]` (normalised) -> `[B, F]`, what the head sees: the flattened last
+    /// feature map, through the hidden layer and its ReLU when there is one. With gradients.
+    pub fn features(&self, xs: &Tensor) -> Result<Tensor> {
         let feats = match self.config.backend {
             ConvBackend::Fast => {
                 // NHWC view, no copy. Each ReLU is fused into the next convolution's input;
@@ -194,7 +195,12 @@ impl Compact {
         if let Some(h) = &self.hidden {
             x = h.forward(&x)?.relu()?;
         }
-        self.head.forward(&x)
+        Ok(x)
+    }
+
+    /// `[B, 3, H, W]` (normalised) -> `[B, 4]` = `(x, y, cos psi, sin psi)`.
+    pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.head.forward(&self.features(xs)?)
     }
 
     /// `[B, 3, H, W]` (normalised) -> `[B, 4]`, for inference only: the same numbers as

@@ -329,6 +329,17 @@ impl LocNet {
         })
     }
 
+    /// `[B, 3, H, W]` normalised images -> `[B, F]`, the features the output layer (`head`)
+    /// sees, with gradients: `compact` only (per-session heads in pretraining).
+    pub fn features_t(&self, xs: &Tensor) -> Result<Tensor> {
+        match &self.net {
+            Net::Compact(n) => Ok(n.features(xs)?),
+            Net::Vgg16(_) => Err(VisionError::Config(
+                "per-session heads need the compact architecture".into(),
+            )),
+        }
+    }
+
     /// `[B, 3, H, W]` normalised images -> `[B, 4]` raw outputs, for inference only (no
     /// gradients flow back through the result): the same numbers as [`LocNet::forward`], faster
     /// on the CPU (see [`Compact::infer`]; VGG-16 the same way). The convolution kernels are
