@@ -199,16 +199,19 @@ impl Samples for NoSamples {
 }
 
 /// One output layer per training session: weights `[G, 4, F]` and biases `[G, 4]`, each
-/// session's initialised from the network's `head`.
+/// session's initialised from the network's `head`, with their own optimiser: a head sees
+/// about one sample of a batch, so its rate is the batch size times the network's (each
+/// head's step is then the mean over its own samples, not diluted by the batch).
 struct SessionHeads {
     /// Head index of every training sample.
     of_sample: Vec<u32>,
     weight: candle_core::Var,
     bias: candle_core::Var,
+    opt: SgdMomentum,
 }
 
 impl SessionHeads {
-    fn new(net: &LocNet, train: &dyn Samples) -> Result<Self> {
+    fn new(net: &LocNet, train: &dyn Samples, sgd: SgdParams) -> Result<Self> {
         let mut names: Vec<String> = Vec::new();
         let mut of_sample = Vec::with_capacity(train.len());
         for i in 0..train.len() {
@@ -233,18 +236,19 @@ impl SessionHeads {
         let g = names.len();
         let weight = candle_core::Var::from_tensor(&w.unsqueeze(0)?.repeat((g, 1, 1))?)?;
         let bias = candle_core::Var::from_tensor(&b.unsqueeze(0)?.repeat((g, 1))?)?;
+        let opt = SgdMomentum::new(
+            vec![
+                ("session_heads.weight".into(), weight.clone()),
+                ("session_heads.bias".into(), bias.clone()),
+            ],
+            sgd,
+        )?;
         Ok(Self {
             of_sample,
             weight,
             bias,
+            opt,
         })
-    }
-
-    fn vars(&self) -> Vec<(String, candle_core::Var)> {
-        vec![
-            ("session_heads.weight".into(), self.weight.clone()),
-            ("session_heads.bias".into(), self.bias.clone()),
-        ]
     }
 
     /// The outputs of the samples `idx` (in `xs`), each through its session's head.
@@ -352,21 +356,13 @@ pub fn train(
         }
     };
     let start_epoch = history.len();
-    let heads = if config.per_session_heads {
+    let mut heads = if config.per_session_heads {
         if config.resume.is_some() {
             return Err(VisionError::Config(
                 "per-session heads are not checkpointed: start again rather than resume".into(),
             ));
         }
-        let heads = SessionHeads::new(&net, train)?;
-        opt = SgdMomentum::new(
-            trainable(&net, &config.train_only)?
-                .into_iter()
-                .chain(heads.vars())
-                .collect(),
-            config.sgd,
-        )?;
-        Some(heads)
+        Some(SessionHeads::new(&net, train, config.sgd)?)
     } else {
         None
     };
@@ -386,6 +382,9 @@ pub fn train(
             }
         };
         opt.set_learning_rate(lr);
+        if let Some(h) = heads.as_mut() {
+            h.opt.set_learning_rate(lr * config.batch_size as f64);
+        }
         let mut order: Vec<usize> = (0..train.len()).collect();
         order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(
             config.seed,
@@ -438,7 +437,14 @@ pub fn train(
                         loss: l,
                     });
                 }
-                opt.backward_step(&loss)?;
+                match heads.as_mut() {
+                    None => opt.backward_step(&loss)?,
+                    Some(h) => {
+                        let grads = loss.backward()?;
+                        opt.step(&grads)?;
+                        h.opt.step(&grads)?;
+                    }
+                }
                 loss_sum += l as f64 * n as f64;
                 seen += n;
                 let rate = seen as f32 / t0.elapsed().as_secs_f32().max(1e-6);
