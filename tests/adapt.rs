@@ -14,7 +14,7 @@ fn repainted_office() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("rooms/repainted-office.toml")
 }
 
-fn render(out: &Path, train: usize, extra: &[&str]) {
+fn render(out: &Path, train: usize) {
     let status = blimp()
         .args(["dataset", "--quiet", "--width", "128", "--height", "128"])
         .args([
@@ -30,7 +30,6 @@ fn render(out: &Path, train: usize, extra: &[&str]) {
         .arg(repainted_office())
         .arg("--out")
         .arg(out)
-        .args(extra)
         .output()
         .expect("run blimp dataset");
     assert!(
@@ -38,6 +37,19 @@ fn render(out: &Path, train: usize, extra: &[&str]) {
         "{}",
         String::from_utf8_lossy(&status.stderr)
     );
+}
+
+/// `blimp adapt --minutes MINUTES --data DATA --out OUT`.
+fn adapt(minutes: &str, data: &Path, out: &Path) -> std::process::Output {
+    blimp()
+        .arg("adapt")
+        .arg(format!("--minutes={minutes}"))
+        .arg("--data")
+        .arg(data)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .expect("run blimp adapt")
 }
 
 /// Mean 2-D test error of a model on a dataset's test split, cm.
@@ -54,7 +66,7 @@ fn test_error_cm(model: &Path, data: &Path) -> f32 {
 fn adapting_to_a_new_room_learns_it_within_the_budget() {
     let dir = tempfile::tempdir().expect("tempdir");
     let data = dir.path().join("room");
-    render(&data, 900, &[]);
+    render(&data, 900);
     let model = dir.path().join("adapted.safetensors");
     let out = blimp()
         .args(["adapt", "--minutes", "1", "--seed", "2"])
@@ -97,15 +109,8 @@ fn adapting_to_a_new_room_learns_it_within_the_budget() {
 fn too_small_or_too_narrow_datasets_are_refused_with_the_reason() {
     let dir = tempfile::tempdir().expect("tempdir");
     let small = dir.path().join("small");
-    render(&small, 200, &[]);
-    let out = blimp()
-        .args(["adapt", "--minutes", "1"])
-        .arg("--data")
-        .arg(&small)
-        .arg("--out")
-        .arg(dir.path().join("m.safetensors"))
-        .output()
-        .expect("run blimp adapt");
+    render(&small, 200);
+    let out = adapt("1", &small, &dir.path().join("m.safetensors"));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(
@@ -118,15 +123,7 @@ fn too_small_or_too_narrow_datasets_are_refused_with_the_reason() {
     );
 
     for bad in ["0", "-3", "nan", "1e9"] {
-        let out = blimp()
-            .arg("adapt")
-            .arg(format!("--minutes={bad}"))
-            .arg("--data")
-            .arg(&small)
-            .arg("--out")
-            .arg(dir.path().join("m.safetensors"))
-            .output()
-            .expect("run blimp adapt");
+        let out = adapt(bad, &small, &dir.path().join("m.safetensors"));
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(
             !out.status.success() && stderr.contains("--minutes"),
