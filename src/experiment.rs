@@ -308,6 +308,21 @@ pub fn run(opts: &ExperimentOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<F
     let success = completed && failure.is_none();
     let report = FlightReport {
         localization: opts.sitl.localization.name().into(),
+        model: (opts.sitl.localization != crate::localization::LocalizationMode::Truth).then(
+            || {
+                opts.sitl
+                    .model
+                    .clone()
+                    .unwrap_or_else(crate::cnn::default_model_path)
+                    .display()
+                    .to_string()
+            },
+        ),
+        room: opts
+            .sitl
+            .room
+            .as_ref()
+            .map_or_else(|| sim::render::Room::default().name, |r| r.name.clone()),
         localizer: sitl.localizer_stats(),
         seed: opts.sitl.seed,
         laps: opts.laps,

@@ -383,6 +383,10 @@ pub struct TableII {
 pub struct FlightReport {
     /// Localization source ("truth", "raw", "cnn").
     pub localization: String,
+    /// The model file the CNN ran (`None` with `truth`).
+    pub model: Option<String>,
+    /// The room the simulated camera saw (its name in the room file).
+    pub room: String,
     /// The localization pipeline's own figures (latency, glitched frames).
     pub localizer: crate::localization::LocalizerStats,
     /// Seed.
@@ -483,8 +487,15 @@ impl FlightReport {
         );
         let _ = writeln!(
             s,
-            "- localization: `{}`, seed {}, laps {}",
-            self.localization, self.seed, self.laps
+            "- localization: `{}`{}, room: {}, seed {}, laps {}",
+            self.localization,
+            self.model
+                .as_ref()
+                .map(|m| format!(" (model {m})"))
+                .unwrap_or_default(),
+            self.room,
+            self.seed,
+            self.laps
         );
         let _ = writeln!(
             s,
