@@ -312,20 +312,7 @@ pub fn sim_speed(
 ) -> anyhow::Result<f64> {
     let dir = std::env::temp_dir().join(format!("blimp-bench-{}", std::process::id()));
     let opts = ExperimentOptions {
-        sitl: SitlOptions {
-            config: Config::default(),
-            seed,
-            speed: Speed::Max,
-            mavlink: Vec::new(),
-            tlog: None,
-            state_dir: None,
-            start: (0.0, 0.0, 0.0),
-            plan: None,
-            localization,
-            model: None,
-            room: None,
-            zenoh: None,
-        },
+        sitl: SitlOptions::offline(Config::default(), seed, localization),
         laps: 1,
         out_dir: dir.clone(),
         max_sim_time_s: 300.0,
@@ -474,18 +461,14 @@ fn truth_serve(
         Vec::new()
     };
     Ok(SitlOptions {
-        config: Config::default(),
-        seed,
         speed,
         mavlink,
-        tlog: None,
         state_dir,
-        start: (0.0, 0.0, 0.0),
-        plan: None,
-        localization: crate::localization::LocalizationMode::Truth,
-        model: None,
-        room: None,
-        zenoh: None,
+        ..SitlOptions::offline(
+            Config::default(),
+            seed,
+            crate::localization::LocalizationMode::Truth,
+        )
     })
 }
 

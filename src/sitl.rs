@@ -77,6 +77,29 @@ pub struct SitlOptions {
     pub zenoh: Option<link::mirror::MirrorConfig>,
 }
 
+impl SitlOptions {
+    /// A simulation with nothing outside it: no ground-station endpoint, telemetry log, state
+    /// directory, plan file or Zenoh mirror; the shipped model and room; the blimp on the floor
+    /// at the origin, as fast as it runs. Tests and benchmarks change what they need with
+    /// struct-update syntax.
+    pub fn offline(config: Config, seed: u64, localization: LocalizationMode) -> Self {
+        Self {
+            config,
+            seed,
+            speed: Speed::Max,
+            mavlink: Vec::new(),
+            tlog: None,
+            state_dir: None,
+            start: (0.0, 0.0, 0.0),
+            plan: None,
+            localization,
+            model: None,
+            room: None,
+            zenoh: None,
+        }
+    }
+}
+
 /// Faults injected into a run (tests of the failsafes): each models a real failure.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Faults {

@@ -7,24 +7,15 @@ use std::sync::atomic::AtomicBool;
 
 use blimp::config::Config;
 use blimp::experiment::{self, ExperimentOptions, paper_mission};
-use blimp::sitl::{SitlOptions, Speed};
+use blimp::sitl::SitlOptions;
 
 fn options(seed: u64, laps: u32, out: &std::path::Path) -> ExperimentOptions {
     ExperimentOptions {
-        sitl: SitlOptions {
-            config: Config::default(),
+        sitl: SitlOptions::offline(
+            Config::default(),
             seed,
-            speed: Speed::Max,
-            mavlink: Vec::new(),
-            tlog: None,
-            state_dir: None,
-            start: (0.0, 0.0, 0.0),
-            plan: None,
-            localization: blimp::localization::LocalizationMode::Truth,
-            model: None,
-            room: None,
-            zenoh: None,
-        },
+            blimp::localization::LocalizationMode::Truth,
+        ),
         laps,
         out_dir: out.to_path_buf(),
         max_sim_time_s: 150.0 * f64::from(laps) + 60.0,

@@ -3,57 +3,22 @@
 //! goes dark and a draught that pushes the blimp over the geofence. Each test checks the action
 //! (the mode) and the STATUSTEXT the operator sees.
 
+mod common;
+
 use blimp::config::Config;
 use blimp::localization::LocalizationMode;
-use blimp::sitl::{Faults, Sitl, SitlOptions, Speed};
+use blimp::sitl::{Faults, Sitl, SitlOptions};
+use common::{command, send};
 use link::vehicle::VehicleEvent;
-use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem};
 
-const GCS: MavHeader = MavHeader {
-    system_id: 255,
-    component_id: 190,
-    sequence: 0,
-};
-
 fn sitl(config: Config, plan: Option<missions::plan::PlanFile>) -> Sitl {
     Sitl::new(&SitlOptions {
-        config,
-        seed: 7,
-        speed: Speed::Max,
-        mavlink: Vec::new(),
-        tlog: None,
-        state_dir: None,
-        start: (0.0, 0.0, 0.0),
         plan,
-        localization: LocalizationMode::Truth,
-        model: None,
-        room: None,
-        zenoh: None,
+        ..SitlOptions::offline(config, 7, LocalizationMode::Truth)
     })
     .expect("sitl")
-}
-
-fn send(s: &mut Sitl, msg: &MavMessage) {
-    let now = s.now();
-    s.vehicle_mut().handle_message(now, &GCS, msg);
-}
-
-fn command(cmd: MavCmd, p: [f32; 7]) -> MavMessage {
-    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-        param1: p[0],
-        param2: p[1],
-        param3: p[2],
-        param4: p[3],
-        param5: p[4],
-        param6: p[5],
-        param7: p[6],
-        command: cmd,
-        target_system: 1,
-        target_component: 1,
-        confirmation: 0,
-    })
 }
 
 fn gcs_heartbeat() -> MavMessage {

@@ -4,20 +4,16 @@
 //! edges. Still air (the simulator's air currents off) unless a test says otherwise; figures
 //! are measured on the simulator's true pose. `--nocapture` prints them.
 
+mod common;
+
 use blimp::config::Config;
 use blimp::experiment::{self, ExperimentOptions};
 use blimp::localization::LocalizationMode;
-use blimp::sitl::{Sitl, SitlOptions, Speed};
+use blimp::sitl::{Sitl, SitlOptions};
+use common::{command, send};
 use link::vehicle::VehicleEvent;
-use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem, StoredPlan};
-
-const GCS: MavHeader = MavHeader {
-    system_id: 255,
-    component_id: 190,
-    sequence: 0,
-};
 
 fn still_air() -> Config {
     let mut c = Config::default();
@@ -26,42 +22,7 @@ fn still_air() -> Config {
 }
 
 fn sitl(config: Config, localization: LocalizationMode, seed: u64) -> Sitl {
-    Sitl::new(&SitlOptions {
-        config,
-        seed,
-        speed: Speed::Max,
-        mavlink: Vec::new(),
-        tlog: None,
-        state_dir: None,
-        start: (0.0, 0.0, 0.0),
-        plan: None,
-        localization,
-        model: None,
-        room: None,
-        zenoh: None,
-    })
-    .expect("sitl")
-}
-
-fn send(s: &mut Sitl, msg: &MavMessage) {
-    let now = s.now();
-    s.vehicle_mut().handle_message(now, &GCS, msg);
-}
-
-fn command(cmd: MavCmd, p: [f32; 7]) -> MavMessage {
-    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-        param1: p[0],
-        param2: p[1],
-        param3: p[2],
-        param4: p[3],
-        param5: p[4],
-        param6: p[5],
-        param7: p[6],
-        command: cmd,
-        target_system: 1,
-        target_component: 1,
-        confirmation: 0,
-    })
+    Sitl::new(&SitlOptions::offline(config, seed, localization)).expect("sitl")
 }
 
 /// SET_POSITION_TARGET_LOCAL_NED, position only, yaw if given.
@@ -366,20 +327,7 @@ fn square(
     let dir = tempfile::tempdir().expect("tempdir");
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let opts = ExperimentOptions {
-        sitl: SitlOptions {
-            config,
-            seed,
-            speed: Speed::Max,
-            mavlink: Vec::new(),
-            tlog: None,
-            state_dir: None,
-            start: (0.0, 0.0, 0.0),
-            plan: None,
-            localization,
-            model: None,
-            room: None,
-            zenoh: None,
-        },
+        sitl: SitlOptions::offline(config, seed, localization),
         laps: 1,
         out_dir: dir.path().to_path_buf(),
         max_sim_time_s: 200.0,
