@@ -199,22 +199,31 @@ pub struct Plan {
     pub train_only: Vec<String>,
     /// Measured training throughput, images/s.
     pub images_per_s: f64,
+    /// Time kept for the final evaluations, s.
+    pub eval_s: f64,
 }
 
-/// Plans the training of `n_train` images (validating `n_val` every epoch) in `budget` on this
-/// machine, timing a few training steps of `net` (a copy: its weights change).
+/// Plans the training of `n_train` images (validating `n_val` every epoch, then evaluating
+/// `n_eval` once) in the time `remaining` on this machine, timing a few training steps of
+/// `net` (its weights change: pass a copy the caller does not train).
 pub fn plan(
     net: &vision::LocNet,
     n_train: usize,
     n_val: usize,
-    budget: Duration,
+    n_eval: usize,
+    remaining: Duration,
 ) -> anyhow::Result<Plan> {
     let timing = vision::bench_train_step(net, 16, 2, 6).context("timing a training step")?;
     // Loading and augmenting run beside the step; validation is a forward pass (about a
     // third of a training step per image).
     let ips = timing.images_per_s.max(1e-3);
     let epoch_s = 1.08 * n_train as f64 / ips + n_val as f64 / (3.0 * ips);
-    let epochs = ((budget.as_secs_f64() / epoch_s).floor() as usize).clamp(1, 400);
+    let epochs = ((remaining.mul_f64(0.95).as_secs_f64() / epoch_s).floor() as usize).clamp(1, 400);
+    // Leave time for the final evaluations.
+    let eval_s = n_eval as f64 / (3.0 * ips);
+    let epochs = ((epochs as f64) * (1.0 - eval_s / remaining.as_secs_f64().max(1.0)))
+        .floor()
+        .max(1.0) as usize;
     let fc: Vec<String> = ["hidden", "head"]
         .into_iter()
         .filter(|p| {
@@ -230,6 +239,7 @@ pub fn plan(
         lr: if head_only { 0.005 } else { 0.002 },
         train_only: if head_only { fc } else { Vec::new() },
         images_per_s: ips,
+        eval_s,
     })
 }
 
@@ -312,17 +322,10 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     anyhow::ensure!(!val.is_empty(), "no validation images could be held out");
 
     let remaining = deadline.saturating_duration_since(Instant::now());
-    // Leave time for the final evaluations (a forward pass over validation and test sets).
+    // The final evaluations: a forward pass over the validation and test sets.
     let n_eval: usize = val.len() + tests.iter().map(|(_, t)| t.len()).sum::<usize>();
-    let probe = crate::cnn::load_model(&init)?;
-    let plan = plan(&probe, train.len(), val.len(), remaining.mul_f64(0.95))?;
-    let eval_s = n_eval as f64 / (3.0 * plan.images_per_s);
-    let plan = Plan {
-        epochs: ((plan.epochs as f64) * (1.0 - eval_s / remaining.as_secs_f64().max(1.0)))
-            .floor()
-            .max(1.0) as usize,
-        ..plan
-    };
+    // The starting point's weights are read again by training (`init`): this copy is the probe.
+    let plan = plan(&start, train.len(), val.len(), n_eval, remaining)?;
     eprintln!(
         "plan: {} epochs of {} images ({} validation, a held-out session), {:.0} images/s measured, cosine lr from {} , training {}, colour jitter and 3% glitches",
         plan.epochs,
@@ -365,7 +368,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         augment: Some(&glitches as &vision::AugmentFn),
         on_epoch: None,
         device,
-        deadline: Some(deadline - Duration::from_secs_f64(eval_s)),
+        deadline: Some(deadline - Duration::from_secs_f64(plan.eval_s)),
         fit_epochs_to_deadline: true,
     };
     let (train_set, val_set) = (InMemorySamples(train), InMemorySamples(val));
@@ -388,7 +391,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     let summary = format!(
         "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), lr {} cosine, {}, {:.0} images/s\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
         init.display(),
-        report_sources(&sources),
+        sources.join(" + "),
         plan.epochs,
         report.epochs.len(),
         best.epoch + 1,
@@ -409,10 +412,6 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     std::fs::write(&md, &summary).with_context(|| format!("writing {}", md.display()))?;
     println!("{summary}report: {}", md.display());
     Ok(())
-}
-
-fn report_sources(sources: &[String]) -> String {
-    sources.join(" + ")
 }
 
 /// The `blimp dataset` arguments that render `--room` at the model's input size: ten

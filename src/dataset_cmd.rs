@@ -139,7 +139,7 @@ pub fn walk(seed: u64, n: usize, interval_s: f64, flight_area_m: f64) -> Vec<(f6
             t,
             Pose {
                 position_ned_m: [x, y, -h],
-                yaw_rad: wrap(yaw),
+                yaw_rad: autopilot::wrap_pi(yaw),
                 roll_rad: roll,
                 pitch_rad: pitch,
             },
@@ -172,15 +172,6 @@ pub fn walk(seed: u64, n: usize, interval_s: f64, flight_area_m: f64) -> Vec<(f6
         }
     }
     out
-}
-
-fn wrap(a: f64) -> f64 {
-    let r = a.rem_euclid(std::f64::consts::TAU);
-    if r > std::f64::consts::PI {
-        r - std::f64::consts::TAU
-    } else {
-        r
-    }
 }
 
 fn mix(seed: u64, a: u64, b: u64) -> u64 {
