@@ -32,7 +32,7 @@ use serde::Serialize;
 use crate::bridge::{Bridge, BridgeOptions, LocalizationInput};
 use crate::camera::{CameraSpec, GlitchStats, unix_now_s};
 use crate::localization::LocalizationFix;
-use crate::record::{Pairing, TruthTrack};
+use crate::mocap::{Pairing, TruthTrack};
 use crate::report::{Column, FlightLog, Keep, Sample, Stat, TableII};
 use crate::sitl::CONTROL_RATE_HZ;
 

@@ -1,22 +1,18 @@
-//! The blimp bridge's composition root: configuration, localization sources, the
-//! software-in-the-loop wiring, the paper's experiment and its report. The `blimp` binary is a
-//! thin CLI over this library.
+//! The blimp bridge's library: the running system (configuration, the bridge between the
+//! vehicle and its links, the lock-step SITL and the wall-clock fly loop, camera sources, the
+//! CNN localizer, motion-capture pairing, the paper's experiment, its report and plots) and the
+//! subcommands of the `blimp` binary (`cmd`, one file each), which is a thin parser over them.
 
-pub mod adapt;
-pub mod bench;
 pub mod bridge;
 pub mod camera;
+pub mod cmd;
 pub mod cnn;
 pub mod config;
-pub mod dataset_cmd;
 pub mod emulator;
 pub mod experiment;
 pub mod fly;
 pub mod localization;
-pub mod mission_cmd;
-pub mod observe;
+pub mod mocap;
 pub mod plot;
-pub mod record;
 pub mod report;
 pub mod sitl;
-pub mod train_cmd;

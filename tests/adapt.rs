@@ -55,7 +55,7 @@ fn adapt(minutes: &str, data: &Path, out: &Path) -> std::process::Output {
 /// Mean 2-D test error of a model on a dataset's test split, cm.
 fn test_error_cm(model: &Path, data: &Path) -> f32 {
     let net = blimp::cnn::load_model(model).expect("model");
-    let test = blimp::train_cmd::SplitSamples::load(data, "test").expect("test split");
+    let test = blimp::cmd::train::SplitSamples::load(data, "test").expect("test split");
     vision::evaluate(&net, &test, 16, false)
         .expect("evaluate")
         .pos_cm

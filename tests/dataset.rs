@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use blimp::dataset_cmd::{DatasetArgs, generate, inspect};
+use blimp::cmd::dataset::{DatasetArgs, generate, inspect};
 use dataset::ImageFormat;
 
 /// A camera file next to the dataset: 32x32, a little tilted up.
@@ -166,7 +166,7 @@ fn random_rooms_give_every_session_its_own_room_and_test_rooms_are_unseen() {
                 .path()
                 .join("rooms")
                 .join(format!("session-{s:04}.toml"));
-            blimp::dataset_cmd::read_room(&path).expect("a session's room file")
+            blimp::cmd::dataset::read_room(&path).expect("a session's room file")
         })
         .collect();
     for (i, r) in rooms.iter().enumerate() {

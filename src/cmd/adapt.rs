@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use vision::{InMemorySamples, Sample, Samples, TrainConfig, TrainHooks};
 
-use crate::train_cmd::{SplitSamples, glitch_augmentation, parse_device};
+use crate::cmd::train::{SplitSamples, glitch_augmentation, parse_device};
 
 /// Fewest training images `blimp adapt` accepts.
 pub const MIN_TRAIN_IMAGES: usize = 500;
@@ -297,7 +297,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
             room.display(),
             dir.display()
         );
-        crate::dataset_cmd::generate(&render_args(args, room, &dir, w, h), &dir)?;
+        crate::cmd::dataset::generate(&render_args(args, room, &dir, w, h), &dir)?;
         eprintln!("rendered in {:.0} s", t0.elapsed().as_secs_f64());
         let (tr, test) = load_checked(&dir)?;
         rooms.push(tr.room().to_string());
@@ -422,8 +422,8 @@ fn render_args(
     dir: &Path,
     w: usize,
     h: usize,
-) -> crate::dataset_cmd::DatasetArgs {
-    crate::dataset_cmd::DatasetArgs {
+) -> crate::cmd::dataset::DatasetArgs {
+    crate::cmd::dataset::DatasetArgs {
         out: Some(dir.to_path_buf()),
         train: args.renders,
         test: (args.renders / 10).max(100),

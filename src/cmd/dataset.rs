@@ -289,7 +289,7 @@ pub fn generate(args: &DatasetArgs, out: &Path) -> anyhow::Result<()> {
     generator.insert(
         "trajectory".into(),
         toml::Value::String(
-            "a person walking the blimp around the flight area (blimp::dataset_cmd::walk)".into(),
+            "a person walking the blimp around the flight area (blimp::cmd::dataset::walk)".into(),
         ),
     );
     generator.insert("effects".into(), toml::Value::Table(table(&effects)?));

@@ -1,5 +1,5 @@
-//! `blimp train`, `blimp eval` and `blimp ablate`: the CNN on datasets in the `dataset`
-//! format (rendered by `blimp dataset` or recorded by `blimp record`).
+//! `blimp train`: the CNN on datasets in the `dataset` format (rendered by `blimp dataset` or
+//! recorded by `blimp record`), and the dataset loading that `eval` and `adapt` share.
 
 use std::path::{Path, PathBuf};
 
@@ -50,6 +50,11 @@ impl SplitSamples {
     /// The samples, in the split's order.
     pub fn into_samples(self) -> Vec<Sample> {
         self.samples
+    }
+
+    /// The samples, in the split's order, borrowed.
+    pub fn samples(&self) -> &[Sample] {
+        &self.samples
     }
 
     /// The room the frames show, as the dataset describes it (for a model's metadata).
@@ -358,174 +363,6 @@ pub fn glitch_augmentation(
             sim::render::apply_glitch(img, &g, None, &mut mix);
         }
     }
-}
-
-/// `blimp eval` arguments.
-#[derive(Clone, Debug, clap::Args)]
-pub struct EvalArgs {
-    /// Dataset folder; its `test` split is evaluated.
-    #[arg(long)]
-    pub data: PathBuf,
-    /// Model file (default: the shipped model).
-    #[arg(long)]
-    pub model: Option<PathBuf>,
-    /// Report folder.
-    #[arg(long, default_value = "blimp-eval")]
-    pub out: PathBuf,
-    /// Split to evaluate.
-    #[arg(long, default_value = "test")]
-    pub split: String,
-    /// Where to run the network: `cpu` or `cuda[:N]` (a build with `--features cuda`).
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-}
-
-/// Evaluates a model: the paper's Table I plus medians, p95, per-session rows, throughput.
-pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
-    let model = args
-        .model
-        .clone()
-        .unwrap_or_else(crate::cnn::default_model_path);
-    let device = parse_device(&args.device)?;
-    let net = crate::cnn::load_model_on(&model, &device)?;
-    let samples = SplitSamples::load(&args.data, &args.split)?;
-    let mut report = vision::evaluate(&net, &samples, 16, true)?;
-    let flagged = glitch_flags(&samples.samples);
-    report.add_subset("frames the glitch detector flags", |p| flagged[p.index]);
-    report.add_subset("frames it passes", |p| !flagged[p.index]);
-    let files = vision::write_eval_report(&report, &args.out)?;
-    println!(
-        "{} images: x {:.2} cm, y {:.2} cm, 2D {:.2} cm (std {:.2}), heading {:.2} deg (std {:.2}); paper: 4.47, 4.56, 7.32 (6.49), 1.53 (3.72)",
-        report.n,
-        report.x_cm.mean,
-        report.y_cm.mean,
-        report.pos_cm.mean,
-        report.pos_cm.std,
-        report.heading_deg.mean,
-        report.heading_deg.std
-    );
-    if let [bad, good] = report.subsets.as_slice() {
-        println!(
-            "{} frames flagged as glitched (2D {:.2} cm, heading {:.2} deg); the other {}: 2D {:.2} cm, heading {:.2} deg",
-            bad.n,
-            bad.pos_cm.mean,
-            bad.heading_deg.mean,
-            good.n,
-            good.pos_cm.mean,
-            good.heading_deg.mean
-        );
-    }
-    for f in files {
-        println!("wrote {}", f.display());
-    }
-    Ok(())
-}
-
-/// Which samples [`crate::camera::GlitchDetector`] flags, looking at each session's frames in
-/// order (as a camera would deliver them).
-fn glitch_flags(samples: &[Sample]) -> Vec<bool> {
-    let mut detector = crate::camera::GlitchDetector::default();
-    let mut session: Option<&str> = None;
-    samples
-        .iter()
-        .map(|s| {
-            if session != Some(s.session.as_str()) {
-                detector = crate::camera::GlitchDetector::default();
-                session = Some(s.session.as_str());
-            }
-            detector.observe(&s.image).is_some()
-        })
-        .collect()
-}
-
-/// `blimp ablate` arguments.
-#[derive(Clone, Debug, clap::Args)]
-pub struct AblateArgs {
-    /// Dataset folder.
-    #[arg(long)]
-    pub data: PathBuf,
-    /// Model file (default: the shipped model).
-    #[arg(long)]
-    pub model: Option<PathBuf>,
-    /// Output folder.
-    #[arg(long, default_value = "blimp-ablation")]
-    pub out: PathBuf,
-    /// Indices of the test images to analyse.
-    #[arg(long, value_delimiter = ',', default_value = "0,100,200,300")]
-    pub images: Vec<usize>,
-    /// Patch size, pixels (the paper: 10).
-    #[arg(long, default_value_t = 10)]
-    pub patch: usize,
-}
-
-/// The paper's Fig. 5: slide a black patch, map the change in position and heading error.
-pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
-    let model = args
-        .model
-        .clone()
-        .unwrap_or_else(crate::cnn::default_model_path);
-    let net = crate::cnn::load_model(&model)?;
-    let ds = dataset::load(&args.data)
-        .with_context(|| format!("loading dataset {}", args.data.display()))?;
-    let sp = ds.split("test").context("dataset has no test split")?;
-    for &i in &args.images {
-        let s = sp
-            .samples
-            .get(i)
-            .with_context(|| format!("test split has {} images, no index {i}", sp.samples.len()))?;
-        let image = sp.load_image(i)?;
-        let sample = Sample {
-            image: image.clone(),
-            pose: Pose2 {
-                x_m: s.position_ned_m[0] as f32,
-                y_m: s.position_ned_m[1] as f32,
-                yaw_rad: s.yaw_rad as f32,
-            },
-            session: s.session.to_string(),
-        };
-        let map = vision::ablate(
-            &net,
-            &sample,
-            vision::AblationConfig {
-                patch: args.patch,
-                ..vision::AblationConfig::default()
-            },
-        )?;
-        for f in vision::write_ablation(&image, &map, &args.out, &format!("image{i:05}"))? {
-            println!("wrote {}", f.display());
-        }
-    }
-    Ok(())
-}
-
-/// `blimp average` arguments.
-#[derive(Clone, Debug, clap::Args)]
-pub struct AverageArgs {
-    /// Model files or training checkpoints of one architecture (e.g. a run's last epochs).
-    #[arg(required = true, num_args = 2..)]
-    pub models: Vec<PathBuf>,
-    /// The averaged model file to write.
-    #[arg(long)]
-    pub out: PathBuf,
-}
-
-/// Checkpoint averaging: writes the mean of the models' weights (see [`vision::average`]).
-pub fn average(args: &AverageArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        !args.models.contains(&args.out),
-        "--out {} is one of the inputs; write the average elsewhere",
-        args.out.display()
-    );
-    let paths: Vec<&std::path::Path> = args.models.iter().map(PathBuf::as_path).collect();
-    let net = vision::average(&paths, &candle_core::Device::Cpu).context("averaging the models")?;
-    net.save(&args.out)
-        .with_context(|| format!("writing {}", args.out.display()))?;
-    println!(
-        "wrote {}: the mean of {} models",
-        args.out.display(),
-        args.models.len()
-    );
-    Ok(())
 }
 
 #[cfg(test)]
