@@ -52,6 +52,16 @@ pub use stack::{StackConv, conv_stack_nhwc};
 /// kernel stay in L2.
 const TILE_FLOATS: usize = 1 << 18;
 
+/// Fewest output pixels of a forward tile. Deep layers (`K * K * Cin` = 4608 for VGG's 512
+/// channels) would otherwise get tiles of 56 pixels, and each tile's product re-packs the
+/// whole kernel for them.
+const MIN_TILE_PIXELS: usize = 256;
+
+/// Fewest output pixels of a backward tile: every tile adds its weight gradient (`K * K * Cin
+/// x Cout`, 9.4 MB for VGG's 512 channels) into the accumulator, so deep layers want few,
+/// long tiles.
+const MIN_BWD_TILE_PIXELS: usize = 1024;
+
 /// Largest output map (pixels per image) whose backward pass runs over the whole batch at once
 /// (`ConvBwd::run_batched`): 8x8.
 const BATCHED_BWD_MAX_PIXELS: usize = 64;
@@ -96,13 +106,19 @@ impl Geom {
     fn pixels(&self) -> usize {
         self.ho * self.wo
     }
+    /// Output pixels per forward tile: an im2col of about [`TILE_FLOATS`], at least
+    /// [`MIN_TILE_PIXELS`] (the whole map where it is smaller).
     fn tile(&self) -> usize {
         (TILE_FLOATS / self.kkc().max(1))
-            .max(16)
+            .max(MIN_TILE_PIXELS)
             .min(self.pixels().max(1))
     }
-    fn tiles(&self) -> usize {
-        self.pixels().div_ceil(self.tile())
+    /// Output pixels per backward tile: as [`Geom::tile`], but at least
+    /// [`MIN_BWD_TILE_PIXELS`].
+    fn bwd_tile(&self) -> usize {
+        (TILE_FLOATS / self.kkc().max(1))
+            .max(MIN_BWD_TILE_PIXELS)
+            .min(self.pixels().max(1))
     }
     /// The padded input is at least as large as the kernel.
     fn kernel_fits(&self) -> bool {
@@ -587,11 +603,11 @@ impl ConvBwd {
         gxb: Option<&mut [f32]>,
         acc: &mut [f32],
     ) {
-        let (pp, kkc, tile) = (g.pixels(), g.kkc(), g.tile());
+        let (pp, kkc, tile) = (g.pixels(), g.kkc(), g.bwd_tile());
         let nw = kkc * cout;
         let mut gxb = gxb;
         with_scratch(tile * kkc, |col| {
-            for t in 0..g.tiles() {
+            for t in 0..pp.div_ceil(tile) {
                 let p0 = t * tile;
                 let np = tile.min(pp - p0);
                 let gt = &gy[(bi * pp + p0) * cout..(bi * pp + p0 + np) * cout];

@@ -50,7 +50,7 @@ struct Case {
     spec: ConvSpec,
 }
 
-const CASES: [Case; 7] = [
+const CASES: [Case; 8] = [
     Case {
         b: 2,
         cin: 3,
@@ -137,6 +137,22 @@ const CASES: [Case; 7] = [
         cout: 3,
         h: 200,
         w: 190,
+        k: 3,
+        spec: ConvSpec {
+            stride: 1,
+            pad: 1,
+            relu_input: true,
+        },
+    },
+    // A deep layer on a larger map: several forward tiles (2^18 / kkc = 113 pixels, at
+    // least 256) and several backward tiles (at least 1024 pixels), as VGG's 512-channel
+    // layers have.
+    Case {
+        b: 2,
+        cin: 256,
+        cout: 3,
+        h: 33,
+        w: 40,
         k: 3,
         spec: ConvSpec {
             stride: 1,

@@ -8,9 +8,12 @@
 //!
 //! * at least as many images as threads: one task per (image, tile of output pixels), each a
 //!   single-threaded `gemm` (as [`super::conv2d_nhwc`]);
-//! * fewer images (batch 1, the flying case): the im2col of a tile is split across the threads
-//!   by rows, then one `gemm` call splits the product across them (over output channels and
-//!   pixels) — so a single image uses every core instead of one.
+//! * or a map large enough for several tiles per thread (VGG's layers at batch 1): the same,
+//!   tile by tile;
+//! * otherwise (batch 1 on the shipped network, the flying case, where every layer is one
+//!   tile): the im2col of a tile is split across the threads by rows, then one `gemm` call
+//!   splits the product across them (over output channels and pixels) — so a single image uses
+//!   every core instead of one.
 //!
 //! The numbers are those of [`super::conv2d_nhwc`] chained with ReLUs (tested bit for bit):
 //! the same im2col layout, the same `gemm` products; only who computes which tile differs.
@@ -187,6 +190,10 @@ fn contiguous_view(g: &Geom) -> View {
     }
 }
 
+/// (image, tile) tasks per thread from which a layer is split by task rather than inside each
+/// product.
+const TASKS_PER_THREAD: usize = 4;
+
 /// Below this many f32s, a pass (im2col of a tile, a ReLU) is not worth a rayon fork-join.
 const PAR_MIN_FLOATS: usize = 1 << 15;
 
@@ -219,7 +226,9 @@ fn conv_layer(
     let cout = l.b.len();
     let (pp, kkc, tile) = (g.pixels(), g.kkc(), g.tile());
     let threads = rayon::current_num_threads().max(1);
-    if g.b >= threads || threads == 1 {
+    // Enough (image, tile) tasks to keep every thread busy on its own single-threaded product
+    // (VGG's large maps even at batch 1): split by task; otherwise split each product.
+    if g.b * pp.div_ceil(tile) >= TASKS_PER_THREAD * threads || g.b >= threads || threads == 1 {
         out.par_chunks_mut(pp * cout)
             .enumerate()
             .for_each(|(bi, ob)| {
