@@ -10,15 +10,15 @@ use anyhow::Context;
 use autopilot::{Estimator, Fix, PoseEstimate};
 use link::endpoint::EndpointSpec;
 use link::frame::{RawFrame, encode};
-use link::gondola::{GondolaClient, GondolaLinkConfig};
 use link::router::GcsLinks;
 use link::store::StateDir;
 use link::store::writer::StateWriter;
 use link::tlog::TlogWriter;
-use link::vehicle::{CameraHealth, ImuSample, StepInput, Vehicle, VehicleEvent, params};
 use mavlink::MavHeader;
 use mavlink::dialects::common::MavMessage;
 use missions::MissionType;
+use vehicle::gondola::{GondolaClient, GondolaLinkConfig};
+use vehicle::{CameraHealth, ImuSample, StepInput, Vehicle, VehicleEvent, params};
 
 use crate::config::Config;
 use crate::localization::LocalizationFix;

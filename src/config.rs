@@ -2,7 +2,7 @@
 //! is optional and has a documented default; unknown fields are errors.
 //!
 //! ```toml
-//! [vehicle]        # link::vehicle::VehicleConfig: system_id, component_id, origin
+//! [vehicle]        # vehicle::VehicleConfig: system_id, component_id, origin
 //! [settings]       # parameters: [settings.autopilot.*], [settings.failsafe], pose_rate_hz
 //! [sim]            # sim::SimConfig: plant, laser, wind, gondola, battery
 //! [localization]   # truth-localization noise
@@ -20,9 +20,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use autopilot::EstimatorConfig;
-use link::vehicle::VehicleConfig;
-use link::vehicle::params::{self, ParamError, Settings};
 use serde::{Deserialize, Serialize};
+use vehicle::VehicleConfig;
+use vehicle::params::{self, ParamError, Settings};
 
 use crate::localization::TruthNoise;
 

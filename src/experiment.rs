@@ -7,8 +7,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use link::vehicle::VehicleEvent;
 use missions::{MissionType, RawItem, StoredPlan};
+use vehicle::VehicleEvent;
 
 use crate::report::{FlightLog, FlightReport, Keep, PAPER, lap_times, table_ii};
 use crate::sitl::{Pacer, Sitl, SitlOptions, Speed};
@@ -111,7 +111,7 @@ pub struct CrossTrack {
     pub p95_m: f64,
     /// Largest distance, m.
     pub max_m: f64,
-    /// Samples.
+    /// Number of control steps the figures are taken over.
     pub n: usize,
 }
 

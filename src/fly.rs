@@ -26,8 +26,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use link::endpoint::{Endpoint, EndpointSpec};
 use link::frame::RawFrame;
-use link::vehicle::{CameraHealth, VehicleEvent};
 use serde::Serialize;
+use vehicle::{CameraHealth, VehicleEvent};
 
 use crate::bridge::{Bridge, BridgeOptions, LocalizationInput};
 use crate::camera::{CameraSpec, GlitchStats, unix_now_s};
@@ -448,7 +448,7 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
 }
 
 impl FlyReport {
-    /// Markdown.
+    /// The report as Markdown (what `report.md` holds and `blimp fly` prints at the end).
     pub fn markdown(&self) -> String {
         use std::fmt::Write as _;
         let mut s = String::new();

@@ -1,6 +1,6 @@
-//! Localization sources: what turns the world into (x, y, heading) fixes. The CNN will be one
-//! implementation; `truth` (the simulator's true pose plus realistic noise and occasional
-//! outliers) is the other.
+//! Localization sources: what turns the world into (x, y, heading) fixes. `cnn` and `raw` run
+//! the CNN on camera frames (`crate::cnn`); `truth` (the simulator's true pose plus realistic
+//! noise and occasional outliers) stands in for a perfect camera.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

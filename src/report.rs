@@ -323,11 +323,11 @@ impl Column {
 /// Mean and standard deviation of absolute errors.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct Stat {
-    /// Mean.
+    /// Arithmetic mean, in the unit of the figure it describes.
     pub mean: f64,
     /// Standard deviation.
     pub std: f64,
-    /// Median.
+    /// Median (50th percentile).
     pub median: f64,
     /// 95th percentile.
     pub p95: f64,
@@ -389,7 +389,7 @@ pub struct FlightReport {
     pub room: String,
     /// The localization pipeline's own figures (latency, glitched frames).
     pub localizer: crate::localization::LocalizerStats,
-    /// Seed.
+    /// Seed of every random generator of the flight (the same seed flies the same flight).
     pub seed: u64,
     /// Laps asked for.
     pub laps: u32,
@@ -467,7 +467,7 @@ pub fn lap_times(log: &FlightLog, lap_seqs: &[u16]) -> Vec<f64> {
 }
 
 impl FlightReport {
-    /// Markdown.
+    /// The report as Markdown (`report.md`: Table II, cross-track, the flight's settings).
     pub fn markdown(&self) -> String {
         let t = &self.table_ii;
         let mut s = String::new();

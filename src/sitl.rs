@@ -12,7 +12,7 @@ use autopilot::{PoseEstimate, wrap_pi};
 use link::endpoint::EndpointSpec;
 use link::frame::{FrameDecoder, encode};
 use link::router::GcsLinks;
-use link::vehicle::{CameraHealth, Vehicle, VehicleEvent};
+use vehicle::{CameraHealth, Vehicle, VehicleEvent};
 
 use crate::bridge::{Bridge, BridgeOptions, LocalizationInput};
 use crate::config::Config;
@@ -213,7 +213,7 @@ impl Sitl {
     }
 
     /// Tells the vehicle how fast simulated time runs against the ground stations' wall clock
-    /// (see [`link::vehicle::Vehicle::set_peer_clock_scale`]).
+    /// (see [`vehicle::Vehicle::set_peer_clock_scale`]).
     pub fn set_peer_clock_scale(&mut self, sim_per_wall: f64) {
         self.bridge.vehicle_mut().set_peer_clock_scale(sim_per_wall);
     }

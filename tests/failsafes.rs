@@ -9,9 +9,9 @@ use blimp::config::Config;
 use blimp::localization::LocalizationMode;
 use blimp::sitl::{Faults, Sitl, SitlOptions};
 use common::{command, send};
-use link::vehicle::VehicleEvent;
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem};
+use vehicle::VehicleEvent;
 
 fn sitl(config: Config, plan: Option<missions::plan::PlanFile>) -> Sitl {
     Sitl::new(&SitlOptions {
@@ -214,7 +214,7 @@ fn gcs_loss_acts_in_auto_only_when_asked() {
 #[test]
 fn gcs_loss_in_guided_lands() {
     let mut cfg = Config::default();
-    cfg.settings.failsafe.gcs_action = link::vehicle::failsafe::FailsafeAction::Land;
+    cfg.settings.failsafe.gcs_action = vehicle::failsafe::FailsafeAction::Land;
     let mut s = sitl(cfg, None);
     let _ = airborne(&mut s, true);
     run(&mut s, 8.0, |_| {});

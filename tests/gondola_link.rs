@@ -8,9 +8,9 @@ use std::time::{Duration, Instant};
 
 use link::endpoint::{Endpoint, EndpointSpec};
 use link::frame::{FrameDecoder, encode};
-use link::gondola::{GondolaClient, GondolaLinkConfig};
 use mavlink::MavHeader;
 use mavlink::dialects::common::MavMessage;
+use vehicle::gondola::{GondolaClient, GondolaLinkConfig};
 
 const BRIDGE: MavHeader = MavHeader {
     system_id: 1,

@@ -11,9 +11,9 @@ use blimp::experiment::{self, ExperimentOptions};
 use blimp::localization::LocalizationMode;
 use blimp::sitl::{Sitl, SitlOptions};
 use common::{command, send};
-use link::vehicle::VehicleEvent;
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem, StoredPlan};
+use vehicle::VehicleEvent;
 
 fn still_air() -> Config {
     let mut c = Config::default();

@@ -6,7 +6,7 @@ use crate::*; // the crate's imports and shared types
 /// headings they cover.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Coverage {
-    /// Rows.
+    /// Samples (rows of `poses.csv`).
     pub count: usize,
     /// Distinct sessions.
     pub sessions: usize,

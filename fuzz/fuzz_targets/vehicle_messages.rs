@@ -13,8 +13,8 @@ use std::time::Duration;
 use common::{Bytes, GCS_MESSAGE_IDS, message, time_step};
 use libfuzzer_sys::fuzz_target;
 use link::frame::FrameDecoder;
-use link::vehicle::params::Settings;
-use link::vehicle::{OUTBOX_LIMIT, StepInput, Vehicle, VehicleConfig, VehicleEvent};
+use vehicle::params::Settings;
+use vehicle::{OUTBOX_LIMIT, StepInput, Vehicle, VehicleConfig, VehicleEvent};
 
 /// Most messages one handled message, step or timeout may add past the limit.
 const FAN_OUT: usize = 64;

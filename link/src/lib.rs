@@ -1,8 +1,6 @@
-//! All I/O of the blimp bridge, and the MAVLink services around the autopilot.
+//! All I/O of the blimp bridge around the sans-IO `vehicle` crate (the MAVLink services and the
+//! gondola client).
 //!
-//! - [`vehicle::Vehicle`]: the autopilot plus the services a ground station relies on
-//!   (heartbeat, telemetry, commands, parameters, missions), sans-IO.
-//! - [`gondola::GondolaClient`]: the bridge's side of the gondola link, sans-IO.
 //! - [`endpoint::Endpoint`]: MAVLink over UDP, TCP and serial (non-blocking), with
 //!   [`frame::FrameDecoder`] framing; [`router::GcsLinks`] routes between ground stations.
 //! - [`signing`]: MAVLink 2 message signing (keys, signer, verifier, the router's policy).
@@ -11,10 +9,8 @@
 
 pub mod endpoint;
 pub mod frame;
-pub mod gondola;
 pub mod mirror;
 pub mod router;
 pub mod signing;
 pub mod store;
 pub mod tlog;
-pub mod vehicle;

@@ -35,7 +35,7 @@ use crate::frame::{RawFrame, encode};
 use crate::signing::{GcsSigning, SigningOptions, SigningStore, SigningStoreError, unix_now};
 use crate::store::StateDir;
 use crate::tlog::TlogWriter;
-use crate::vehicle::Vehicle;
+use vehicle::Vehicle;
 
 /// An endpoint's errors are logged at most once per this interval (10 s); the lines left out
 /// are counted in the next one.
@@ -52,7 +52,7 @@ pub enum RouterError {
     Tlog(#[from] crate::tlog::TlogError),
 }
 
-/// Counters.
+/// What the router has passed, refused and dropped since it started (counts of frames).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct RouterStats {
     /// Frames for the vehicle that decoded.

@@ -861,7 +861,7 @@ impl GcsSigning {
         self.session.as_ref().map(Session::key)
     }
 
-    /// Counters.
+    /// Frames signed, accepted and refused (by reason) since the start.
     pub fn stats(&self) -> SigningStats {
         let mut stats = self.stats;
         if let Some(s) = &self.session {

@@ -13,10 +13,10 @@ use link::endpoint::{
 };
 use link::frame::{FrameDecoder, RawFrame, encode};
 use link::router::GcsLinks;
-use link::vehicle::params::Settings;
-use link::vehicle::{Vehicle, VehicleConfig};
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
+use vehicle::params::Settings;
+use vehicle::{Vehicle, VehicleConfig};
 
 /// Longest any test waits for something to arrive.
 const TIMEOUT: Duration = Duration::from_secs(5);

@@ -11,10 +11,10 @@ use link::signing::{
     SigningKey, SigningOptions, SigningStore, TICKS_PER_S, Verifier, sign_frame, timestamp_at,
 };
 use link::store::StateDir;
-use link::vehicle::params::Settings;
-use link::vehicle::{CameraHealth, StepInput, Vehicle, VehicleConfig};
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
+use vehicle::params::Settings;
+use vehicle::{CameraHealth, StepInput, Vehicle, VehicleConfig};
 
 fn ready_input() -> StepInput {
     StepInput {
@@ -129,7 +129,7 @@ impl Rig {
             self.links.poll(self.now, &mut self.vehicle);
             self.vehicle.step(self.now, &ready_input());
             while let Some(ev) = self.vehicle.poll_event() {
-                if let link::vehicle::VehicleEvent::Persist { token, .. } = ev {
+                if let vehicle::VehicleEvent::Persist { token, .. } = ev {
                     self.vehicle.persisted(token, Ok(()));
                 }
             }

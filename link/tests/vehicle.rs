@@ -4,12 +4,12 @@ use std::time::Duration;
 
 use link::frame::{RawFrame, encode};
 use link::router::unsupported_command_ack;
-use link::vehicle::params::Settings;
-use link::vehicle::{CameraHealth, ImuSample, StepInput, Vehicle, VehicleConfig, VehicleEvent};
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem, StoredPlan};
 use proptest::prelude::*;
+use vehicle::params::Settings;
+use vehicle::{CameraHealth, ImuSample, StepInput, Vehicle, VehicleConfig, VehicleEvent};
 
 const GCS: MavHeader = MavHeader {
     system_id: 255,

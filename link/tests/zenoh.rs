@@ -9,9 +9,9 @@ use link::endpoint::EndpointSpec;
 use link::frame::RawFrame;
 use link::mirror::{Mirror, MirrorConfig, PoseSample, VehicleStatus, free_tcp_port};
 use link::router::GcsLinks;
-use link::vehicle::modes::VehicleMode;
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
+use vehicle::modes::VehicleMode;
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::sample::{Sample, SampleKind};
 

@@ -85,7 +85,7 @@ pub struct FencePolygon {
 pub struct FenceCircle {
     /// Inside or outside.
     pub kind: FenceKind,
-    /// Centre.
+    /// Centre of the circle.
     pub center: FencePoint,
     /// Radius, metres, > 0.
     pub radius_m: f64,

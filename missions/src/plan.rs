@@ -73,7 +73,7 @@ pub enum PlanError {
     /// A field has the wrong type or an out-of-range value.
     #[error("field {path} must be {expected}, found {found}")]
     InvalidField {
-        /// Where.
+        /// The field's path in the file, e.g. `mission.items[2].params`.
         path: String,
         /// What it should be.
         expected: &'static str,
@@ -85,7 +85,7 @@ pub enum PlanError {
         "{path}: item type {kind} is not supported (SimpleItem, or ComplexItem survey/CorridorScan)"
     )]
     UnsupportedItem {
-        /// Where.
+        /// The field's path in the file, e.g. `mission.items[2].params`.
         path: String,
         /// The type found.
         kind: String,
@@ -93,7 +93,7 @@ pub enum PlanError {
     /// A `DO_JUMP` names a `doJumpId` that no item has.
     #[error("{path}: DO_JUMP to doJumpId {target}, which no item has")]
     DoJumpTarget {
-        /// Where.
+        /// The field's path in the file, e.g. `mission.items[2].params`.
         path: String,
         /// The missing id.
         target: f32,

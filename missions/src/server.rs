@@ -243,7 +243,7 @@ pub enum Event {
         mission_type: MissionType,
         /// Upload or download.
         direction: Direction,
-        /// Why.
+        /// What ended the transfer (timeout, refusal, cancellation, ...).
         reason: TransferFailure,
     },
 }

@@ -191,7 +191,7 @@ pub fn renders_dir(out: &Path) -> PathBuf {
 /// The plan `blimp adapt` trains by.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Plan {
-    /// Epochs.
+    /// Training epochs that fit the time budget (passes over the training images).
     pub epochs: usize,
     /// Initial learning rate (cosine annealing to a hundredth).
     pub lr: f64,

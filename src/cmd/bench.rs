@@ -20,9 +20,9 @@ use anyhow::Context;
 use autopilot::{Autopilot, AutopilotConfig, Estimator, EstimatorConfig, Fix, Step};
 use link::frame::FrameDecoder;
 use link::router::GcsLinks;
-use link::vehicle::params::Settings;
-use link::vehicle::{StepInput, Vehicle, VehicleConfig};
 use mavlink::dialects::common::MavMessage;
+use vehicle::params::Settings;
+use vehicle::{StepInput, Vehicle, VehicleConfig};
 
 use crate::config::Config;
 use crate::experiment::{ExperimentOptions, square_corners};

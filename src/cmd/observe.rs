@@ -100,7 +100,7 @@ pub struct BlimpView {
     pub online: bool,
     /// Mode name.
     pub mode: Option<String>,
-    /// Armed.
+    /// Whether the last HEARTBEAT said the motors are armed.
     pub armed: bool,
     /// Last position, local NED m.
     pub position: Option<[f32; 3]>,

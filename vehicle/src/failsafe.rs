@@ -12,7 +12,7 @@ pub enum FailsafeAction {
     Hold = 1,
     /// Hold height, stop horizontal thrust (for lost localization: position is unknown).
     HoldHeight = 2,
-    /// Land.
+    /// Descend on the spot and disarm on the floor.
     Land = 3,
     /// Return to the nearest rally point or home, and land.
     Return = 4,

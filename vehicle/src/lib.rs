@@ -1,13 +1,17 @@
 //! The vehicle: the autopilot plus the MAVLink services a ground station relies on, as a
-//! sans-IO state machine. Messages from ground stations go in through
-//! [`Vehicle::handle_message`]; [`Vehicle::step`] runs one control step with the current pose
-//! and sensor state and returns the motor commands; everything the vehicle wants to say comes
-//! out of [`Vehicle::poll_transmit`] (to every GCS endpoint) and [`Vehicle::poll_event`] (for
-//! the driver: persistence, progress printing).
+//! sans-IO state machine, and the bridge's side of the gondola link ([`gondola`]). Pure logic:
+//! no sockets, no clock (time is an argument), no Zenoh; `link` does the I/O around it.
+//!
+//! Messages from ground stations go in through [`Vehicle::handle_message`]; [`Vehicle::step`]
+//! runs one control step with the current pose and sensor state and returns the motor commands;
+//! everything the vehicle wants to say comes out of [`Vehicle::poll_transmit`] (to every GCS
+//! endpoint) and [`Vehicle::poll_event`] (for the driver: persistence, progress printing).
+#![warn(missing_docs)]
 
 mod commands;
 mod durable;
 pub mod failsafe;
+pub mod gondola;
 pub mod limits;
 pub mod modes;
 pub mod params;
@@ -1239,7 +1243,7 @@ impl Vehicle {
     }
 
     /// Refuses (with a STATUSTEXT) a target the validator does not allow.
-    pub(super) fn checked_target(&mut self, what: &str, ned_m: [f64; 3]) -> bool {
+    pub(crate) fn checked_target(&mut self, what: &str, ned_m: [f64; 3]) -> bool {
         match self.target_check().position(ned_m) {
             Ok(()) => true,
             Err(e) => {

@@ -19,7 +19,8 @@ use super::limits::FlightLimits;
 pub struct Settings {
     /// Gains, limits, guidance.
     pub autopilot: AutopilotConfig,
-    /// Failsafes.
+    /// What to do, and after how long, when localization, the gondola, the ground station or
+    /// the battery is lost.
     pub failsafe: FailsafeConfig,
     /// Limits on targets (height, wall margin, speed).
     pub limits: FlightLimits,
@@ -208,7 +209,7 @@ pub enum ParamError {
     /// Wrong wire type.
     #[error("parameter {name} is {expected:?}, got {got:?}")]
     WrongType {
-        /// Parameter.
+        /// The parameter's name (16 characters at most, as PARAM_SET carries it).
         name: &'static str,
         /// Its type.
         expected: ParamKind,
@@ -218,13 +219,13 @@ pub enum ParamError {
     /// Outside its range.
     #[error("parameter {name} = {value} is outside [{min}, {max}]")]
     OutOfRange {
-        /// Parameter.
+        /// The parameter's name.
         name: &'static str,
-        /// Value sent.
+        /// Value sent, in the parameter's unit.
         value: f64,
-        /// Minimum.
+        /// Smallest value accepted, in the parameter's unit.
         min: f64,
-        /// Maximum.
+        /// Largest value accepted, in the parameter's unit.
         max: f64,
     },
 }

@@ -7,10 +7,10 @@ mod support;
 use std::time::Duration;
 use support::{GCS, command, drain, ready_input};
 
-use link::vehicle::params::Settings;
-use link::vehicle::{PersistRequest, Vehicle, VehicleConfig, VehicleEvent};
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem, StoredPlan};
+use vehicle::params::Settings;
+use vehicle::{PersistRequest, Vehicle, VehicleConfig, VehicleEvent};
 
 fn vehicle() -> Vehicle {
     let mut v = Vehicle::new(VehicleConfig::default(), Settings::default());
@@ -187,7 +187,7 @@ fn mission_ack_waits_for_the_disk_and_a_failed_write_keeps_the_stored_plan() {
 #[test]
 fn parameter_list_requests_restart_one_paced_stream() {
     let mut v = vehicle();
-    let n = usize::from(link::vehicle::params::count());
+    let n = usize::from(vehicle::params::count());
     // 2,000 requests in one burst (one 56 kB datagram's worth).
     for _ in 0..2000 {
         v.handle_message(
@@ -208,7 +208,7 @@ fn parameter_list_requests_restart_one_paced_stream() {
         sent += k;
     }
     assert_eq!(sent, n, "the list once, not 2,000 times");
-    assert!(most_per_call <= link::vehicle::PARAM_STREAM_BURST);
+    assert!(most_per_call <= vehicle::PARAM_STREAM_BURST);
 }
 
 #[test]

@@ -6,10 +6,10 @@ mod support;
 use std::time::Duration;
 use support::{GCS, command, drain, ready_input};
 
-use link::vehicle::params::Settings;
-use link::vehicle::{StepInput, Vehicle, VehicleConfig};
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem, StoredPlan};
+use vehicle::params::Settings;
+use vehicle::{StepInput, Vehicle, VehicleConfig};
 
 #[test]
 fn timesync_is_answered_with_our_clock_and_the_echo() {

@@ -139,7 +139,7 @@ pub enum ModelFileProblem {
         h: usize,
         /// Width from the metadata.
         w: usize,
-        /// Why.
+        /// What does not fit.
         reason: String,
     },
 }

@@ -55,15 +55,15 @@ impl Prediction {
 /// Summary statistics of a set of absolute errors.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct ErrorStats {
-    /// Mean.
+    /// Arithmetic mean, in the unit of the figure (cm or degrees).
     pub mean: f32,
     /// Standard deviation (population, as numpy's default).
     pub std: f32,
-    /// Median.
+    /// Median (50th percentile).
     pub median: f32,
     /// 95th percentile (linear interpolation, as numpy's default).
     pub p95: f32,
-    /// Maximum.
+    /// Largest value.
     pub max: f32,
 }
 
@@ -113,7 +113,7 @@ impl ErrorStats {
 pub struct SessionReport {
     /// Session name.
     pub session: String,
-    /// Samples.
+    /// Images of this session evaluated.
     pub n: usize,
     /// 2-D position error, centimetres.
     pub pos_cm: ErrorStats,

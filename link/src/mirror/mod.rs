@@ -210,7 +210,7 @@ impl Mirror {
         self.system_id
     }
 
-    /// Counters.
+    /// Samples published and dropped, and commands received, since the mirror started.
     pub fn stats(&self) -> MirrorStats {
         self.shared.stats()
     }

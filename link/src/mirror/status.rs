@@ -4,7 +4,7 @@
 use mavlink::dialects::common::{MavMessage, MavModeFlag, MavSysStatusSensor};
 use serde::{Deserialize, Serialize};
 
-use crate::vehicle::modes::{ModeRequest, from_custom_mode};
+use vehicle::modes::{ModeRequest, from_custom_mode};
 
 /// `blimp/{sysid}/pose`: the vehicle's pose estimate, in the room frame (local NED, metres,
 /// radians), published once per LOCAL_POSITION_NED.
@@ -85,7 +85,7 @@ pub struct VehicleStatus {
     pub system_status: Option<String>,
     /// Mission progress.
     pub mission: Option<MissionProgress>,
-    /// Battery.
+    /// Battery voltage and charge, from the gondola (none before its first report).
     pub battery: Option<BatteryStatus>,
     /// Localization health.
     pub localization: Option<LocalizationHealth>,
@@ -226,8 +226,8 @@ pub fn mode_name(custom_mode: u32) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::vehicle::modes::VehicleMode;
     use mavlink::dialects::common::*;
+    use vehicle::modes::VehicleMode;
 
     #[test]
     fn heartbeat_gives_mode_and_armed() {

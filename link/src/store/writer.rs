@@ -18,7 +18,7 @@
 //! use std::time::Duration;
 //! use link::store::StateDir;
 //! use link::store::writer::StateWriter;
-//! use link::vehicle::PersistRequest;
+//! use vehicle::PersistRequest;
 //!
 //! let dir = tempfile::tempdir()?;
 //! let store = StateDir::open(dir.path())?;
@@ -43,7 +43,7 @@ use std::time::{Duration, Instant};
 use missions::MissionType;
 
 use super::StateDir;
-use crate::vehicle::PersistRequest;
+use vehicle::PersistRequest;
 
 /// Requests the channel to the writer thread holds; more wait on the control thread,
 /// coalesced per file.

@@ -126,7 +126,7 @@ impl Glitch {
 pub struct SplitMix(u64);
 
 impl SplitMix {
-    /// Seeded.
+    /// A generator whose whole sequence is fixed by `seed`.
     pub fn new(seed: u64) -> Self {
         Self(seed)
     }

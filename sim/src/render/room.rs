@@ -246,7 +246,7 @@ pub enum RoomError {
     Invalid {
         /// Which field or element.
         what: String,
-        /// Why.
+        /// What is wrong with it.
         why: &'static str,
     },
 }

@@ -1,9 +1,9 @@
 //! What the vehicle tests share: a ground station's header, a ready vehicle's input, draining
 //! the outbox, a COMMAND_LONG.
 
-use link::vehicle::{StepInput, Vehicle};
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
+use vehicle::{StepInput, Vehicle};
 
 /// The ground station's header (sysid 255, compid 190).
 pub const GCS: MavHeader = MavHeader {

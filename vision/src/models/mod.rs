@@ -107,7 +107,8 @@ pub struct ModelSpec {
     pub architecture: Architecture,
     /// Input normalisation.
     pub normalisation: Normalisation,
-    /// Provenance.
+    /// Where the weights came from (dataset, room, recipe, training time), for the model file's
+    /// metadata.
     pub provenance: Provenance,
 }
 
