@@ -7,7 +7,7 @@
 #   bash fuzz/run.sh [SECONDS] [TARGET...]
 #
 # FUZZ_HEAVY=1 also builds and runs model_metadata and config_file (they pull Candle and the
-# whole root package, a much longer build). FUZZ_SANITIZER=address builds with ASan (default:
+# runtime crate, a much longer build). FUZZ_SANITIZER=address builds with ASan (default:
 # none; the code is safe Rust, the targets check panics and invariants).
 set -euo pipefail
 cd "$(dirname "$0")"

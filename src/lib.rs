@@ -1,18 +1,5 @@
-//! The blimp bridge's library: the running system (configuration, the bridge between the
-//! vehicle and its links, the lock-step SITL and the wall-clock fly loop, camera sources, the
-//! CNN localizer, motion-capture pairing, the paper's experiment, its report and plots) and the
-//! subcommands of the `blimp` binary (`cmd`, one file each), which is a thin parser over them.
+//! The `blimp` binary's subcommands (`cmd`, one file each, named after the subcommand), as a
+//! library so that the integration tests can call them; `main.rs` parses the command line and
+//! dispatches here. The running system they start is the `runtime` crate.
 
-pub mod bridge;
-pub mod camera;
 pub mod cmd;
-pub mod cnn;
-pub mod config;
-pub mod emulator;
-pub mod experiment;
-pub mod fly;
-pub mod localization;
-pub mod mocap;
-pub mod plot;
-pub mod report;
-pub mod sitl;

@@ -6,8 +6,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use blimp::cmd;
-use blimp::config::Config;
 use clap::{Parser, Subcommand};
+use runtime::config::Config;
 
 #[derive(Parser)]
 #[command(

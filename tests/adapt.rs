@@ -54,7 +54,7 @@ fn adapt(minutes: &str, data: &Path, out: &Path) -> std::process::Output {
 
 /// Mean 2-D test error of a model on a dataset's test split, cm.
 fn test_error_cm(model: &Path, data: &Path) -> f32 {
-    let net = blimp::cnn::load_model(model).expect("model");
+    let net = runtime::cnn::load_model(model).expect("model");
     let test = blimp::cmd::train::SplitSamples::load(data, "test").expect("test split");
     vision::evaluate(&net, &test, 16, false)
         .expect("evaluate")
@@ -71,7 +71,7 @@ fn adapting_to_a_new_room_learns_it_within_the_budget() {
     let out = blimp()
         .args(["adapt", "--minutes", "1", "--seed", "2"])
         .arg("--init")
-        .arg(blimp::cnn::default_model_path())
+        .arg(runtime::cnn::default_model_path())
         .arg("--data")
         .arg(&data)
         .arg("--out")
@@ -96,7 +96,7 @@ fn adapting_to_a_new_room_learns_it_within_the_budget() {
     ] {
         assert!(dir.path().join(f).exists(), "{f} written");
     }
-    let before = test_error_cm(&blimp::cnn::default_model_path(), &data);
+    let before = test_error_cm(&runtime::cnn::default_model_path(), &data);
     let after = test_error_cm(&model, &data);
     eprintln!("test error: shipped {before:.1} cm, adapted {after:.1} cm");
     assert!(

@@ -5,16 +5,16 @@
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
-use blimp::config::Config;
-use blimp::experiment::{self, ExperimentOptions, paper_mission};
-use blimp::sitl::SitlOptions;
+use runtime::config::Config;
+use runtime::experiment::{self, ExperimentOptions, paper_mission};
+use runtime::sitl::SitlOptions;
 
 fn options(seed: u64, laps: u32, out: &std::path::Path) -> ExperimentOptions {
     ExperimentOptions {
         sitl: SitlOptions::offline(
             Config::default(),
             seed,
-            blimp::localization::LocalizationMode::Truth,
+            runtime::localization::LocalizationMode::Truth,
         ),
         laps,
         out_dir: out.to_path_buf(),
@@ -87,7 +87,7 @@ fn the_cnn_localized_blimp_completes_the_square() {
     let dir = tempfile::tempdir().expect("tempdir");
     let stop = Arc::new(AtomicBool::new(false));
     let mut opts = options(11, 1, dir.path());
-    opts.sitl.localization = blimp::localization::LocalizationMode::Cnn;
+    opts.sitl.localization = runtime::localization::LocalizationMode::Cnn;
     let report = experiment::run(&opts, &stop).expect("run");
     assert!(report.success, "{:?}", report.failure);
     assert_eq!(report.localization, "cnn");

@@ -5,12 +5,12 @@
 
 mod common;
 
-use blimp::config::Config;
-use blimp::localization::LocalizationMode;
-use blimp::sitl::{Faults, Sitl, SitlOptions};
 use common::{command, send};
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem};
+use runtime::config::Config;
+use runtime::localization::LocalizationMode;
+use runtime::sitl::{Faults, Sitl, SitlOptions};
 use vehicle::VehicleEvent;
 
 fn sitl(config: Config, plan: Option<missions::plan::PlanFile>) -> Sitl {
@@ -34,7 +34,7 @@ fn gcs_heartbeat() -> MavMessage {
 
 /// Runs `seconds` of simulated time; `each` runs before every tick.
 fn run(s: &mut Sitl, seconds: f64, mut each: impl FnMut(&mut Sitl)) {
-    let ticks = (seconds * blimp::sitl::CONTROL_RATE_HZ).round() as usize;
+    let ticks = (seconds * runtime::sitl::CONTROL_RATE_HZ).round() as usize;
     for _ in 0..ticks {
         each(s);
         s.tick();

@@ -9,11 +9,11 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use blimp::bridge::BridgeOptions;
-use blimp::fly::{FlyOptions, FlyReport};
 use link::frame::{FrameDecoder, encode};
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
+use runtime::bridge::BridgeOptions;
+use runtime::fly::{FlyOptions, FlyReport};
 use sim::render::{CameraModel, Pose, Room, SceneVariation, render};
 
 const GCS: MavHeader = MavHeader {
@@ -96,7 +96,7 @@ impl PtyGondola {
             let file = std::fs::File::from(pty.master);
             let s = stop.clone();
             let handle = std::thread::spawn(move || {
-                blimp::emulator::run_stream(
+                runtime::emulator::run_stream(
                     file,
                     sim::SimConfig::default(),
                     3,
@@ -139,11 +139,11 @@ fn options(
     FlyOptions {
         bridge: BridgeOptions {
             mavlink: vec![format!("udpin:127.0.0.1:{gcs_port}").parse().expect("gcs")],
-            ..BridgeOptions::new(blimp::config::Config::default())
+            ..BridgeOptions::new(runtime::config::Config::default())
         },
         gondola: gondola.spec.clone(),
         camera: format!("dir:{}", camera.display()).parse().expect("camera"),
-        model: blimp::cnn::default_model_path(),
+        model: runtime::cnn::default_model_path(),
         truth: truth_port.map(|p| format!("udpin:127.0.0.1:{p}").parse().expect("truth")),
         camera_timeout_s: 1.0,
         truth_tolerance_s: 0.1,
@@ -154,7 +154,7 @@ fn options(
 }
 
 fn fly_in_background(opts: FlyOptions) -> std::thread::JoinHandle<anyhow::Result<FlyReport>> {
-    std::thread::spawn(move || blimp::fly::run(&opts, &Arc::new(AtomicBool::new(false))))
+    std::thread::spawn(move || runtime::fly::run(&opts, &Arc::new(AtomicBool::new(false))))
 }
 
 /// What the ground station heard.

@@ -53,7 +53,7 @@ fn emulator_over_udp_climbs_on_command_and_reports_at_its_rates() {
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
     let emu = std::thread::spawn(move || {
-        blimp::emulator::run_on(
+        runtime::emulator::run_on(
             gondola_end,
             sim::SimConfig::default(),
             5,
@@ -115,7 +115,7 @@ fn emulator_over_a_serial_pty_stops_motors_without_commands() {
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
     let emu = std::thread::spawn(move || {
-        blimp::emulator::run_on(
+        runtime::emulator::run_on(
             gondola_end,
             sim::SimConfig::default(),
             9,
@@ -197,7 +197,7 @@ fn climb_against_signed_emulator(
     let s = stop.clone();
     let emulator_key = key.clone();
     let emu = std::thread::spawn(move || {
-        blimp::emulator::run_on(
+        runtime::emulator::run_on(
             gondola_end,
             sim::SimConfig::default(),
             5,

@@ -6,13 +6,13 @@
 
 mod common;
 
-use blimp::config::Config;
-use blimp::experiment::{self, ExperimentOptions};
-use blimp::localization::LocalizationMode;
-use blimp::sitl::{Sitl, SitlOptions};
 use common::{command, send};
 use mavlink::dialects::common::*;
 use missions::{MissionType, RawItem, StoredPlan};
+use runtime::config::Config;
+use runtime::experiment::{self, ExperimentOptions};
+use runtime::localization::LocalizationMode;
+use runtime::sitl::{Sitl, SitlOptions};
 use vehicle::VehicleEvent;
 
 fn still_air() -> Config {
@@ -59,7 +59,7 @@ fn setpoint(ned_m: [f32; 3], yaw_rad: Option<f32>) -> MavMessage {
 
 /// Runs `seconds` of simulated time; `each` runs before every tick.
 fn run(s: &mut Sitl, seconds: f64, mut each: impl FnMut(&mut Sitl)) {
-    let ticks = (seconds * blimp::sitl::CONTROL_RATE_HZ).round() as usize;
+    let ticks = (seconds * runtime::sitl::CONTROL_RATE_HZ).round() as usize;
     for _ in 0..ticks {
         each(s);
         s.tick();
@@ -323,7 +323,7 @@ fn square(
     seed: u64,
     localization: LocalizationMode,
     config: Config,
-) -> blimp::report::FlightReport {
+) -> runtime::report::FlightReport {
     let dir = tempfile::tempdir().expect("tempdir");
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let opts = ExperimentOptions {

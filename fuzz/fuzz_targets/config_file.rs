@@ -1,4 +1,4 @@
-//! The configuration file: arbitrary text through `blimp::config::Config::load` (TOML parse +
+//! The configuration file: arbitrary text through `runtime::config::Config::load` (TOML parse +
 //! validation; it takes a path, so the bytes go to a temporary file). Never panics; a loaded
 //! configuration validates again. Built only with `--features heavy` (the root package).
 
@@ -15,7 +15,7 @@ fuzz_target!(|data: &[u8]| {
     if file.write_all(data).is_err() || file.flush().is_err() {
         return;
     }
-    if let Ok(config) = blimp::config::Config::load(Some(file.path())) {
+    if let Ok(config) = runtime::config::Config::load(Some(file.path())) {
         config
             .validate()
             .expect("a loaded configuration validates again");

@@ -124,13 +124,15 @@ impl Schedule {
     }
 }
 
-/// The emulated gondola microcontroller with its plant, laser and battery.
+/// The whole simulated blimp as the base station sees it: the emulated gondola microcontroller
+/// with the plant, laser and battery behind it.
 ///
-/// Drive it like the real one: feed received messages to [`Gondola::handle_message`], advance
-/// time with [`Gondola::step`], send what [`Gondola::poll_transmit`] returns. Telemetry is
+/// Drive it like the real gondola: feed received messages to
+/// [`SimulatedBlimp::handle_message`], advance time with [`SimulatedBlimp::step`], send what
+/// [`SimulatedBlimp::poll_transmit`] returns. Telemetry is
 /// sampled at the physics step at which it falls due, so a large `dt` loses nothing.
 #[derive(Clone, Debug)]
-pub struct Gondola {
+pub struct SimulatedBlimp {
     config: GondolaConfig,
     plant: Plant,
     laser: Laser,
@@ -146,7 +148,7 @@ pub struct Gondola {
     valid_ranges_since_status: u32,
 }
 
-impl Gondola {
+impl SimulatedBlimp {
     /// A gondola booting at sim time 0 with the blimp at `initial`. `seed` seeds the air
     /// currents and the laser (independent streams).
     pub fn new(config: SimConfig, seed: u64, initial: BlimpState) -> Self {
@@ -182,7 +184,7 @@ impl Gondola {
         }
     }
 
-    /// Handles one message received from the base station at the gondola's time [`Gondola::now`].
+    /// Handles one message received from the base station at the gondola's time [`SimulatedBlimp::now`].
     pub fn handle_message(&mut self, header: &MavHeader, msg: &MavMessage) {
         let _ = header; // The gondola obeys any sender, as the real firmware does.
         let MavMessage::SET_ACTUATOR_CONTROL_TARGET(cmd) = msg else {
@@ -212,7 +214,7 @@ impl Gondola {
 
     /// Advances the simulation by `dt`: whole [`PHYSICS_STEP`]s, the rest carried to the next
     /// call. Motors, battery and failsafe are updated every physics step; telemetry falling due
-    /// is queued for [`Gondola::poll_transmit`].
+    /// is queued for [`SimulatedBlimp::poll_transmit`].
     pub fn step(&mut self, dt: Duration) {
         let mut left = self.remainder + dt;
         let h = PHYSICS_STEP.as_secs_f64();
@@ -520,7 +522,7 @@ mod tests {
         }
     }
 
-    fn drain(g: &mut Gondola) -> Vec<(MavHeader, MavMessage)> {
+    fn drain(g: &mut SimulatedBlimp) -> Vec<(MavHeader, MavMessage)> {
         std::iter::from_fn(|| g.poll_transmit()).collect()
     }
 
@@ -530,7 +532,7 @@ mod tests {
         let mut config = SimConfig::default();
         config.plant.net_weight_n = 0.0;
         config.wind.enabled = false;
-        let mut g = Gondola::new(config, 1, hovering());
+        let mut g = SimulatedBlimp::new(config, 1, hovering());
         let mut sent = Vec::new();
         // 10 s of sim time in uneven slices, as a driver loop would.
         let mut t = Duration::ZERO;
@@ -611,7 +613,7 @@ mod tests {
     fn imu_can_be_switched_off() {
         let mut config = SimConfig::default();
         config.gondola.imu_enabled = false;
-        let mut g = Gondola::new(config, 1, hovering());
+        let mut g = SimulatedBlimp::new(config, 1, hovering());
         g.step(Duration::from_secs(2));
         assert!(
             drain(&mut g)
@@ -622,7 +624,7 @@ mod tests {
 
     #[test]
     fn failsafe_stops_motors_half_a_second_after_the_last_command() {
-        let mut g = Gondola::new(SimConfig::default(), 1, hovering());
+        let mut g = SimulatedBlimp::new(SimConfig::default(), 1, hovering());
         assert_eq!(g.controls(), [0.0; 4]);
         g.handle_message(&base(), &command([0.5, 0.5, 0.2, 0.2]));
         assert_eq!(g.controls(), [0.5, 0.5, 0.2, 0.2]);
@@ -646,7 +648,7 @@ mod tests {
 
     #[test]
     fn invalid_commands_are_ignored_and_out_of_range_clamped() {
-        let mut g = Gondola::new(SimConfig::default(), 1, hovering());
+        let mut g = SimulatedBlimp::new(SimConfig::default(), 1, hovering());
         g.handle_message(&base(), &command([2.0, -3.0, 0.5, -0.5]));
         assert_eq!(g.controls(), [1.0, -1.0, 0.5, -0.5]);
         g.step(Duration::from_millis(400));
@@ -686,8 +688,8 @@ mod tests {
 
     #[test]
     fn battery_drains_faster_with_motors_on() {
-        let mut idle = Gondola::new(SimConfig::default(), 1, hovering());
-        let mut busy = Gondola::new(SimConfig::default(), 1, hovering());
+        let mut idle = SimulatedBlimp::new(SimConfig::default(), 1, hovering());
+        let mut busy = SimulatedBlimp::new(SimConfig::default(), 1, hovering());
         for _ in 0..600 {
             idle.step(Duration::from_millis(100));
             busy.handle_message(&base(), &command([1.0, 1.0, 1.0, 1.0]));
@@ -714,7 +716,7 @@ mod tests {
 
     #[test]
     fn outbox_is_bounded() {
-        let mut g = Gondola::new(SimConfig::default(), 1, hovering());
+        let mut g = SimulatedBlimp::new(SimConfig::default(), 1, hovering());
         g.step(Duration::from_secs(30));
         assert_eq!(drain(&mut g).len(), OUTBOX_CAPACITY);
         assert!(g.counters().messages_dropped > 0);
@@ -723,7 +725,7 @@ mod tests {
     #[test]
     fn same_seed_same_telemetry() {
         let run = |seed| {
-            let mut g = Gondola::new(SimConfig::default(), seed, hovering());
+            let mut g = SimulatedBlimp::new(SimConfig::default(), seed, hovering());
             let mut out = Vec::new();
             for k in 0..200 {
                 let u = (k % 9) as f32 / 9.0;

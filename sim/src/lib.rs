@@ -7,9 +7,10 @@
 //!   floor and ceiling, and seeded air currents ([`PlantConfig`], [`WindConfig`]).
 //! - [`Laser`]: the downward time-of-flight range finder ([`LaserConfig`]).
 //! - [`Battery`]: a 1S LiPo ([`BatteryConfig`]).
-//! - [`Gondola`]: the microcontroller: `SET_ACTUATOR_CONTROL_TARGET` in; `HEARTBEAT`,
-//!   `DISTANCE_SENSOR`, `SYS_STATUS`, `BATTERY_STATUS`, `SCALED_IMU` out; motors off after
-//!   0.5 s without a command ([`GondolaConfig`]).
+//! - [`SimulatedBlimp`]: all of it behind the emulated gondola microcontroller:
+//!   `SET_ACTUATOR_CONTROL_TARGET` in; `HEARTBEAT`, `DISTANCE_SENSOR`, `SYS_STATUS`,
+//!   `BATTERY_STATUS`, `SCALED_IMU` out; motors off after 0.5 s without a command
+//!   ([`GondolaConfig`]).
 //!
 //! Frames: the room's local NED frame, origin on the floor at the centre of the flight area,
 //! z down, height `-z`; yaw 0 along +x, positive clockwise seen from above, in (-pi, pi].
@@ -21,9 +22,9 @@
 //! ```
 //! use std::time::Duration;
 //! use mavlink::dialects::common::{MavMessage, SET_ACTUATOR_CONTROL_TARGET_DATA};
-//! use sim::{BlimpState, Gondola, SimConfig};
+//! use sim::{BlimpState, SimConfig, SimulatedBlimp};
 //!
-//! let mut gondola = Gondola::new(SimConfig::default(), 42, BlimpState::on_floor(0.0, 0.0, 0.0));
+//! let mut gondola = SimulatedBlimp::new(SimConfig::default(), 42, BlimpState::on_floor(0.0, 0.0, 0.0));
 //! let mut controls = [0.0; 8];
 //! controls[2] = 1.0; // both vertical motors full up
 //! controls[3] = 1.0;
@@ -54,6 +55,6 @@ pub mod render;
 
 pub use battery::{Battery, BatteryConfig};
 pub use config::{ConfigError, SimConfig};
-pub use gondola::{Gondola, GondolaConfig, GondolaCounters, OUTBOX_CAPACITY};
+pub use gondola::{GondolaConfig, GondolaCounters, OUTBOX_CAPACITY, SimulatedBlimp};
 pub use laser::{Laser, LaserConfig, LaserSample};
 pub use plant::{BlimpState, PHYSICS_STEP, Plant, PlantConfig, WindConfig};

@@ -30,8 +30,8 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
     let model = args
         .model
         .clone()
-        .unwrap_or_else(crate::cnn::default_model_path);
-    let net = crate::cnn::load_model(&model)?;
+        .unwrap_or_else(runtime::cnn::default_model_path);
+    let net = runtime::cnn::load_model(&model)?;
     let ds = dataset::load(&args.data)
         .with_context(|| format!("loading dataset {}", args.data.display()))?;
     let sp = ds.split("test").context("dataset has no test split")?;

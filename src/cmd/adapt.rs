@@ -65,11 +65,11 @@ pub struct AdaptArgs {
 /// The starting point when `--init` is not given: the room-agnostic model if it ships, else
 /// the default room's.
 pub fn default_init() -> PathBuf {
-    let agnostic = crate::cnn::default_model_path().with_file_name("agnostic.safetensors");
+    let agnostic = runtime::cnn::default_model_path().with_file_name("agnostic.safetensors");
     if agnostic.exists() {
         agnostic
     } else {
-        crate::cnn::default_model_path()
+        runtime::cnn::default_model_path()
     }
 }
 
@@ -269,7 +269,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     let deadline = started + budget;
     let device = parse_device(&args.device)?;
     let init = args.init.clone().unwrap_or_else(default_init);
-    let start = crate::cnn::load_model(&init)?;
+    let start = runtime::cnn::load_model(&init)?;
     let spec = start.spec().clone();
     let [h, w] = start.input_hw();
     eprintln!(
@@ -374,7 +374,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     let (train_set, val_set) = (InMemorySamples(train), InMemorySamples(val));
     let report = vision::train(config, &train_set, &val_set, &args.out, hooks)?;
 
-    let net = crate::cnn::load_model(&args.out)?;
+    let net = runtime::cnn::load_model(&args.out)?;
     let mut table = vec![
         "| set | images | x (cm) | y (cm) | 2D (cm) (std) | heading (deg) (std) |".to_string(),
         "|---|---|---|---|---|---|".to_string(),

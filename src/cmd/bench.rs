@@ -24,9 +24,9 @@ use mavlink::dialects::common::MavMessage;
 use vehicle::params::Settings;
 use vehicle::{StepInput, Vehicle, VehicleConfig};
 
-use crate::config::Config;
-use crate::experiment::{ExperimentOptions, square_corners};
-use crate::sitl::{SitlOptions, Speed};
+use runtime::config::Config;
+use runtime::experiment::{ExperimentOptions, square_corners};
+use runtime::sitl::{SitlOptions, Speed};
 
 pub mod robustness;
 
@@ -109,7 +109,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         for i in 0..runs {
             factors.push(sim_speed(
                 i as u64 + 1,
-                crate::localization::LocalizationMode::Truth,
+                runtime::localization::LocalizationMode::Truth,
             )?);
         }
         let (lo, hi) = (
@@ -138,7 +138,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     if all || args.which == Which::Render {
         for threads in [1, 2] {
             let mut rates: Vec<f64> = (0..runs)
-                .map(|_| crate::camera::render_throughput(224, 224, 200, threads).images_per_s)
+                .map(|_| runtime::camera::render_throughput(224, 224, 200, threads).images_per_s)
                 .collect();
             println!(
                 "renderer 224x224 with wireless-camera effects, {threads} thread(s): median {:.0} images/s over {runs} runs of 200",
@@ -147,7 +147,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         }
     }
     if all || args.which == Which::Cnn {
-        let net = crate::cnn::load_model(&crate::cnn::default_model_path())?;
+        let net = runtime::cnn::load_model(&runtime::cnn::default_model_path())?;
         let [h, w] = net.input_hw();
         let mut ms = Vec::new();
         for _ in 0..runs {
@@ -178,7 +178,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         for i in 0..runs.min(3) {
             factors.push(sim_speed(
                 i as u64 + 1,
-                crate::localization::LocalizationMode::Cnn,
+                runtime::localization::LocalizationMode::Cnn,
             )?);
         }
         println!(
@@ -308,7 +308,7 @@ pub fn control_step_ns(n: usize) -> f64 {
 /// Simulated seconds per wall second for one lap of the experiment.
 pub fn sim_speed(
     seed: u64,
-    localization: crate::localization::LocalizationMode,
+    localization: runtime::localization::LocalizationMode,
 ) -> anyhow::Result<f64> {
     let dir = std::env::temp_dir().join(format!("blimp-bench-{}", std::process::id()));
     let opts = ExperimentOptions {
@@ -320,7 +320,7 @@ pub fn sim_speed(
     };
     let stop = Arc::new(AtomicBool::new(false));
     let start = Instant::now();
-    let report = crate::experiment::run(&opts, &stop)?;
+    let report = runtime::experiment::run(&opts, &stop)?;
     let wall = start.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(&dir);
     anyhow::ensure!(
@@ -335,10 +335,10 @@ pub fn sim_speed(
 
 /// `blimp fly` for `seconds` with a 30 Hz replay of frames rendered at the shipped model's size
 /// from poses spread over the flight area, and the gondola emulator on loopback UDP.
-pub fn fly_pipeline(seconds: f64, seed: u64) -> anyhow::Result<crate::fly::FlyReport> {
+pub fn fly_pipeline(seconds: f64, seed: u64) -> anyhow::Result<runtime::fly::FlyReport> {
     use sim::render::{CameraModel, Pose, Room, SceneVariation, render};
-    let model = crate::cnn::default_model_path();
-    let [h, w] = crate::cnn::load_model(&model)?.input_hw();
+    let model = runtime::cnn::default_model_path();
+    let [h, w] = runtime::cnn::load_model(&model)?.input_hw();
     let dir = std::env::temp_dir().join(format!("blimp-bench-fly-{}", std::process::id()));
     let frames = dir.join("frames");
     std::fs::create_dir_all(&frames).with_context(|| format!("creating {}", frames.display()))?;
@@ -367,7 +367,7 @@ pub fn fly_pipeline(seconds: f64, seed: u64) -> anyhow::Result<crate::fly::FlyRe
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
     let emulator = std::thread::spawn(move || {
-        crate::emulator::run_on(
+        runtime::emulator::run_on(
             emulator_end,
             sim::SimConfig::default(),
             seed,
@@ -376,8 +376,8 @@ pub fn fly_pipeline(seconds: f64, seed: u64) -> anyhow::Result<crate::fly::FlyRe
             None,
         )
     });
-    let opts = crate::fly::FlyOptions {
-        bridge: crate::bridge::BridgeOptions::new(Config::default()),
+    let opts = runtime::fly::FlyOptions {
+        bridge: runtime::bridge::BridgeOptions::new(Config::default()),
         gondola: format!("udpout:{addr}")
             .parse()
             .map_err(anyhow::Error::msg)?,
@@ -392,7 +392,7 @@ pub fn fly_pipeline(seconds: f64, seed: u64) -> anyhow::Result<crate::fly::FlyRe
         out_dir: dir.join("report"),
         progress: false,
     };
-    let report = crate::fly::run(&opts, &Arc::new(AtomicBool::new(false)));
+    let report = runtime::fly::run(&opts, &Arc::new(AtomicBool::new(false)));
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let emulated = emulator.join();
     let _ = std::fs::remove_dir_all(&dir);
@@ -467,7 +467,7 @@ fn truth_serve(
         ..SitlOptions::offline(
             Config::default(),
             seed,
-            crate::localization::LocalizationMode::Truth,
+            runtime::localization::LocalizationMode::Truth,
         )
     })
 }
@@ -484,13 +484,13 @@ fn serve_in_thread() -> anyhow::Result<(
     let s = stop.clone();
     let handle = std::thread::spawn(move || -> anyhow::Result<()> {
         let opts = truth_serve(1, Speed::Factor(1.0), true, None)?;
-        let mut sitl = crate::sitl::Sitl::new(&opts)?;
+        let mut sitl = runtime::sitl::Sitl::new(&opts)?;
         let port = sitl.gcs().endpoints()[0]
             .local_addr()
             .map(|a| a.port())
             .unwrap_or(0);
         let _ = tx.send(port);
-        let pacer = crate::sitl::Pacer::new(opts.speed, sitl.now());
+        let pacer = runtime::sitl::Pacer::new(opts.speed, sitl.now());
         while !s.load(std::sync::atomic::Ordering::Relaxed) {
             sitl.tick();
             sitl.events.clear();

@@ -500,7 +500,7 @@ fn coverage_plot(path: &Path, ds: &dataset::Dataset, area: f64) -> anyhow::Resul
             BLACK.stroke_width(2),
         )))
         .context("plot flight area")?;
-    crate::plot::draw_legend(&mut chart)?;
+    runtime::plot::draw_legend(&mut chart)?;
     let fractions: Vec<(String, Vec<(f64, f64)>)> = ds
         .splits
         .iter()
@@ -544,8 +544,8 @@ fn coverage_plot(path: &Path, ds: &dataset::Dataset, area: f64) -> anyhow::Resul
             .label(name.clone())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
-    crate::plot::draw_legend(&mut hist)?;
-    crate::plot::present(&root, path)
+    runtime::plot::draw_legend(&mut hist)?;
+    runtime::plot::present(&root, path)
 }
 
 #[cfg(test)]

@@ -31,9 +31,9 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let model = args
         .model
         .clone()
-        .unwrap_or_else(crate::cnn::default_model_path);
+        .unwrap_or_else(runtime::cnn::default_model_path);
     let device = parse_device(&args.device)?;
-    let net = crate::cnn::load_model_on(&model, &device)?;
+    let net = runtime::cnn::load_model_on(&model, &device)?;
     let samples = SplitSamples::load(&args.data, &args.split)?;
     let mut report = vision::evaluate(&net, &samples, 16, true)?;
     let flagged = glitch_flags(samples.samples());
@@ -67,16 +67,16 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Which samples [`crate::camera::GlitchDetector`] flags, looking at each session's frames in
+/// Which samples [`runtime::camera::GlitchDetector`] flags, looking at each session's frames in
 /// order (as a camera would deliver them).
 fn glitch_flags(samples: &[Sample]) -> Vec<bool> {
-    let mut detector = crate::camera::GlitchDetector::default();
+    let mut detector = runtime::camera::GlitchDetector::default();
     let mut session: Option<&str> = None;
     samples
         .iter()
         .map(|s| {
             if session != Some(s.session.as_str()) {
-                detector = crate::camera::GlitchDetector::default();
+                detector = runtime::camera::GlitchDetector::default();
                 session = Some(s.session.as_str());
             }
             detector.observe(&s.image).is_some()

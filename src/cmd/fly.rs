@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use link::endpoint::EndpointSpec;
 
 use super::{SigningArgs, ZenohArgs, gcs_endpoints, stop_flag};
-use crate::config::Config;
+use runtime::config::Config;
 
 /// `blimp fly` arguments.
 #[derive(clap::Args)]
@@ -18,13 +18,13 @@ pub struct FlyArgs {
     pub gondola: EndpointSpec,
     /// Camera: v4l2:/dev/videoN, dir:PATH (replay a folder in real time) or sim.
     #[arg(long)]
-    pub camera: crate::camera::CameraSpec,
+    pub camera: runtime::camera::CameraSpec,
     /// Model file (default: models/compact.safetensors, shipped).
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// `cnn` (Kalman filter with outlier gating) or `raw` (unfiltered, as in the paper).
     #[arg(long, value_enum, default_value = "cnn")]
-    pub localization: crate::localization::LocalizationMode,
+    pub localization: runtime::localization::LocalizationMode,
     /// GCS endpoint (repeatable; default udpout:127.0.0.1:14550 and udpout:127.0.0.1:14540).
     #[arg(long = "mavlink")]
     pub mavlink: Vec<EndpointSpec>,
@@ -68,13 +68,13 @@ pub fn run(args: FlyArgs, mut config: Config) -> anyhow::Result<ExitCode> {
     config.security = args.signing.apply(config.security)?;
     let stop = stop_flag()?;
     let localization = match args.localization {
-        crate::localization::LocalizationMode::Truth => {
+        runtime::localization::LocalizationMode::Truth => {
             anyhow::bail!("--localization truth exists in simulation only; use cnn or raw")
         }
         l => l,
     };
-    let opts = crate::fly::FlyOptions {
-        bridge: crate::bridge::BridgeOptions {
+    let opts = runtime::fly::FlyOptions {
+        bridge: runtime::bridge::BridgeOptions {
             zenoh: Some(args.zenoh.apply(config.zenoh.clone())),
             config,
             mavlink: gcs_endpoints(args.mavlink)?,
@@ -88,11 +88,11 @@ pub fn run(args: FlyArgs, mut config: Config) -> anyhow::Result<ExitCode> {
                 .map(crate::cmd::mission::load)
                 .transpose()?,
             localization_name: localization.name(),
-            raw_estimator: localization == crate::localization::LocalizationMode::Raw,
+            raw_estimator: localization == runtime::localization::LocalizationMode::Raw,
         },
         gondola: args.gondola,
         camera: args.camera,
-        model: args.model.unwrap_or_else(crate::cnn::default_model_path),
+        model: args.model.unwrap_or_else(runtime::cnn::default_model_path),
         truth: args.truth,
         camera_timeout_s: args.camera_timeout,
         truth_tolerance_s: args.truth_tolerance,
@@ -100,7 +100,7 @@ pub fn run(args: FlyArgs, mut config: Config) -> anyhow::Result<ExitCode> {
         out_dir: args.out.clone(),
         progress: !args.quiet,
     };
-    let report = crate::fly::run(&opts, &stop)?;
+    let report = runtime::fly::run(&opts, &stop)?;
     if !args.quiet {
         println!("\n{}", report.markdown());
         println!("report written to {}", args.out.display());

@@ -1,4 +1,4 @@
-//! `blimp gondola`: the gondola microcontroller emulator (`crate::emulator`) on a serial
+//! `blimp gondola`: the gondola microcontroller emulator (`runtime::emulator`) on a serial
 //! device or UDP, in real time.
 
 use std::path::PathBuf;
@@ -8,7 +8,7 @@ use std::time::Duration;
 use link::endpoint::EndpointSpec;
 
 use super::stop_flag;
-use crate::config::Config;
+use runtime::config::Config;
 
 /// `blimp gondola` arguments.
 #[derive(clap::Args)]
@@ -37,7 +37,7 @@ pub fn run(args: GondolaArgs, mut config: Config) -> anyhow::Result<ExitCode> {
         args.link,
         if key.is_some() { ", signed" } else { "" }
     );
-    crate::emulator::run(
+    runtime::emulator::run(
         &args.link,
         config.sim,
         args.seed,

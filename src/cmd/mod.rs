@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::Context;
 use link::endpoint::EndpointSpec;
 
-use crate::config::SecurityConfig;
+use runtime::config::SecurityConfig;
 
 pub mod ablate;
 pub mod adapt;

@@ -327,14 +327,14 @@ pub fn plot_tracks(path: &Path, views: &BTreeMap<u8, BlimpView>) -> anyhow::Resu
     let tracks = views
         .iter()
         .enumerate()
-        .map(|(i, (id, v))| crate::plot::Track {
+        .map(|(i, (id, v))| runtime::plot::Track {
             label: format!("sysid {id}"),
             colour: Palette99::pick(i).to_rgba(),
             width: 2,
             points: Box::new(v.track.iter().copied()),
         })
         .collect();
-    crate::plot::top_down(
+    runtime::plot::top_down(
         path,
         "Observed tracks (x north up, y east right)",
         extent * 1.05,

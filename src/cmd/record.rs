@@ -3,7 +3,7 @@
 //! VISION_POSITION_ESTIMATE) received on a MAVLink endpoint, interpolated to the frame's
 //! timestamp.
 //!
-//! Clocks and pairing are [`crate::mocap`]'s: a frame is paired when a truth pose was sent at
+//! Clocks and pairing are [`runtime::mocap`]'s: a frame is paired when a truth pose was sent at
 //! most `--tolerance` before it and another at most `--tolerance` after it (linear
 //! interpolation, yaw along the shorter arc); otherwise it is dropped and counted. The frames
 //! are written in the dataset format of the `dataset` crate, one split and one session per
@@ -20,8 +20,8 @@ use anyhow::Context;
 use dataset::{DatasetInfo, ImageFormat, ImageInfo, Sample, SplitWriter};
 use link::endpoint::{Endpoint, EndpointSpec};
 
-use crate::camera::{self, CameraSpec, Frame, unix_now_s};
-use crate::mocap::{Pairing, TruthTrack};
+use runtime::camera::{self, CameraSpec, Frame, unix_now_s};
+use runtime::mocap::{Pairing, TruthTrack};
 
 /// `blimp record` arguments.
 #[derive(Clone, Debug, clap::Args)]

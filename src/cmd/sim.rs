@@ -8,9 +8,9 @@ use std::process::ExitCode;
 use link::endpoint::EndpointSpec;
 
 use super::{SigningArgs, ZenohArgs, gcs_endpoints, stop_flag};
-use crate::config::Config;
-use crate::experiment::{self, ExperimentOptions};
-use crate::sitl::{SitlOptions, Speed};
+use runtime::config::Config;
+use runtime::experiment::{self, ExperimentOptions};
+use runtime::sitl::{SitlOptions, Speed};
 
 /// `blimp sim` arguments.
 #[derive(clap::Args)]
@@ -18,7 +18,7 @@ pub struct SimArgs {
     /// Localization: `cnn` (the shipped CNN on rendered camera frames, filtered), `raw` (the
     /// same CNN unfiltered, as in the paper), `truth` (the true pose plus noise).
     #[arg(long, value_enum, default_value = "cnn")]
-    pub localization: crate::localization::LocalizationMode,
+    pub localization: runtime::localization::LocalizationMode,
     /// Model file for `cnn` and `raw` (default: models/compact.safetensors, shipped).
     #[arg(long)]
     pub model: Option<PathBuf>,

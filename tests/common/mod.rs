@@ -1,9 +1,9 @@
 //! What the SITL integration tests share: a ground station's header and the messages it
 //! hands the vehicle directly (no link in between).
 
-use blimp::sitl::Sitl;
 use mavlink::MavHeader;
 use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage};
+use runtime::sitl::Sitl;
 
 /// The ground station (system 255, component 190).
 pub const GCS: MavHeader = MavHeader {

@@ -15,7 +15,7 @@ use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use rand::{Rng, SeedableRng};
 
-use crate::sitl::{CONTROL_RATE_HZ, Sitl, Speed};
+use runtime::sitl::{CONTROL_RATE_HZ, Sitl, Speed};
 
 /// One attack's figures.
 #[derive(Clone, Debug)]

@@ -112,7 +112,7 @@ pub struct Faults {
 
 /// The wired-up simulation. Drive it with [`Sitl::tick`].
 pub struct Sitl {
-    gondola: sim::Gondola,
+    gondola: sim::SimulatedBlimp,
     pipe_to_gondola: FrameDecoder,
     pipe_to_bridge: FrameDecoder,
     bridge: Bridge,
@@ -143,7 +143,7 @@ impl Sitl {
             raw_estimator: opts.localization == LocalizationMode::Raw,
         })?;
         let (x, y, yaw) = opts.start;
-        let gondola = sim::Gondola::new(
+        let gondola = sim::SimulatedBlimp::new(
             cfg.sim.clone(),
             opts.seed,
             sim::BlimpState::on_floor(x, y, yaw),

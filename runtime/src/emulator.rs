@@ -106,7 +106,8 @@ fn run_loop(
     mut send: impl FnMut(&[u8]),
 ) -> anyhow::Result<()> {
     config.validate().context("simulator configuration")?;
-    let mut gondola = sim::Gondola::new(config, seed, sim::BlimpState::on_floor(0.0, 0.0, 0.0));
+    let mut gondola =
+        sim::SimulatedBlimp::new(config, seed, sim::BlimpState::on_floor(0.0, 0.0, 0.0));
     let mut signing = key.map(|k| Session::new(k, LINK_ID, 0));
     let start = Instant::now();
     let mut frames: Vec<RawFrame> = Vec::new();

@@ -17,9 +17,13 @@ use sim::render::{CameraModel, Effects, Pose, Room, SceneVariation, render_frame
 
 use crate::localization::{LocalizationFix, Localizer};
 
-/// Where the default model lives: committed in the repository, produced by `blimp train`.
+/// Where the default model lives: committed in the repository (`models/`, next to this
+/// crate's folder), produced by `blimp train`.
 pub fn default_model_path() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
+    let crate_dir = Path::new(env!("CARGO_MANIFEST_DIR"));
+    crate_dir
+        .parent()
+        .unwrap_or(crate_dir)
         .join("models")
         .join("compact.safetensors")
 }
