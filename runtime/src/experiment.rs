@@ -10,7 +10,8 @@ use anyhow::Context;
 use missions::{MissionType, RawItem, StoredPlan};
 use vehicle::VehicleEvent;
 
-use crate::report::{FlightLog, FlightReport, Keep, PAPER, lap_times, table_ii};
+use crate::flight_log::{FlightLog, Keep, table_ii};
+use crate::report::{FlightReport, PAPER, lap_times};
 use crate::sitl::{Pacer, Sitl, SitlOptions, Speed};
 
 const NAV_WAYPOINT: u16 = 16;
@@ -97,54 +98,13 @@ pub fn paper_mission(laps: u32, height_m: f64) -> (Vec<RawItem>, Vec<u16>) {
     (items, vec![first, close])
 }
 
-/// How far the flown path strayed from the mission's legs: the true position's horizontal
-/// distance from the nearest edge of the polygon through the waypoints, over the samples
-/// between the arrival at the first corner and the arrival at the last (so takeoff and
-/// landing do not count). Computed over the log's plot samples: every control period while
-/// fewer than [`crate::report::PLOT_SAMPLES`] were recorded (about 11 minutes of flight),
-/// evenly thinned beyond.
-#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
-pub struct CrossTrack {
-    /// Mean distance, m.
-    pub mean_m: f64,
-    /// 95th percentile, m.
-    pub p95_m: f64,
-    /// Largest distance, m.
-    pub max_m: f64,
-    /// Number of control steps the figures are taken over.
-    pub n: usize,
-}
-
-/// The cross-track figure of `log` against the closed polygon through `waypoints_ned_m`, over
-/// the samples with `from_s <= t_s <= to_s`; `None` without waypoints or samples there.
-pub fn cross_track(
-    log: &FlightLog,
-    waypoints_ned_m: &[[f64; 3]],
-    from_s: f64,
-    to_s: f64,
-) -> Option<CrossTrack> {
-    let mut d: Vec<f64> = log
-        .samples
-        .iter()
-        .filter(|s| (from_s..=to_s).contains(&s.t_s))
-        .filter_map(|s| autopilot::distance_to_path_m(s.truth_ned_m, waypoints_ned_m, true))
-        .collect();
-    if d.is_empty() {
-        return None;
-    }
-    d.sort_by(f64::total_cmp);
-    let n = d.len();
-    Some(CrossTrack {
-        mean_m: d.iter().sum::<f64>() / n as f64,
-        p95_m: d[((0.95 * (n - 1) as f64).round() as usize).min(n - 1)],
-        max_m: d[n - 1],
-        n,
-    })
-}
-
 /// The cross-track figure of the paper's square: from the first arrival at the first corner
 /// to the last arrival at the closing corner (`lap_seqs` as from [`paper_mission`]).
-pub fn square_cross_track(log: &FlightLog, lap_seqs: &[u16], height_m: f64) -> Option<CrossTrack> {
+pub fn square_cross_track(
+    log: &FlightLog,
+    lap_seqs: &[u16],
+    height_m: f64,
+) -> Option<crate::report::CrossTrack> {
     let marks: Vec<f64> = log
         .reached
         .iter()
@@ -152,7 +112,7 @@ pub fn square_cross_track(log: &FlightLog, lap_seqs: &[u16], height_m: f64) -> O
         .map(|(t, _)| *t)
         .collect();
     let (first, last) = (marks.first()?, marks.last()?);
-    cross_track(log, &square_corners(height_m), *first, *last)
+    crate::report::cross_track(log, &square_corners(height_m), *first, *last)
 }
 
 /// What to fly.
@@ -433,7 +393,7 @@ pub fn compare(
         "| error (mean ± std) | raw CNN (paper's pipeline) | CNN + filter | paper Table II |\n|---|---|---|---|\n",
     );
     let cm =
-        |st: &crate::report::Stat| format!("{:.1} ± {:.1} cm", st.mean * 100.0, st.std * 100.0);
+        |st: &crate::flight_log::Stat| format!("{:.1} ± {:.1} cm", st.mean * 100.0, st.std * 100.0);
     let (a, b) = (&raw.table_ii, &cnn.table_ii);
     for (name, x, y, paper) in [
         ("x", &a.x_m, &b.x_m, "-"),

@@ -31,9 +31,9 @@ use vehicle::{CameraHealth, VehicleEvent};
 
 use crate::bridge::{Bridge, BridgeOptions, LocalizationInput};
 use crate::camera::{CameraSpec, GlitchStats, unix_now_s};
+use crate::flight_log::{Column, FlightLog, FlightSample, Keep, Stat, TableII};
 use crate::localization::LocalizationFix;
 use crate::mocap::{Pairing, TruthTrack};
-use crate::report::{Column, FlightLog, Keep, Sample, Stat, TableII};
 use crate::sitl::CONTROL_RATE_HZ;
 
 /// The link id of the bridge's signatures on the gondola link (0 on the GCS links).
@@ -220,7 +220,7 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
     let mut frames: Vec<RawFrame> = Vec::new();
     let mut truth = TruthTrack::default();
     // Published estimates waiting for the truth around their time.
-    let mut pending: std::collections::VecDeque<(f64, Sample)> = Default::default();
+    let mut pending: std::collections::VecDeque<(f64, FlightSample)> = Default::default();
     // Paired estimates stream to fly-truth.csv; memory stays bounded however long it flies.
     let truth_csv = opts.out_dir.join("fly-truth.csv");
     let mut log = FlightLog::new(
@@ -373,7 +373,7 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         }
         // Live error against the motion capture.
         if truth_link.is_some() {
-            let sample = Sample {
+            let sample = FlightSample {
                 t_s: now.as_secs_f64(),
                 truth_ned_m: [0.0; 3],
                 truth_yaw_rad: 0.0,
@@ -391,7 +391,7 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
                     Pairing::NoTruth => unpaired += 1,
                     Pairing::Paired(p) => {
                         paired += 1;
-                        log.push(Sample {
+                        log.push(FlightSample {
                             truth_ned_m: p.position_ned_m,
                             truth_yaw_rad: p.yaw_rad,
                             ..s
@@ -439,7 +439,7 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         armed_s: armed_ticks as f64 / CONTROL_RATE_HZ,
         truth_paired: paired,
         truth_unpaired: unpaired,
-        table_ii: (truth_link.is_some()).then(|| crate::report::table_ii(&log)),
+        table_ii: (truth_link.is_some()).then(|| crate::flight_log::table_ii(&log)),
         camera_error,
     };
     log.finish()?;

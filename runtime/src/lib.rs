@@ -10,6 +10,7 @@ pub mod cnn;
 pub mod config;
 pub mod emulator;
 pub mod experiment;
+pub mod flight_log;
 pub mod fly;
 pub mod localization;
 pub mod mocap;

@@ -5,7 +5,7 @@ use std::path::Path;
 use anyhow::Context;
 use plotters::prelude::*;
 
-use crate::report::FlightLog;
+use crate::flight_log::FlightLog;
 
 /// Draws the legend of `chart` (upper right, white box) — every figure's legend style.
 pub fn draw_legend<'a, CT: plotters::coord::CoordTranslate>(

@@ -16,8 +16,8 @@ use vehicle::{CameraHealth, Vehicle, VehicleEvent};
 
 use crate::bridge::{Bridge, BridgeOptions, LocalizationInput};
 use crate::config::Config;
+use crate::flight_log::{FlightLog, FlightSample};
 use crate::localization::{LocalizationMode, Localizer, TruthLocalizer};
-use crate::report::{FlightLog, Sample};
 
 /// Control and pose rate, Hz (the paper's camera rate).
 pub const CONTROL_RATE_HZ: f64 = 30.0;
@@ -257,7 +257,7 @@ impl Sitl {
                 self.gondola.handle_message(&h, &m);
             }
         }
-        self.log.push(Sample {
+        self.log.push(FlightSample {
             t_s: now.as_secs_f64(),
             truth_ned_m: truth.position_ned_m,
             truth_yaw_rad: truth.yaw_rad,
