@@ -105,12 +105,7 @@ pub fn square_cross_track(
     lap_seqs: &[u16],
     height_m: f64,
 ) -> Option<crate::report::CrossTrack> {
-    let marks: Vec<f64> = log
-        .reached
-        .iter()
-        .filter(|(_, s)| lap_seqs.contains(s))
-        .map(|(t, _)| *t)
-        .collect();
+    let marks = log.arrivals_at(lap_seqs);
     let (first, last) = (marks.first()?, marks.last()?);
     crate::report::cross_track(log, &square_corners(height_m), *first, *last)
 }

@@ -86,6 +86,15 @@ impl Default for FlightLog {
 }
 
 impl FlightLog {
+    /// Times (s) of the MISSION_ITEM_REACHED of the items `seqs`, in order of arrival.
+    pub fn arrivals_at(&self, seqs: &[u16]) -> Vec<f64> {
+        self.reached
+            .iter()
+            .filter(|(_, s)| seqs.contains(s))
+            .map(|(t, _)| *t)
+            .collect()
+    }
+
     fn empty(keep: Keep) -> Self {
         Self {
             samples: Vec::new(),

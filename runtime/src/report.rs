@@ -118,13 +118,10 @@ pub fn cross_track(
 /// Lap times from the arrival times at the lap's first waypoint (`lap_seqs`: the sequence
 /// numbers that mark the start/end of a lap).
 pub fn lap_times(log: &FlightLog, lap_seqs: &[u16]) -> Vec<f64> {
-    let marks: Vec<f64> = log
-        .reached
-        .iter()
-        .filter(|(_, s)| lap_seqs.contains(s))
-        .map(|(t, _)| *t)
-        .collect();
-    marks.windows(2).map(|w| w[1] - w[0]).collect()
+    log.arrivals_at(lap_seqs)
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .collect()
 }
 
 impl FlightReport {

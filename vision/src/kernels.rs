@@ -109,15 +109,17 @@ impl Geom {
     /// Output pixels per forward tile: an im2col of about [`TILE_FLOATS`], at least
     /// [`MIN_TILE_PIXELS`] (the whole map where it is smaller).
     fn tile(&self) -> usize {
-        (TILE_FLOATS / self.kkc().max(1))
-            .max(MIN_TILE_PIXELS)
-            .min(self.pixels().max(1))
+        self.tile_of_at_least(MIN_TILE_PIXELS)
     }
     /// Output pixels per backward tile: as [`Geom::tile`], but at least
     /// [`MIN_BWD_TILE_PIXELS`].
     fn bwd_tile(&self) -> usize {
+        self.tile_of_at_least(MIN_BWD_TILE_PIXELS)
+    }
+    /// An im2col of about [`TILE_FLOATS`], at least `min_pixels` rows, at most the whole map.
+    fn tile_of_at_least(&self, min_pixels: usize) -> usize {
         (TILE_FLOATS / self.kkc().max(1))
-            .max(MIN_BWD_TILE_PIXELS)
+            .max(min_pixels)
             .min(self.pixels().max(1))
     }
     /// The padded input is at least as large as the kernel.
