@@ -15,13 +15,14 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 #[cfg(target_os = "linux")]
 mod v4l2;
+mod worker;
 #[cfg(target_os = "linux")]
 pub use v4l2::{V4l2Camera, packed_rgb, yuyv_to_rgb};
+pub use worker::{CameraWorker, WorkerMsg};
 
 use anyhow::Context;
 use sim::render::{
-    CameraModel, Effects, Glitch, Pose, RgbImage, Room, SceneVariation, SplitMix, apply_glitch,
-    draw_glitch, render_with_gain,
+    CameraModel, Effects, Glitch, Pose, RgbImage, Room, SceneVariation, render_frame,
 };
 
 /// Where frames come from, as written on the command line.
@@ -68,6 +69,10 @@ pub struct Frame {
     pub timestamp_s: f64,
     /// The image.
     pub image: RgbImage,
+    /// The glitch the source itself put in the frame: known for the simulator's camera only
+    /// (live and replayed sources: `None`; what is detected in any stream is in
+    /// [`GlitchStats`]).
+    pub known_glitch: Option<Glitch>,
 }
 
 /// Counts of frames and of the glitches seen in them (also the `glitches` object of `blimp
@@ -278,8 +283,10 @@ pub fn unix_now_s() -> f64 {
 /// The pose a [`SimCamera`] renders from, shared with whoever moves the blimp.
 pub type PoseHandle = Arc<Mutex<Pose>>;
 
-/// The simulator's camera: renders the room from the current pose with camera effects,
-/// including frozen frames (the previous image repeated).
+/// The simulator's camera: renders the room from the current pose with the wireless camera's
+/// effects and glitches ([`sim::render::render_frame`]; a frozen frame shows the previous
+/// frame's pose). Frame `k` of a camera with seed `s` is a pure function of `s`, `k`, its pose
+/// and the previous frame's pose, so a seed fixes every image of a lock-step flight.
 pub struct SimCamera {
     room: Room,
     scene: SceneVariation,
@@ -288,7 +295,7 @@ pub struct SimCamera {
     seed: u64,
     pose: PoseHandle,
     index: u64,
-    previous: Option<RgbImage>,
+    previous: Option<Pose>,
     period: Duration,
     start: Option<Instant>,
     detector: GlitchDetector,
@@ -329,40 +336,82 @@ impl SimCamera {
         self.pose.clone()
     }
 
-    /// Renders frame `index` at `pose` (no pacing): a pure function of the camera's settings, the
-    /// frame index, the pose and the previous frame.
+    /// Renders the next frame at `pose` (no pacing), stamped `timestamp_s`: a pure function of
+    /// the camera's settings, the frame index, the pose and the previous frame's pose.
     pub fn render_at(&mut self, timestamp_s: f64, pose: &Pose) -> Frame {
         let seed = self.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ self.index;
         self.index += 1;
-        let mut rng = SplitMix::new(seed);
-        let glitch = draw_glitch(
+        let frame = render_frame(
+            &self.room,
+            &self.scene,
+            pose,
+            &self.camera,
             &self.effects,
-            self.camera.width_px,
-            self.camera.height_px,
-            &mut rng,
+            seed,
+            self.previous.as_ref(),
         );
-        let image = match (glitch, &self.previous) {
-            (Some(Glitch::Frozen), Some(prev)) => prev.clone(),
-            _ => {
-                let jitter = (rng.unit() * 2.0 - 1.0) as f32 * self.effects.exposure_jitter;
-                let mut img = render_with_gain(
-                    &self.room,
-                    &self.scene,
-                    pose,
-                    &self.camera,
-                    self.effects.exposure * (1.0 + jitter),
-                );
-                sim::render::box_blur(&mut img, self.effects.blur_px);
-                sim::render::add_noise(&mut img, self.effects.noise_std, &mut rng);
-                if let Some(g) = glitch.filter(|g| *g != Glitch::Frozen) {
-                    apply_glitch(&mut img, &g, None, &mut rng);
-                }
-                img
-            }
-        };
-        self.detector.observe(&image);
-        self.previous = Some(image.clone());
-        Frame { timestamp_s, image }
+        self.previous = Some(*pose);
+        self.detector.observe(&frame.image);
+        Frame {
+            timestamp_s,
+            image: frame.image,
+            known_glitch: frame.glitch,
+        }
+    }
+
+    /// The lens and image size.
+    pub fn model(&self) -> &CameraModel {
+        &self.camera
+    }
+}
+
+impl SimCamera {
+    /// This camera in lock-step: it renders exactly the poses sent through the returned
+    /// [`PoseRequests`], in order (no pacing, no pose handle), and ends when that is dropped.
+    pub fn lock_step(self) -> (LockStepCamera, PoseRequests) {
+        let (tx, rx) = std::sync::mpsc::sync_channel(2);
+        (
+            LockStepCamera {
+                camera: self,
+                requests: rx,
+            },
+            PoseRequests(tx),
+        )
+    }
+}
+
+/// Where a [`LockStepCamera`]'s poses come from.
+pub struct PoseRequests(std::sync::mpsc::SyncSender<(f64, Pose)>);
+
+impl PoseRequests {
+    /// Asks for a frame seen from `pose`, stamped `captured_unix_s` (waits while two requests
+    /// are already queued); `false` if the camera is gone.
+    pub fn send(&self, captured_unix_s: f64, pose: Pose) -> bool {
+        self.0.send((captured_unix_s, pose)).is_ok()
+    }
+}
+
+/// The simulator's camera driven frame by frame by the simulation ([`SimCamera::lock_step`]).
+pub struct LockStepCamera {
+    camera: SimCamera,
+    requests: std::sync::mpsc::Receiver<(f64, Pose)>,
+}
+
+impl Camera for LockStepCamera {
+    fn next_frame(&mut self) -> anyhow::Result<Option<Frame>> {
+        Ok(self
+            .requests
+            .recv()
+            .ok()
+            .map(|(t, pose)| self.camera.render_at(t, &pose)))
+    }
+
+    fn glitch_stats(&self) -> GlitchStats {
+        self.camera.glitch_stats()
+    }
+
+    fn describe(&self) -> String {
+        "sim (lock-step)".into()
     }
 }
 
@@ -470,7 +519,11 @@ impl Camera for DirCamera {
             t
         };
         self.detector.observe(&image);
-        Ok(Some(Frame { timestamp_s, image }))
+        Ok(Some(Frame {
+            timestamp_s,
+            image,
+            known_glitch: None,
+        }))
     }
 
     fn glitch_stats(&self) -> GlitchStats {
@@ -539,6 +592,7 @@ pub fn render_throughput(width: u32, height: u32, frames: usize, threads: usize)
 #[cfg(test)]
 mod tests {
     use super::*;
+    use sim::render::{SplitMix, apply_glitch, draw_glitch};
 
     #[test]
     fn specs_parse_and_display() {

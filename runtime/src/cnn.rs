@@ -1,20 +1,21 @@
 //! CNN localization: camera frame -> CNN -> (x, y, heading), off the control thread.
 //!
-//! In simulation the camera is the renderer (`sim::render`) looking from the true pose through
-//! the configured lens, with the wireless camera's noise, blur, exposure changes and glitches;
-//! a worker thread renders and runs the network while the control loop goes on. The fix of
-//! frame k is collected at frame k+1, one camera period later, which is the pipeline's latency
-//! (33 ms at 30 Hz) plus nothing else: in lock-step simulation the loop waits for it, so a seed
-//! still fixes the whole flight; in real time ([`Pipeline::try_latest`]) it never waits.
+//! One path for every camera: the camera worker ([`crate::camera::CameraWorker`]) pulls frames
+//! from a source and runs [`fix_frame`] (the CNN) on each, off the control thread; `blimp fly`
+//! reads its [`FrameFix`]es from a live or replayed camera ([`start_fix_worker`]), `blimp sim`
+//! from the simulator's camera ([`Pipeline`]), which renders the room from the true pose through
+//! the configured lens, with the wireless camera's noise, blur, exposure changes and glitches.
+//! In lock-step simulation the fix of frame k is collected at frame k+1, one camera period
+//! later, which is the pipeline's latency (33 ms at 30 Hz) plus nothing else: the loop waits
+//! for it, so a seed still fixes the whole flight.
 
 use std::path::Path;
-use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use sim::render::{CameraModel, Effects, Pose, Room, SceneVariation, render_frame};
+use sim::render::{CameraModel, Effects, Pose, Room, SceneVariation};
 
+use crate::camera::{Camera, CameraWorker, Frame, PoseRequests, SimCamera, WorkerMsg, unix_now_s};
 use crate::localization::{LocalizationFix, Localizer};
 
 /// Where the default model lives: committed in the repository (`models/`, next to this
@@ -57,34 +58,98 @@ pub fn locate_in(net: &vision::LocNet, image: &sim::render::RgbImage) -> Option<
     }
 }
 
-/// One result of the pipeline.
-#[derive(Clone, Copy, Debug)]
-pub struct PipelineFix {
-    /// Frame number.
-    pub frame: u64,
-    /// The fix, `None` if the network's output was unusable (norm of (cos, sin) far from 1).
+/// Does a `frame` (width, height) fit a model for `model` (width, height)? The network resizes
+/// its input, so any size with the same aspect ratio (within 2 %) does.
+pub fn frame_fits(frame_px: [u32; 2], model_px: [u32; 2]) -> bool {
+    let a = f64::from(frame_px[0]) * f64::from(model_px[1]);
+    let b = f64::from(frame_px[1]) * f64::from(model_px[0]);
+    frame_px.iter().all(|&v| v > 0) && (a - b).abs() <= 0.02 * b
+}
+
+/// One camera frame through the CNN: what the camera worker gives `blimp sim` and `blimp fly`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FrameFix {
+    /// When the frame was captured (the frame's timestamp), Unix time, s.
+    pub captured_unix_s: f64,
+    /// When the fix was ready, Unix time, s.
+    pub ready_unix_s: f64,
+    /// The frame's (width, height), pixels.
+    pub frame_px: [u32; 2],
+    /// The frame's size fits the model (see [`frame_fits`]); a misfit frame is not run.
+    pub fits: bool,
+    /// The fix, `None` if the frame did not fit or the network's output was unusable (norm of
+    /// (cos, sin) far from 1).
     pub fix: Option<LocalizationFix>,
-    /// Frame submitted -> fix ready, wall clock.
-    pub latency: Duration,
-    /// The frame was glitched (known in simulation only).
+    /// CNN time for this frame (wall clock).
+    pub inference: Duration,
+    /// The source put a glitch in this frame (known for the simulator's camera only).
     pub glitched: bool,
 }
 
-struct Job {
-    frame: u64,
-    pose: Pose,
-    previous: Option<Pose>,
-    submitted: Instant,
+impl FrameFix {
+    /// Frame captured -> fix ready.
+    pub fn latency(&self) -> Duration {
+        Duration::from_secs_f64((self.ready_unix_s - self.captured_unix_s).max(0.0))
+    }
 }
 
-/// The render + CNN worker.
+/// The one camera -> CNN -> fix step: runs `net` on `frame` if its size fits the model's input
+/// (`model_px`, width x height); `ready_unix_s` reads the clock when the fix is ready (Unix
+/// time, s; the wall clock in flight, a virtual one in tests).
+pub fn fix_frame(
+    net: &vision::LocNet,
+    model_px: [u32; 2],
+    frame: &Frame,
+    ready_unix_s: impl FnOnce() -> f64,
+) -> FrameFix {
+    let frame_px = [frame.image.width(), frame.image.height()];
+    let fits = frame_fits(frame_px, model_px);
+    let t0 = Instant::now();
+    let fix = if fits {
+        locate_in(net, &frame.image)
+    } else {
+        None
+    };
+    let inference = t0.elapsed();
+    FrameFix {
+        captured_unix_s: frame.timestamp_s,
+        ready_unix_s: ready_unix_s(),
+        frame_px,
+        fits,
+        fix,
+        inference,
+        glitched: frame.known_glitch.is_some(),
+    }
+}
+
+/// The model's input as (width, height), pixels.
+pub fn model_px(net: &vision::LocNet) -> [u32; 2] {
+    let [h, w] = net.input_hw();
+    [w as u32, h as u32]
+}
+
+/// The camera worker running the CNN on every frame of `camera` (at most `capacity` results
+/// waiting).
+pub fn start_fix_worker(
+    camera: Box<dyn Camera>,
+    net: vision::LocNet,
+    capacity: usize,
+) -> anyhow::Result<CameraWorker<FrameFix>> {
+    let px = model_px(&net);
+    CameraWorker::start(
+        camera,
+        move |frame| fix_frame(&net, px, &frame, unix_now_s),
+        None,
+        capacity,
+    )
+}
+
+/// The render + CNN pipeline of lock-step simulation: the simulator's camera renders each pose
+/// it is given on the camera worker, which runs the CNN on it.
 pub struct Pipeline {
-    jobs: Option<SyncSender<Job>>,
-    results: Receiver<PipelineFix>,
-    worker: Option<JoinHandle<()>>,
-    frame: u64,
+    poses: Option<PoseRequests>,
+    worker: Option<CameraWorker<FrameFix>>,
     in_flight: u64,
-    previous: Option<Pose>,
     /// Latency of every fix, for the report.
     pub latencies: Vec<Duration>,
     /// Glitched frames seen.
@@ -93,95 +158,38 @@ pub struct Pipeline {
     pub unusable: u64,
 }
 
-/// What the simulated camera sees and how.
-#[derive(Clone, Debug)]
-pub struct SimCamera {
-    /// The room.
-    pub room: Room,
-    /// This session's scene variation.
-    pub scene: SceneVariation,
-    /// Lens and mounting (its size must match the model's input, or the model resizes).
-    pub camera: CameraModel,
-    /// Noise, blur, exposure, glitches.
-    pub effects: Effects,
-    /// Seed of the frame effects.
-    pub seed: u64,
-}
-
 impl Pipeline {
     /// Starts the worker with `net` looking through `cam`.
-    pub fn start(net: vision::LocNet, cam: SimCamera) -> Self {
-        let (job_tx, job_rx) = sync_channel::<Job>(2);
-        let (res_tx, res_rx) = sync_channel::<PipelineFix>(4);
-        let worker = std::thread::spawn(move || {
-            while let Ok(job) = job_rx.recv() {
-                let seed = cam.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ job.frame;
-                let frame = render_frame(
-                    &cam.room,
-                    &cam.scene,
-                    &job.pose,
-                    &cam.camera,
-                    &cam.effects,
-                    seed,
-                    job.previous.as_ref(),
-                );
-                let fix = locate_in(&net, &frame.image);
-                let out = PipelineFix {
-                    frame: job.frame,
-                    fix,
-                    latency: job.submitted.elapsed(),
-                    glitched: frame.glitch.is_some(),
-                };
-                if res_tx.send(out).is_err() {
-                    return;
-                }
-            }
-        });
-        Self {
-            jobs: Some(job_tx),
-            results: res_rx,
+    pub fn start(net: vision::LocNet, cam: SimCamera) -> anyhow::Result<Self> {
+        let (camera, poses) = cam.lock_step();
+        let worker = start_fix_worker(Box::new(camera), net, 4)?;
+        Ok(Self {
+            poses: Some(poses),
             worker: Some(worker),
-            frame: 0,
             in_flight: 0,
-            previous: None,
             latencies: Vec::new(),
             glitched: 0,
             unusable: 0,
-        }
+        })
     }
 
     /// Submits the frame seen from `truth`; returns the previous frame's result, waiting for it
     /// (lock-step simulation).
-    pub fn exchange(&mut self, truth: &sim::BlimpState) -> Option<PipelineFix> {
-        let result = if self.in_flight > 0 {
-            self.results.recv().ok()
-        } else {
-            None
-        };
-        if result.is_some() {
+    pub fn exchange(&mut self, truth: &sim::BlimpState) -> Option<FrameFix> {
+        let mut result = None;
+        if self.in_flight > 0
+            && let Some(w) = &mut self.worker
+            && let Some(WorkerMsg::Frame { item, .. }) = w.recv()
+        {
             self.in_flight -= 1;
+            result = Some(item);
         }
         self.submit(truth);
         result.inspect(|r| self.record(r))
     }
 
-    /// Submits a frame if the worker has room, and returns the newest finished result without
-    /// waiting (real time).
-    pub fn try_latest(&mut self, truth: &sim::BlimpState) -> Option<PipelineFix> {
-        let mut latest = None;
-        while let Ok(r) = self.results.try_recv() {
-            self.in_flight -= 1;
-            self.record(&r);
-            latest = Some(r);
-        }
-        if self.in_flight < 2 {
-            self.submit(truth);
-        }
-        latest
-    }
-
-    fn record(&mut self, r: &PipelineFix) {
-        self.latencies.push(r.latency);
+    fn record(&mut self, r: &FrameFix) {
+        self.latencies.push(r.latency());
         if r.glitched {
             self.glitched += 1;
         }
@@ -197,16 +205,8 @@ impl Pipeline {
             roll_rad: truth.roll_rad,
             pitch_rad: truth.pitch_rad,
         };
-        let job = Job {
-            frame: self.frame,
-            pose,
-            previous: self.previous,
-            submitted: Instant::now(),
-        };
-        self.previous = Some(pose);
-        self.frame += 1;
-        if let Some(tx) = &self.jobs
-            && tx.send(job).is_ok()
+        if let Some(poses) = &self.poses
+            && poses.send(unix_now_s(), pose)
         {
             self.in_flight += 1;
         }
@@ -215,15 +215,10 @@ impl Pipeline {
 
 impl Drop for Pipeline {
     fn drop(&mut self) {
-        self.jobs = None;
-        while self.results.try_recv().is_ok() {}
+        // No more poses: the camera ends, and with it the worker.
+        self.poses = None;
         if let Some(w) = self.worker.take() {
-            // The worker ends when the job channel closes; drain so it is not stuck sending.
-            while !w.is_finished() {
-                while self.results.try_recv().is_ok() {}
-                std::thread::sleep(Duration::from_millis(1));
-            }
-            let _ = w.join();
+            let _ = w.finish();
         }
     }
 }
@@ -282,14 +277,22 @@ impl CnnLocalizer {
         Ok(Self {
             pipeline: Pipeline::start(
                 net,
-                SimCamera {
-                    room,
-                    scene,
-                    camera,
-                    effects,
-                    seed,
-                },
-            ),
+                SimCamera::new(room, scene, camera, effects, seed, 0.0),
+            )?,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::frame_fits;
+
+    #[test]
+    fn frames_fit_a_model_of_the_same_aspect_ratio() {
+        assert!(frame_fits([128, 128], [128, 128]));
+        assert!(frame_fits([480, 480], [128, 128]));
+        assert!(frame_fits([640, 480], [224, 168]));
+        assert!(!frame_fits([640, 480], [128, 128]));
+        assert!(!frame_fits([0, 0], [128, 128]));
     }
 }

@@ -20,7 +20,6 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, sync_channel};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -30,7 +29,8 @@ use serde::Serialize;
 use vehicle::{CameraHealth, VehicleEvent};
 
 use crate::bridge::{Bridge, BridgeOptions, LocalizationInput};
-use crate::camera::{CameraSpec, GlitchStats, unix_now_s};
+use crate::camera::{CameraSpec, GlitchStats, WorkerMsg};
+use crate::cnn::{FrameFix, start_fix_worker};
 use crate::flight_log::{Column, FlightLog, FlightSample, Keep, Stat, TableII};
 use crate::localization::LocalizationFix;
 use crate::mocap::{Pairing, TruthTrack};
@@ -102,76 +102,343 @@ pub struct FlyReport {
     pub camera_error: Option<String>,
 }
 
-/// One camera frame through the CNN.
-struct FrameResult {
-    captured_unix_s: f64,
-    fix: Option<LocalizationFix>,
-    frame_px: [u32; 2],
-    fits: bool,
-    inference: Duration,
+/// A moment of the fly loop: both clocks it reads, passed in (the wall clock in flight, a
+/// virtual one in tests).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Now {
+    /// Time since the loop started: the schedule, the bridge, the gondola's liveness.
+    pub since_start: Duration,
+    /// The wall clock as time since the Unix epoch: camera frames and motion-capture poses are
+    /// stamped in it, and signatures carry it.
+    pub unix: Duration,
+}
+
+impl Now {
+    /// The wall clock now, for a loop that started at `start`.
+    pub fn wall(start: Instant) -> Self {
+        Self {
+            since_start: start.elapsed(),
+            unix: link::signing::unix_now(),
+        }
+    }
+
+    fn unix_s(self) -> f64 {
+        self.unix.as_secs_f64()
+    }
+}
+
+/// What the loop needs to know besides the bridge.
+#[derive(Clone, Debug)]
+pub struct LoopSettings {
+    /// The model's input, (width, height) pixels: frames of another aspect ratio are refused.
+    pub model_px: [u32; 2],
+    /// No camera frame for this long: "no camera frames", s.
+    pub camera_timeout_s: f64,
+    /// A truth pose further than this from an estimate's time leaves it unpaired, s.
+    pub truth_tolerance_s: f64,
+    /// A motion-capture source feeds [`FlyLoop::on_truth`]: pair every estimate with it.
+    pub with_truth: bool,
+    /// Print status lines (and the vehicle's messages) on stdout.
+    pub progress: bool,
+}
+
+/// `blimp fly`'s loop as a scheduler without I/O: camera results, gondola frames, motion-capture
+/// poses and the time come in as arguments; it says when the next control step is due and gives
+/// the motor command to send. [`run`] drives it on the wall clock with real devices; a test
+/// drives it on virtual time.
+///
+/// The schedule is frame-driven, as the paper's: a fix is flown on as soon as it exists; without
+/// frames it still steps at 30 Hz; at most one step per half period, so a fast camera does not
+/// make the controller run faster than 60 Hz.
+pub struct FlyLoop {
+    bridge: Bridge,
+    settings: LoopSettings,
+    gondola_signing: Option<link::signing::Session>,
+    last_step: Duration,
+    next_tick: Duration,
+    newest: Option<FrameFix>,
+    truth: TruthTrack,
+    // Published estimates waiting for the truth around their time (Unix s).
+    pending: std::collections::VecDeque<(f64, FlightSample)>,
+    log: FlightLog,
+    paired: u64,
+    unpaired: u64,
+    frames: u64,
+    fixes: u64,
+    unusable: u64,
+    misfit: u64,
+    inference_ms: Column,
+    latency_ms: Column,
+    last_latency_ms: Option<f64>,
+    // When the newest frame arrived, its size and whether it fits.
+    last_frame: Option<(Duration, [u32; 2], bool)>,
     glitches: GlitchStats,
+    camera_error: Option<String>,
+    camera_ended: bool,
+    armed_ticks: u64,
+    last_status: Duration,
 }
 
-enum CameraMsg {
-    Frame(FrameResult),
-    Ended(Option<String>),
-}
+impl FlyLoop {
+    /// The loop around `bridge`; paired estimates go to `log`; with `gondola_signing`, motor
+    /// commands go out signed and only gondola frames signed with the same key are used.
+    pub fn new(
+        bridge: Bridge,
+        settings: LoopSettings,
+        log: FlightLog,
+        gondola_signing: Option<link::signing::Session>,
+    ) -> Self {
+        Self {
+            bridge,
+            settings,
+            gondola_signing,
+            last_step: Duration::ZERO,
+            next_tick: Duration::ZERO,
+            newest: None,
+            truth: TruthTrack::default(),
+            pending: Default::default(),
+            log,
+            paired: 0,
+            unpaired: 0,
+            frames: 0,
+            fixes: 0,
+            unusable: 0,
+            misfit: 0,
+            inference_ms: Column::default(),
+            latency_ms: Column::default(),
+            last_latency_ms: None,
+            last_frame: None,
+            glitches: GlitchStats::default(),
+            camera_error: None,
+            camera_ended: false,
+            armed_ticks: 0,
+            last_status: Duration::ZERO,
+        }
+    }
 
-/// Does a `frame` (width, height) fit a model for `model` (width, height)? The network resizes
-/// its input, so any size with the same aspect ratio (within 2 %) does.
-pub fn frame_fits(frame_px: [u32; 2], model_px: [u32; 2]) -> bool {
-    let a = f64::from(frame_px[0]) * f64::from(model_px[1]);
-    let b = f64::from(frame_px[1]) * f64::from(model_px[0]);
-    frame_px.iter().all(|&v| v > 0) && (a - b).abs() <= 0.02 * b
-}
+    /// The control period.
+    fn period() -> Duration {
+        Duration::from_secs_f64(1.0 / CONTROL_RATE_HZ)
+    }
 
-/// The camera + CNN worker: reads frames as they come and sends one result per frame (a
-/// bounded channel: if the control loop is late, the worker waits rather than piling up).
-fn start_camera(
-    spec: &CameraSpec,
-    net: vision::LocNet,
-    stop: Arc<AtomicBool>,
-) -> anyhow::Result<(Receiver<CameraMsg>, std::thread::JoinHandle<()>)> {
-    let (mut camera, _) = crate::camera::open(spec, CONTROL_RATE_HZ)?;
-    let [mh, mw] = net.input_hw();
-    let model_px = [mw as u32, mh as u32];
-    let (tx, rx) = sync_channel(4);
-    let worker = std::thread::Builder::new()
-        .name("camera".into())
-        .spawn(move || {
-            let ended = loop {
-                if stop.load(Ordering::Relaxed) {
-                    break None;
+    /// Is a control step due at `now` (time since start)? The timer's tick is, and so is a
+    /// new camera result once half a period has passed since the last step.
+    pub fn step_due(&self, now: Duration) -> bool {
+        now >= self.next_tick
+            || (self.newest.is_some() && now >= self.last_step + Self::period() / 2)
+    }
+
+    /// The latest time the next step is due (time since start), if no frame comes first.
+    pub fn next_tick(&self) -> Duration {
+        self.next_tick
+    }
+
+    /// A message of the camera worker.
+    pub fn on_camera(&mut self, now: Now, msg: WorkerMsg<FrameFix>) {
+        match msg {
+            WorkerMsg::Frame { item, glitches } => {
+                self.frames += 1;
+                self.inference_ms.push(item.inference.as_secs_f64() * 1e3);
+                match (item.fits, item.fix) {
+                    (false, _) => self.misfit += 1,
+                    (true, None) => self.unusable += 1,
+                    (true, Some(_)) => self.fixes += 1,
                 }
-                let frame = match camera.next_frame() {
-                    Ok(Some(f)) => f,
-                    Ok(None) => break None,
-                    Err(e) => break Some(format!("{e:#}")),
-                };
-                let frame_px = [frame.image.width(), frame.image.height()];
-                let fits = frame_fits(frame_px, model_px);
-                let t0 = Instant::now();
-                let fix = if fits {
-                    crate::cnn::locate_in(&net, &frame.image)
+                self.glitches = glitches;
+                self.last_frame = Some((now.since_start, item.frame_px, item.fits));
+                self.newest = Some(item);
+            }
+            WorkerMsg::Ended(err) => {
+                if let Some(e) = &err {
+                    tracing::error!("camera stopped: {e}");
+                } else if self.settings.progress && !self.camera_ended {
+                    println!("camera: no more frames");
+                }
+                self.camera_error = self.camera_error.take().or(err);
+                self.camera_ended = true;
+            }
+        }
+    }
+
+    /// A message from the motion-capture endpoint, received at `now`.
+    pub fn on_truth(&mut self, now: Now, msg: &mavlink::dialects::common::MavMessage) {
+        self.truth.receive(msg, now.unix_s());
+    }
+
+    /// Serves the ground stations between steps.
+    pub fn service_gcs(&mut self, now: Duration) {
+        self.bridge.service_gcs(now);
+    }
+
+    /// Tells the ground stations (a STATUSTEXT), e.g. that the gondola link was reopened.
+    pub fn announce(&mut self, severity: mavlink::dialects::common::MavSeverity, text: String) {
+        self.bridge.vehicle_mut().announce(severity, text);
+    }
+
+    /// The bridge (vehicle state, gondola liveness).
+    pub fn bridge(&self) -> &Bridge {
+        &self.bridge
+    }
+
+    /// One control step at `now` with the gondola frames received since the last one; returns
+    /// the motor command frame to send (signed when the gondola link is), `None` if it could not
+    /// be signed (logged).
+    pub fn step(&mut self, now: Now, gondola_frames: &[RawFrame]) -> Option<Vec<u8>> {
+        self.last_step = now.since_start;
+        for f in gondola_frames {
+            if let Some(s) = &mut self.gondola_signing
+                && let Err(why) = s.verify(f, now.unix)
+            {
+                tracing::debug!("gondola link: frame {} rejected: {why}", f.message_id);
+                continue;
+            }
+            self.bridge.handle_gondola_frame(now.since_start, f);
+        }
+        let model_px = self.settings.model_px;
+        let camera = match self.last_frame {
+            Some((at, _, _))
+                if (now.since_start.saturating_sub(at)).as_secs_f64()
+                    > self.settings.camera_timeout_s =>
+            {
+                CameraHealth::NoFrames
+            }
+            None => CameraHealth::NoFrames,
+            Some((_, frame_px, false)) => CameraHealth::WrongSize { frame_px, model_px },
+            Some(_) => CameraHealth::Ok,
+        };
+        let newest = self.newest.take();
+        // While frames flow, the timer is only a fallback, set later than the camera period so
+        // that the next frame, not a timer step a hair before it, triggers the next step.
+        let dt = Self::period();
+        self.next_tick = now.since_start + if newest.is_some() { dt * 3 / 2 } else { dt };
+        let fix = newest.as_ref().and_then(|r| r.fix);
+        let latency = newest
+            .as_ref()
+            .filter(|r| r.fix.is_some())
+            .map(|r| ((now.unix_s() - r.captured_unix_s) * 1e3).max(0.0));
+        if let Some(ms) = latency {
+            self.latency_ms.push(ms);
+            self.last_latency_ms = Some(ms);
+        }
+        let out = self.bridge.step(
+            now.since_start,
+            LocalizationInput {
+                fix,
+                camera,
+                latency_ms: latency.or(self.last_latency_ms),
+            },
+        );
+        let armed = self.bridge.vehicle().autopilot().armed();
+        self.armed_ticks += u64::from(armed);
+        for ev in std::mem::take(&mut self.bridge.events) {
+            if self.settings.progress
+                && let VehicleEvent::Text(_, text) = ev
+            {
+                println!("{:7.1} s  {text}", now.since_start.as_secs_f64());
+            }
+        }
+        if self.settings.with_truth {
+            self.pair_with_truth(now, fix, &out, armed);
+        }
+        if self.settings.progress && now.since_start >= self.last_status + Duration::from_secs(5) {
+            self.last_status = now.since_start;
+            let g = self.bridge.gondola();
+            println!(
+                "{:7.1} s  {}  frames {} fixes {}  laser {}  gondola {}  {}",
+                now.since_start.as_secs_f64(),
+                camera,
+                self.frames,
+                self.fixes,
+                g.laser_height_m(now.since_start)
+                    .map_or("none".into(), |h| format!("{h:.2} m")),
+                if g.online(now.since_start) {
+                    "online"
                 } else {
-                    None
-                };
-                let msg = CameraMsg::Frame(FrameResult {
-                    captured_unix_s: frame.timestamp_s,
-                    fix,
-                    frame_px,
-                    fits,
-                    inference: t0.elapsed(),
-                    glitches: camera.glitch_stats(),
-                });
-                if tx.send(msg).is_err() {
-                    return;
+                    "silent"
+                },
+                if armed { "ARMED" } else { "disarmed" }
+            );
+        }
+        match &mut self.gondola_signing {
+            None => Some(out.command_frame),
+            Some(s) => s
+                .sign(&out.command_frame, now.unix)
+                .inspect_err(|e| tracing::error!("gondola link: {e}"))
+                .ok(),
+        }
+    }
+
+    /// Live error against the motion capture: the published estimate waits for the truth
+    /// around its time.
+    fn pair_with_truth(
+        &mut self,
+        now: Now,
+        fix: Option<LocalizationFix>,
+        out: &crate::bridge::StepOutput,
+        armed: bool,
+    ) {
+        let sample = FlightSample {
+            t_s: now.since_start.as_secs_f64(),
+            truth_ned_m: [0.0; 3],
+            truth_yaw_rad: 0.0,
+            estimate: out.pose,
+            fix_xy_m: fix.map(|f| [f.x_m, f.y_m]),
+            fix_yaw_rad: fix.map(|f| f.yaw_rad),
+            armed,
+            controls: out.controls,
+        };
+        let now_unix = now.unix_s();
+        self.pending.push_back((now_unix, sample));
+        while let Some((t, s)) = self.pending.front().copied() {
+            match self
+                .truth
+                .pair(t, self.settings.truth_tolerance_s, now_unix)
+            {
+                Pairing::Pending => break,
+                Pairing::NoTruth => self.unpaired += 1,
+                Pairing::Paired(p) => {
+                    self.paired += 1;
+                    self.log.push(FlightSample {
+                        truth_ned_m: p.position_ned_m,
+                        truth_yaw_rad: p.yaw_rad,
+                        ..s
+                    });
                 }
-            };
-            let _ = tx.send(CameraMsg::Ended(ended));
-        })
-        .context("starting the camera thread")?;
-    Ok((rx, worker))
+            }
+            self.pending.pop_front();
+        }
+        self.truth.prune(now_unix - 10.0);
+    }
+
+    /// Ends the run at `now`: flushes the bridge and the truth log; the report (its `camera`
+    /// and `model` fields are left empty for the caller).
+    pub fn finish(mut self, now: Now) -> anyhow::Result<FlyReport> {
+        self.bridge.finish();
+        let duration_s = now.since_start.as_secs_f64();
+        let report = FlyReport {
+            camera: String::new(),
+            model: String::new(),
+            duration_s,
+            frames: self.frames,
+            fixes: self.fixes,
+            unusable_frames: self.unusable,
+            misfit_frames: self.misfit,
+            localization_rate_hz: self.fixes as f64 / duration_s.max(1e-9),
+            inference_ms: self.inference_ms.stat(),
+            latency_ms: self.latency_ms.stat(),
+            glitches: self.glitches,
+            armed_s: self.armed_ticks as f64 / CONTROL_RATE_HZ,
+            truth_paired: self.paired,
+            truth_unpaired: self.unpaired,
+            table_ii: self
+                .settings
+                .with_truth
+                .then(|| crate::flight_log::table_ii(&self.log)),
+            camera_error: self.camera_error,
+        };
+        self.log.finish()?;
+        Ok(report)
+    }
 }
 
 /// Runs the bridge until `stop` is set or the duration is over; writes the report.
@@ -182,11 +449,10 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         );
     }
     let net = crate::cnn::load_model(&opts.model)?;
-    let [mh, mw] = net.input_hw();
-    let model_px = [mw as u32, mh as u32];
+    let model_px = crate::cnn::model_px(&net);
     let mut gondola = Endpoint::open(&opts.gondola)
         .with_context(|| format!("opening the gondola link {}", opts.gondola))?;
-    let mut gondola_signing = opts
+    let gondola_signing = opts
         .bridge
         .config
         .security
@@ -199,73 +465,55 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         ),
         None => None,
     };
-    let mut bridge = Bridge::new(&opts.bridge)?;
-    let camera_stop = Arc::new(AtomicBool::new(false));
-    let (camera_rx, camera_worker) = start_camera(&opts.camera, net, camera_stop.clone())?;
+    let bridge = Bridge::new(&opts.bridge)?;
+    let (camera, _) = crate::camera::open(&opts.camera, CONTROL_RATE_HZ)?;
+    let mut worker = start_fix_worker(camera, net, 4)?;
     if opts.progress {
         println!(
             "flying: gondola {}, camera {}, model {} ({}x{}); Ctrl-C to stop",
             opts.gondola,
             opts.camera,
             opts.model.display(),
-            mw,
-            mh
+            model_px[0],
+            model_px[1]
         );
     }
-
-    let dt = Duration::from_secs_f64(1.0 / CONTROL_RATE_HZ);
-    let start = Instant::now();
-    let mut next_tick = start;
-    let mut last_step = start;
-    let mut frames: Vec<RawFrame> = Vec::new();
-    let mut truth = TruthTrack::default();
-    // Published estimates waiting for the truth around their time.
-    let mut pending: std::collections::VecDeque<(f64, FlightSample)> = Default::default();
     // Paired estimates stream to fly-truth.csv; memory stays bounded however long it flies.
     let truth_csv = opts.out_dir.join("fly-truth.csv");
-    let mut log = FlightLog::new(
+    let log = FlightLog::new(
         truth_link.is_some().then_some(truth_csv.as_path()),
         Keep::Report,
     )?;
-    let (mut paired, mut unpaired) = (0u64, 0u64);
-    let (mut n_frames, mut n_fixes, mut n_unusable, mut n_misfit) = (0u64, 0u64, 0u64, 0u64);
-    let mut inference_ms = Column::default();
-    let mut latency_ms = Column::default();
-    let mut last_latency_ms = None;
-    let mut last_frame: Option<(Instant, [u32; 2], bool)> = None;
-    let mut glitches = GlitchStats::default();
-    let mut camera_error = None;
-    let mut camera_ended = false;
-    let mut armed_ticks = 0u64;
-    let mut last_status = Instant::now();
-    let deadline = opts
-        .duration_s
-        .map(|s| start + Duration::from_secs_f64(s.max(0.0)));
+    let settings = LoopSettings {
+        model_px,
+        camera_timeout_s: opts.camera_timeout_s,
+        truth_tolerance_s: opts.truth_tolerance_s,
+        with_truth: truth_link.is_some(),
+        progress: opts.progress,
+    };
+    let mut fly = FlyLoop::new(bridge, settings, log, gondola_signing);
 
-    while !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| Instant::now() < d) {
-        // Between steps: serve the ground stations until the next step is due or a camera
-        // result arrives (the loop is frame-driven, as the paper's: a fix is flown on as soon
-        // as it exists; without frames it still steps at 30 Hz). At most one step per half
-        // period, so a fast camera does not make the controller run faster than 60 Hz.
-        let mut inbox = Vec::new();
-        let earliest = last_step + dt / 2;
-        while Instant::now() < next_tick {
-            if let Ok(m) = camera_rx.try_recv() {
-                let frame = matches!(m, CameraMsg::Frame(_));
-                inbox.push(m);
-                if frame && Instant::now() >= earliest {
-                    break;
-                }
+    let start = Instant::now();
+    let deadline = opts.duration_s.map(|s| Duration::from_secs_f64(s.max(0.0)));
+    let mut frames: Vec<RawFrame> = Vec::new();
+    while !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| start.elapsed() < d) {
+        // Between steps: serve the ground stations until the next step is due.
+        loop {
+            let now = Now::wall(start);
+            if fly.step_due(now.since_start) {
+                break;
             }
-            bridge.service_gcs(start.elapsed());
+            if let Some(m) = worker.try_recv() {
+                fly.on_camera(now, m);
+                continue;
+            }
+            fly.service_gcs(now.since_start);
             std::thread::sleep(
-                next_tick
-                    .saturating_duration_since(Instant::now())
+                fly.next_tick()
+                    .saturating_sub(start.elapsed())
                     .min(Duration::from_micros(200)),
             );
         }
-        last_step = Instant::now();
-        let now = start.elapsed();
         frames.clear();
         if let Err(e) = gondola.poll_recv(&mut frames) {
             tracing::warn!("gondola link: {e}");
@@ -273,176 +521,34 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         // A serial gondola link that goes away is reopened by the endpoint; say so.
         while let Some(event) = gondola.poll_event() {
             let (severity, text) = link::router::link_event_text(gondola.spec(), &event);
-            bridge.vehicle_mut().announce(severity, text);
-        }
-        for f in &frames {
-            if let Some(s) = &mut gondola_signing
-                && let Err(why) = s.verify(f, link::signing::unix_now())
-            {
-                tracing::debug!("gondola link: frame {} rejected: {why}", f.message_id);
-                continue;
-            }
-            bridge.handle_gondola_frame(now, f);
+            fly.announce(severity, text);
         }
         if let Some(link) = &mut truth_link {
-            frames.clear();
-            if let Err(e) = link.poll_recv(&mut frames) {
+            let mut truth_frames = Vec::new();
+            if let Err(e) = link.poll_recv(&mut truth_frames) {
                 tracing::warn!("motion-capture link: {e}");
             }
-            let t = unix_now_s();
-            for f in &frames {
+            let now = Now::wall(start);
+            for f in &truth_frames {
                 if let Ok((_, msg)) = f.decode() {
-                    truth.receive(&msg, t);
+                    fly.on_truth(now, &msg);
                 }
             }
         }
-        // The newest camera result.
-        let mut newest: Option<FrameResult> = None;
-        let mut inbox = inbox.into_iter();
-        loop {
-            match inbox.next().ok_or(()).or_else(|()| camera_rx.try_recv()) {
-                Ok(CameraMsg::Frame(r)) => {
-                    n_frames += 1;
-                    inference_ms.push(r.inference.as_secs_f64() * 1e3);
-                    match (r.fits, r.fix) {
-                        (false, _) => n_misfit += 1,
-                        (true, None) => n_unusable += 1,
-                        (true, Some(_)) => n_fixes += 1,
-                    }
-                    glitches = r.glitches;
-                    last_frame = Some((Instant::now(), r.frame_px, r.fits));
-                    newest = Some(r);
-                }
-                Ok(CameraMsg::Ended(err)) => {
-                    if let Some(e) = &err {
-                        tracing::error!("camera stopped: {e}");
-                    } else if opts.progress && !camera_ended {
-                        println!("camera {}: no more frames", opts.camera);
-                    }
-                    camera_error = camera_error.or(err);
-                    camera_ended = true;
-                }
-                Err(_) => break,
-            }
+        while let Some(m) = worker.try_recv() {
+            fly.on_camera(Now::wall(start), m);
         }
-        let camera = match last_frame {
-            Some((at, _, _)) if at.elapsed().as_secs_f64() > opts.camera_timeout_s => {
-                CameraHealth::NoFrames
-            }
-            None => CameraHealth::NoFrames,
-            Some((_, frame_px, false)) => CameraHealth::WrongSize { frame_px, model_px },
-            Some(_) => CameraHealth::Ok,
-        };
-        // While frames flow, the timer is only a fallback, set later than the camera period so
-        // that the next frame, not a timer step a hair before it, triggers the next step.
-        next_tick = last_step + if newest.is_some() { dt * 3 / 2 } else { dt };
-        let fix = newest.as_ref().and_then(|r| r.fix);
-        let latency = newest
-            .as_ref()
-            .filter(|r| r.fix.is_some())
-            .map(|r| ((unix_now_s() - r.captured_unix_s) * 1e3).max(0.0));
-        if let Some(ms) = latency {
-            latency_ms.push(ms);
-            last_latency_ms = Some(ms);
-        }
-        let out = bridge.step(
-            now,
-            LocalizationInput {
-                fix,
-                camera,
-                latency_ms: latency.or(last_latency_ms),
-            },
-        );
-        let command = match &mut gondola_signing {
-            None => Ok(out.command_frame),
-            Some(s) => s.sign(&out.command_frame, link::signing::unix_now()),
-        };
-        match command.map(|c| gondola.send(&c)) {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => tracing::warn!("gondola link: {e}"),
-            Err(e) => tracing::error!("gondola link: {e}"),
-        }
-        let armed = bridge.vehicle().autopilot().armed();
-        armed_ticks += u64::from(armed);
-        for ev in std::mem::take(&mut bridge.events) {
-            if opts.progress
-                && let VehicleEvent::Text(_, text) = ev
-            {
-                println!("{:7.1} s  {text}", now.as_secs_f64());
-            }
-        }
-        // Live error against the motion capture.
-        if truth_link.is_some() {
-            let sample = FlightSample {
-                t_s: now.as_secs_f64(),
-                truth_ned_m: [0.0; 3],
-                truth_yaw_rad: 0.0,
-                estimate: out.pose,
-                fix_xy_m: fix.map(|f| [f.x_m, f.y_m]),
-                fix_yaw_rad: fix.map(|f| f.yaw_rad),
-                armed,
-                controls: out.controls,
-            };
-            pending.push_back((unix_now_s(), sample));
-            let now_unix = unix_now_s();
-            while let Some((t, s)) = pending.front().copied() {
-                match truth.pair(t, opts.truth_tolerance_s, now_unix) {
-                    Pairing::Pending => break,
-                    Pairing::NoTruth => unpaired += 1,
-                    Pairing::Paired(p) => {
-                        paired += 1;
-                        log.push(FlightSample {
-                            truth_ned_m: p.position_ned_m,
-                            truth_yaw_rad: p.yaw_rad,
-                            ..s
-                        });
-                    }
-                }
-                pending.pop_front();
-            }
-            truth.prune(now_unix - 10.0);
-        }
-        if opts.progress && last_status.elapsed() >= Duration::from_secs(5) {
-            last_status = Instant::now();
-            let g = bridge.gondola();
-            println!(
-                "{:7.1} s  {}  frames {n_frames} fixes {n_fixes}  laser {}  gondola {}  {}",
-                now.as_secs_f64(),
-                camera,
-                g.laser_height_m(now)
-                    .map_or("none".into(), |h| format!("{h:.2} m")),
-                if g.online(now) { "online" } else { "silent" },
-                if armed { "ARMED" } else { "disarmed" }
-            );
+        if let Some(command) = fly.step(Now::wall(start), &frames)
+            && let Err(e) = gondola.send(&command)
+        {
+            tracing::warn!("gondola link: {e}");
         }
     }
-    camera_stop.store(true, Ordering::Relaxed);
-    bridge.finish();
-    drop(camera_rx);
     // The worker may be blocked in a camera read; it ends with the next frame or at exit.
-    if camera_worker.is_finished() {
-        let _ = camera_worker.join();
-    }
-    let duration_s = start.elapsed().as_secs_f64();
-    let report = FlyReport {
-        camera: opts.camera.to_string(),
-        model: opts.model.display().to_string(),
-        duration_s,
-        frames: n_frames,
-        fixes: n_fixes,
-        unusable_frames: n_unusable,
-        misfit_frames: n_misfit,
-        localization_rate_hz: n_fixes as f64 / duration_s.max(1e-9),
-        inference_ms: inference_ms.stat(),
-        latency_ms: latency_ms.stat(),
-        glitches,
-        armed_s: armed_ticks as f64 / CONTROL_RATE_HZ,
-        truth_paired: paired,
-        truth_unpaired: unpaired,
-        table_ii: (truth_link.is_some()).then(|| crate::flight_log::table_ii(&log)),
-        camera_error,
-    };
-    log.finish()?;
+    let _ = worker.finish();
+    let mut report = fly.finish(Now::wall(start))?;
+    report.camera = opts.camera.to_string();
+    report.model = opts.model.display().to_string();
     write_report(&report, &opts.out_dir)?;
     Ok(report)
 }
@@ -511,18 +617,4 @@ fn write_report(report: &FlyReport, dir: &std::path::Path) -> anyhow::Result<()>
     std::fs::write(&json, serde_json::to_string_pretty(report)?)
         .with_context(|| format!("writing {}", json.display()))?;
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn frames_fit_a_model_of_the_same_aspect_ratio() {
-        assert!(frame_fits([128, 128], [128, 128]));
-        assert!(frame_fits([480, 480], [128, 128]));
-        assert!(frame_fits([640, 480], [224, 168]));
-        assert!(!frame_fits([640, 480], [128, 128]));
-        assert!(!frame_fits([0, 0], [128, 128]));
-    }
 }

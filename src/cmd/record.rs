@@ -13,14 +13,13 @@ use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use dataset::{DatasetInfo, ImageFormat, ImageInfo, Sample, SplitWriter};
 use link::endpoint::{Endpoint, EndpointSpec};
 
-use runtime::camera::{self, CameraSpec, Frame, unix_now_s};
+use runtime::camera::{self, CameraSpec, CameraWorker, Frame, GlitchStats, WorkerMsg, unix_now_s};
 use runtime::mocap::{Pairing, TruthTrack};
 
 /// `blimp record` arguments.
@@ -104,29 +103,8 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
     let (cam, pose_handle) = camera::open(&args.camera, args.rate)?;
     println!("camera: {}", cam.describe());
     // The camera runs on its own thread, so a slow source never delays the truth endpoint.
-    let (tx, rx) = mpsc::sync_channel::<anyhow::Result<Frame>>(256);
-    let cam_stop = stop.clone();
-    let max_frames = args.max_frames;
-    let cam_thread = std::thread::spawn(move || {
-        let mut cam = cam;
-        let mut n = 0u64;
-        while !cam_stop.load(Ordering::Relaxed) && max_frames.is_none_or(|m| n < m) {
-            match cam.next_frame() {
-                Ok(Some(f)) => {
-                    n += 1;
-                    if tx.send(Ok(f)).is_err() {
-                        break;
-                    }
-                }
-                Ok(None) => break,
-                Err(e) => {
-                    let _ = tx.send(Err(e));
-                    break;
-                }
-            }
-        }
-        cam.glitch_stats()
-    });
+    let mut worker = CameraWorker::start(cam, |frame| frame, args.max_frames, 256)?;
+    let mut glitches = GlitchStats::default();
 
     let mut stats = RecordStats::default();
     let mut truth = TruthTrack::default();
@@ -155,23 +133,22 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
                 }
             }
         }
-        loop {
-            match rx.try_recv() {
-                Ok(Ok(frame)) => {
+        while let Some(msg) = worker.try_recv() {
+            match msg {
+                WorkerMsg::Frame { item, glitches: g } => {
                     stats.frames += 1;
-                    pending.push_back(frame);
+                    glitches = g;
+                    pending.push_back(item);
                 }
-                Ok(Err(e)) => {
-                    camera_error = Some(e);
-                    camera_done = true;
-                    break;
-                }
-                Err(mpsc::TryRecvError::Empty) => break,
-                Err(mpsc::TryRecvError::Disconnected) => {
+                WorkerMsg::Ended(err) => {
+                    camera_error = err.map(|e| anyhow::anyhow!(e));
                     camera_done = true;
                     break;
                 }
             }
+        }
+        if stop.load(Ordering::Relaxed) {
+            worker.request_stop();
         }
         let now = unix_now_s();
         while let Some(frame) = pending.front() {
@@ -249,10 +226,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(2));
     }
     stop.store(true, Ordering::Relaxed);
-    drop(rx);
-    let glitches = cam_thread
-        .join()
-        .map_err(|_| anyhow::anyhow!("the camera thread panicked"))?;
+    let glitches = worker.finish().unwrap_or(glitches);
     if let Some(e) = camera_error {
         return Err(e.context(format!("camera {}", args.camera)));
     }

@@ -142,7 +142,11 @@ impl Camera for V4l2Camera {
                 Some(Ok(image)) => {
                     let timestamp_s = unix_now_s();
                     self.detector.observe(&image);
-                    return Ok(Some(Frame { timestamp_s, image }));
+                    return Ok(Some(Frame {
+                        timestamp_s,
+                        image,
+                        known_glitch: None,
+                    }));
                 }
                 Some(Err(e)) => {
                     tracing::debug!("camera v4l2:{}: frame dropped: {e}", self.path.display());
