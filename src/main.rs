@@ -29,8 +29,11 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Fly the paper's experiment in simulation (take off, 2 m square counter-clockwise, land)
-    /// and write the report; or, with --serve, wait for a ground station to fly it.
+    /// and write the report.
     Sim(cmd::sim::SimArgs),
+    /// Serve the simulated blimp to ground stations (QGroundControl, MAVSDK, pymavlink) in real
+    /// time: disarmed on the floor until one uploads a mission, arms and starts it.
+    Serve(cmd::serve::ServeArgs),
     /// Run the gondola microcontroller emulator on a serial device or UDP, in real time.
     Gondola(cmd::gondola::GondolaArgs),
     /// Fly real hardware: the gondola on a serial device or UDP, a V4L2 camera (or a replayed
@@ -101,6 +104,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     let config = Config::load(cli.config.as_deref())?;
     match cli.command {
         Command::Sim(args) => cmd::sim::run(args, config),
+        Command::Serve(args) => cmd::serve::run(args, config),
         Command::Fly(args) => cmd::fly::run(args, config),
         Command::Gondola(args) => cmd::gondola::run(args, config),
         Command::Mission(args) => {

@@ -439,13 +439,7 @@ fn a_bad_signing_key_file_stops_every_command_before_it_starts_and_names_the_fil
     with_config
         .arg("--config")
         .arg(&config)
-        .args([
-            "sim",
-            "--serve",
-            "--no-mavlink",
-            "--no-zenoh",
-            "--state-dir",
-        ])
+        .args(["serve", "--no-mavlink", "--no-zenoh", "--state-dir"])
         .arg(&state);
     let mut gondola = blimp();
     gondola

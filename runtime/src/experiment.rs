@@ -320,7 +320,7 @@ fn speed_line(asked: Speed, achieved: f64) -> String {
     }
 }
 
-/// `blimp sim --serve`: the simulated vehicle stays up, disarmed, until a GCS flies it; runs
+/// `blimp serve`: the simulated vehicle stays up, disarmed, until a GCS flies it; runs
 /// until `stop`. The flight log streams to `flight_csv` if given; nothing of it stays in
 /// memory (memory stays flat however long it serves).
 pub fn serve(

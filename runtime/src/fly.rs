@@ -445,7 +445,7 @@ impl FlyLoop {
 pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyReport> {
     if opts.camera == CameraSpec::Sim {
         anyhow::bail!(
-            "camera sim renders from a simulated pose, which `blimp fly` does not have: use v4l2:/dev/videoN or dir:PATH (or `blimp sim --serve` for a simulated blimp)"
+            "camera sim renders from a simulated pose, which `blimp fly` does not have: use v4l2:/dev/videoN or dir:PATH (or `blimp serve` for a simulated blimp)"
         );
     }
     let net = crate::cnn::load_model(&opts.model)?;

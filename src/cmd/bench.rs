@@ -202,7 +202,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     }
     if all || args.which == Which::Robustness {
         println!(
-            "robustness (blimp sim --serve in real time, udpin loopback, a heartbeat GCS receiving; 3 s of each attack; medians of {} runs):",
+            "robustness (blimp serve in real time, udpin loopback, a heartbeat GCS receiving; 3 s of each attack; medians of {} runs):",
             runs.min(3)
         );
         println!(
@@ -472,7 +472,7 @@ fn truth_serve(
     })
 }
 
-/// A `blimp sim --serve`-like bridge on `udpin:127.0.0.1:0` in a thread, at real time.
+/// A `blimp serve`-like bridge on `udpin:127.0.0.1:0` in a thread, at real time.
 /// Returns its port, the stop flag and the thread.
 fn serve_in_thread() -> anyhow::Result<(
     u16,

@@ -23,6 +23,7 @@ pub mod gondola;
 pub mod mission;
 pub mod observe;
 pub mod record;
+pub mod serve;
 pub mod sim;
 pub mod train;
 

@@ -1,6 +1,6 @@
 //! `blimp sim`: the paper's experiment in simulation (take off, the 2 m square, land) and its
-//! report; `--compare` flies the raw and the filtered CNN side by side; `--serve` keeps the
-//! simulated blimp on the floor for a ground station to fly.
+//! report; `--compare` flies the raw and the filtered CNN side by side. (`--serve` is `blimp
+//! serve`.)
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -12,9 +12,10 @@ use runtime::config::Config;
 use runtime::experiment::{self, ExperimentOptions};
 use runtime::sitl::{SitlOptions, Speed};
 
-/// `blimp sim` arguments.
+/// What `blimp sim` and `blimp serve` share: the simulated blimp, its localization, the ground
+/// station links and the outputs.
 #[derive(clap::Args)]
-pub struct SimArgs {
+pub struct SitlArgs {
     /// Localization: `cnn` (the shipped CNN on rendered camera frames, filtered), `raw` (the
     /// same CNN unfiltered, as in the paper), `truth` (the true pose plus noise).
     #[arg(long, value_enum, default_value = "cnn")]
@@ -26,15 +27,8 @@ pub struct SimArgs {
     /// to that room with `--model` (README "Fly in your own room").
     #[arg(long)]
     pub room: Option<PathBuf>,
-    /// Laps of the square.
-    #[arg(long, default_value_t = 1)]
-    pub laps: u32,
-    /// Fly the same seed with the raw and the filtered CNN and put the numbers side by side
-    /// (reports in OUT/raw, OUT/cnn, OUT/compare.md).
-    #[arg(long, conflicts_with_all = ["serve", "localization"])]
-    pub compare: bool,
-    /// Time factor (simulated seconds per second), or `max`. Default: max for the built-in
-    /// experiment, 1 with --serve.
+    /// Time factor (simulated seconds per second), or `max`. Default: max for `blimp sim`'s
+    /// experiment, 1 for `blimp serve`.
     #[arg(long)]
     pub speed: Option<Speed>,
     /// Seed of every random generator.
@@ -48,28 +42,22 @@ pub struct SimArgs {
     /// No GCS endpoints at all.
     #[arg(long, conflicts_with = "mavlink")]
     pub no_mavlink: bool,
-    /// Stay up disarmed and wait for a ground station to upload a mission, arm and start it.
-    #[arg(long)]
-    pub serve: bool,
-    /// Output folder for the report (default: blimp-out). With --serve, the flight log streams
-    /// to OUT/flight.csv (default: no flight log).
+    /// Output folder. `blimp sim`: the report (default: blimp-out). `blimp serve`: the flight
+    /// log streams to OUT/flight.csv (default: no flight log).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// State directory (mission, fence, rally, parameters). Default: the user's data
-    /// directory with --serve, none for the built-in experiment.
+    /// State directory (mission, fence, rally, parameters). Default: the user's data directory
+    /// for `blimp serve`, none for `blimp sim`'s experiment.
     #[arg(long)]
     pub state_dir: Option<PathBuf>,
     /// Write every MAVLink frame sent and received to this .tlog.
     #[arg(long)]
     pub tlog: Option<PathBuf>,
-    /// Give up after this much simulated time, s (default: 150 s per lap + 60 s).
-    #[arg(long)]
-    pub max_time: Option<f64>,
     /// No progress lines.
     #[arg(long, short)]
     pub quiet: bool,
-    /// Fly this plan (QGroundControl .plan or QGC WPL 110: mission, fence, rally) instead of
-    /// the built-in experiment; with --serve, load it as the vehicle's plan.
+    /// A plan (QGroundControl .plan or QGC WPL 110: mission, fence, rally): `blimp sim` flies
+    /// it instead of the built-in experiment; `blimp serve` loads it as the vehicle's plan.
     #[arg(long)]
     pub mission: Option<PathBuf>,
     #[command(flatten)]
@@ -78,27 +66,51 @@ pub struct SimArgs {
     pub signing: SigningArgs,
 }
 
-/// Runs `blimp sim`.
-pub fn run(args: SimArgs, mut config: Config) -> anyhow::Result<ExitCode> {
+/// `blimp sim` arguments.
+#[derive(clap::Args)]
+pub struct SimArgs {
+    #[command(flatten)]
+    pub sitl: SitlArgs,
+    /// Laps of the square.
+    #[arg(long, default_value_t = 1)]
+    pub laps: u32,
+    /// Fly the same seed with the raw and the filtered CNN and put the numbers side by side
+    /// (reports in OUT/raw, OUT/cnn, OUT/compare.md).
+    #[arg(long, conflicts_with_all = ["serve", "localization"])]
+    pub compare: bool,
+    /// Do not fly the experiment: serve the simulated blimp to ground stations, as `blimp
+    /// serve` does (kept for scripts written before `blimp serve`).
+    #[arg(long)]
+    pub serve: bool,
+    /// Give up after this much simulated time, s (default: 150 s per lap + 60 s).
+    #[arg(long)]
+    pub max_time: Option<f64>,
+}
+
+/// The simulation options of `args` for the experiment (`serve: false`) or for serving.
+pub(crate) fn sitl_options(
+    args: SitlArgs,
+    mut config: Config,
+    serve: bool,
+) -> anyhow::Result<SitlOptions> {
     config.security = args.signing.apply(config.security)?;
-    let stop = stop_flag()?;
     let mavlink = if args.no_mavlink {
         Vec::new()
     } else {
         gcs_endpoints(args.mavlink)?
     };
-    let state_dir = match (args.state_dir, args.serve) {
+    let state_dir = match (args.state_dir, serve) {
         (Some(d), _) => Some(d),
         (None, true) => dirs::data_dir().map(|d| d.join("blimp").join("state")),
         (None, false) => None,
     };
-    let speed = args.speed.unwrap_or(if args.serve {
+    let speed = args.speed.unwrap_or(if serve {
         Speed::Factor(1.0)
     } else {
         Speed::Max
     });
     let zenoh = args.zenoh.apply(config.zenoh.clone());
-    let sitl = SitlOptions {
+    Ok(SitlOptions {
         config,
         seed: args.seed,
         speed,
@@ -112,32 +124,32 @@ pub fn run(args: SimArgs, mut config: Config) -> anyhow::Result<ExitCode> {
             .map(crate::cmd::mission::load)
             .transpose()?,
         localization: args.localization,
-        model: args.model.clone(),
+        model: args.model,
         room: args
             .room
             .as_deref()
             .map(crate::cmd::dataset::read_room)
             .transpose()?,
         zenoh: Some(zenoh),
-    };
+    })
+}
+
+/// Runs `blimp sim`.
+pub fn run(args: SimArgs, config: Config) -> anyhow::Result<ExitCode> {
     if args.serve {
-        if !args.quiet {
-            println!(
-                "serving: simulated blimp disarmed on the floor, waiting for a ground station (Ctrl-C to stop)"
-            );
-        }
-        let flight_csv = args.out.as_deref().map(|d| d.join("flight.csv"));
-        experiment::serve(&sitl, &stop, !args.quiet, flight_csv.as_deref())?;
-        return Ok(ExitCode::SUCCESS);
+        return super::serve::run(super::serve::ServeArgs { sitl: args.sitl }, config);
     }
+    let stop = stop_flag()?;
+    let (quiet, out) = (args.sitl.quiet, args.sitl.out.clone());
+    let sitl = sitl_options(args.sitl, config, false)?;
     let laps = args.laps.max(1);
-    let out = args.out.unwrap_or_else(|| PathBuf::from("blimp-out"));
+    let out = out.unwrap_or_else(|| PathBuf::from("blimp-out"));
     let opts = ExperimentOptions {
         sitl,
         laps,
         out_dir: out.clone(),
         max_sim_time_s: args.max_time.unwrap_or(150.0 * f64::from(laps) + 60.0),
-        progress: !args.quiet,
+        progress: !quiet,
     };
     if args.compare {
         let (raw, cnn, table) = experiment::compare(&opts, &stop)?;

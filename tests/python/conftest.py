@@ -84,7 +84,7 @@ def serve(bridge_factory, tmp_path):
         g = Gcs()
         opened.append(g)
         state = state or (tmp_path / "state")
-        bridge = bridge_factory("sim", "--serve", "--speed", speed, "--mavlink", f"udpout:127.0.0.1:{g.port}",
+        bridge = bridge_factory("serve", "--speed", speed, "--mavlink", f"udpout:127.0.0.1:{g.port}",
                                 "--state-dir", str(state), "-q", *extra)
         return bridge, g.connect()
 

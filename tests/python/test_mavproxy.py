@@ -80,7 +80,7 @@ def test_mavproxy_flies_a_mission_from_its_prompt(bridge_factory, tmp_path):
     mp_conn, mp_port = udpin_any_port()
     mp_conn.close()  # MAVProxy binds it itself
     obs = Gcs(system=254, component=190)
-    bridge_factory("sim", "--serve", "--speed", "2", "--mavlink", f"udpout:127.0.0.1:{mp_port}",
+    bridge_factory("serve", "--speed", "2", "--mavlink", f"udpout:127.0.0.1:{mp_port}",
                    "--mavlink", f"udpout:127.0.0.1:{obs.port}", "--state-dir", str(tmp_path / "state"), "-q")
     mp = MavProxy(mp_port, str(tmp_path))
     try:

@@ -76,7 +76,7 @@ def test_mavsdk_mission_raw_upload_download_start(bridge_factory, tmp_path, sdk)
     result = sdk.add_any_connection(f"udpin://0.0.0.0:{port}")
     assert result == ConnectionResult.SUCCESS, result
     # Speed 2: MAVSDK's own timeouts are wall-clock; keep the simulated clock close to it.
-    bridge_factory("sim", "--serve", "--speed", "2", "--mavlink", f"udpout:127.0.0.1:{port}",
+    bridge_factory("serve", "--speed", "2", "--mavlink", f"udpout:127.0.0.1:{port}",
                    "--state-dir", str(tmp_path / "state"), "-q")
     system = sdk.first_autopilot(10.0)
     assert system is not None, "MAVSDK found no autopilot (HEARTBEAT from component 1) in 10 s"
@@ -119,7 +119,7 @@ def test_mavsdk_mission_plugin_every_field_it_generates(bridge_factory, tmp_path
 
     port = free_udp_port()
     assert sdk.add_any_connection(f"udpin://0.0.0.0:{port}") == ConnectionResult.SUCCESS
-    bridge_factory("sim", "--serve", "--speed", "2", "--mavlink", f"udpout:127.0.0.1:{port}",
+    bridge_factory("serve", "--speed", "2", "--mavlink", f"udpout:127.0.0.1:{port}",
                    "--state-dir", str(tmp_path / "state"), "-q")
     system = sdk.first_autopilot(10.0)
     assert system is not None

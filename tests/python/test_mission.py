@@ -65,7 +65,7 @@ def upload(m, items):
 
 def test_square_mission_over_udp(bridge_factory, tmp_path):
     m, port = udpin_any_port(source_system=255, source_component=190)
-    bridge_factory("sim", "--serve", "--speed", "5", "--mavlink", f"udpout:127.0.0.1:{port}", "--state-dir", str(tmp_path / "state"), "-q")
+    bridge_factory("serve", "--speed", "5", "--mavlink", f"udpout:127.0.0.1:{port}", "--state-dir", str(tmp_path / "state"), "-q")
     m = connect(m)
 
     origin_msg = m.recv_match(type="GPS_GLOBAL_ORIGIN", blocking=True, timeout=10)

@@ -24,7 +24,7 @@ def replies_to(g, kinds, seconds):
 def test_replies_go_only_where_their_target_was_heard(bridge_factory, tmp_path, ids):
     a, b = Gcs(*ids[0]), Gcs(*ids[1])
     try:
-        bridge_factory("sim", "--serve", "--speed", "5", "--state-dir", str(tmp_path / "state"), "-q",
+        bridge_factory("serve", "--speed", "5", "--state-dir", str(tmp_path / "state"), "-q",
                        "--mavlink", f"udpout:127.0.0.1:{a.port}", "--mavlink", f"udpout:127.0.0.1:{b.port}")
         a.connect()
         b.connect()

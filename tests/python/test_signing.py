@@ -49,7 +49,7 @@ def ground(bridge_factory, tmp_path):
         links = []
         for g in stations:
             links += ["--mavlink", f"udpout:127.0.0.1:{g.port}"]
-        bridge = bridge_factory("sim", "--serve", "--speed", speed, *links, "--state-dir",
+        bridge = bridge_factory("serve", "--speed", speed, *links, "--state-dir",
                                 str(state or tmp_path / "state"), "-q", *extra)
         return bridge, [g.connect() for g in stations]
 

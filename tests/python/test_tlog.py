@@ -30,7 +30,7 @@ def test_tlog_readable_by_mavlogdump(bridge_factory, tmp_path):
     tlog = tmp_path / "flight.tlog"
     g = Gcs()
     t_start = time.time()
-    bridge = bridge_factory("sim", "--serve", "--speed", SPEED, "--mavlink", f"udpout:127.0.0.1:{g.port}",
+    bridge = bridge_factory("serve", "--speed", SPEED, "--mavlink", f"udpout:127.0.0.1:{g.port}",
                             "--state-dir", str(tmp_path / "state"), "--tlog", str(tlog), "-q")
     g.connect()
     g.drain(3.0)  # a few seconds of telemetry, with our HEARTBEATs going the other way

@@ -65,7 +65,7 @@ def test_raw_frames_status_and_liveliness(bridge_factory, tmp_path):
     conn, uport = udpin_any_port(source_system=255)
     zport = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
-    bridge = bridge_factory("sim", "--serve", "--speed", SPEED, "-q",
+    bridge = bridge_factory("serve", "--speed", SPEED, "-q",
                             "--mavlink", f"udpout:127.0.0.1:{uport}",
                             "--state-dir", str(tmp_path / "state"),
                             "--zenoh-listen", endpoint)

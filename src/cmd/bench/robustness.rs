@@ -1,4 +1,4 @@
-//! `blimp bench robustness`: the control loop under attack. A `blimp sim --serve` bridge runs
+//! `blimp bench robustness`: the control loop under attack. A `blimp serve` bridge runs
 //! in real time on `udpin:127.0.0.1:0` in a thread; a real ground station (heartbeats from its
 //! own socket) receives the pose stream while attackers on other sockets flood the same port.
 //! For each attack: the worst and 99th-percentile lateness of a control step against its
@@ -92,7 +92,7 @@ pub fn attack(name: &'static str, seconds: f64, seed: u64) -> anyhow::Result<Att
             .map(|a| a.port())
             .unwrap_or(0);
         let _ = port_tx.send(port);
-        // The serve loop of `blimp sim --serve`, with each step's lateness recorded.
+        // The serve loop of `blimp serve`, with each step's lateness recorded.
         let start_wall = Instant::now();
         let start_sim = sitl.now();
         let mut late_ms = Vec::new();
