@@ -36,12 +36,12 @@ pub struct Coverage {
 
 /// Coverage of `samples` over a square flight area of side `flight_area_m` centred on the
 /// origin, on a grid of `cell_m` squares.
-pub fn coverage(samples: &[Sample], flight_area_m: f64, cell_m: f64) -> Coverage {
+pub fn coverage(samples: &[PoseRow], flight_area_m: f64, cell_m: f64) -> Coverage {
     let n_side = (flight_area_m / cell_m).ceil().max(1.0) as usize;
     let mut cells = vec![false; n_side * n_side];
     let mut hist = [0usize; 36];
     let mut outside = 0;
-    let range = |f: &dyn Fn(&Sample) -> f64| {
+    let range = |f: &dyn Fn(&PoseRow) -> f64| {
         samples
             .iter()
             .map(f)

@@ -105,7 +105,7 @@ impl DatasetInfo {
 
 /// One frame's row in `poses.csv`.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Sample {
+pub struct PoseRow {
     /// Image file name, relative to the split folder.
     pub file: String,
     /// Timestamp, s.
@@ -122,7 +122,7 @@ pub struct Sample {
     pub session: u32,
 }
 
-impl Sample {
+impl PoseRow {
     /// The row as written in `poses.csv` (no newline).
     pub fn to_row(&self) -> String {
         let p = self.position_ned_m;

@@ -42,11 +42,11 @@
 //! can train on. [`coverage`] summarises where a split's poses are.
 //!
 //! ```
-//! use dataset::{ImageFormat, ImageInfo, Sample, SplitWriter};
+//! use dataset::{ImageFormat, ImageInfo, PoseRow, SplitWriter};
 //! let dir = tempfile::tempdir().unwrap();
 //! let image = ImageInfo { width_px: 8, height_px: 8, format: ImageFormat::Png };
 //! let mut w = SplitWriter::create(dir.path(), "train", &image).unwrap();
-//! let pose = Sample { file: String::new(), timestamp_s: 0.0, position_ned_m: [0.0, 0.0, -1.5], yaw_rad: 0.0, roll_rad: 0.0, pitch_rad: 0.0, session: 0 };
+//! let pose = PoseRow { file: String::new(), timestamp_s: 0.0, position_ned_m: [0.0, 0.0, -1.5], yaw_rad: 0.0, roll_rad: 0.0, pitch_rad: 0.0, session: 0 };
 //! w.write_image(pose, &image::RgbImage::new(8, 8)).unwrap();
 //! let split = w.finish().unwrap();
 //! let mut info = dataset::DatasetInfo::new(image, "rendered");
@@ -78,7 +78,7 @@ use error::io;
 use format::check_file_name;
 pub use format::{
     DatasetInfo, FORMAT_VERSION, INFO_FILE, ImageFormat, ImageInfo, POSES_FILE, POSES_HEADER,
-    Sample, SplitInfo,
+    PoseRow, SplitInfo,
 };
 pub use reader::{Dataset, ImageCheck, Split, load, load_with, read_poses};
 pub use writer::{SplitWriter, encode, write_info};
@@ -87,8 +87,8 @@ pub use writer::{SplitWriter, encode, write_info};
 mod tests {
     use super::*;
 
-    fn sample(i: usize, session: u32) -> Sample {
-        Sample {
+    fn sample(i: usize, session: u32) -> PoseRow {
+        PoseRow {
             file: String::new(),
             timestamp_s: i as f64 * 0.1,
             position_ned_m: [0.1 * i as f64 - 1.0, -0.05 * i as f64, -1.5],
@@ -240,10 +240,10 @@ mod tests {
 
     #[test]
     fn duplicate_and_escaping_file_names_are_rejected() {
-        assert!(Sample::parse_row("../x.png,0,0,0,0,0,0,0,1").is_err());
-        assert!(Sample::parse_row("/x.png,0,0,0,0,0,0,0,1").is_err());
-        assert!(Sample::parse_row("x.png,0,0,0,NaN,0,0,0,1").is_err());
-        assert!(Sample::parse_row("x.png,0,0,0,0,0,0,0,-1").is_err());
+        assert!(PoseRow::parse_row("../x.png,0,0,0,0,0,0,0,1").is_err());
+        assert!(PoseRow::parse_row("/x.png,0,0,0,0,0,0,0,1").is_err());
+        assert!(PoseRow::parse_row("x.png,0,0,0,NaN,0,0,0,1").is_err());
+        assert!(PoseRow::parse_row("x.png,0,0,0,0,0,0,0,-1").is_err());
         let dir = tempfile::tempdir().expect("tempdir");
         let p = dir.path().join(POSES_FILE);
         fs::write(
@@ -260,7 +260,7 @@ mod tests {
 
     #[test]
     fn coverage_counts_cells_and_headings() {
-        let samples: Vec<Sample> = (0..20).map(|i| sample(i, (i / 10) as u32)).collect();
+        let samples: Vec<PoseRow> = (0..20).map(|i| sample(i, (i / 10) as u32)).collect();
         let c = coverage(&samples, 3.0, 0.5);
         assert_eq!(c.count, 20);
         assert_eq!(c.sessions, 2);

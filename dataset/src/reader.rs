@@ -28,7 +28,7 @@ pub struct Split {
     /// Its folder.
     pub dir: PathBuf,
     /// The rows of `poses.csv`, in order.
-    pub samples: Vec<Sample>,
+    pub samples: Vec<PoseRow>,
     /// The declared frame size and format.
     pub image: ImageInfo,
 }
@@ -201,7 +201,7 @@ pub fn load_with(root: &Path, check: ImageCheck) -> Result<Dataset, DatasetError
 }
 
 /// Reads and checks a `poses.csv`: the header, every row, no file named twice.
-pub fn read_poses(path: &Path) -> Result<Vec<Sample>, DatasetError> {
+pub fn read_poses(path: &Path) -> Result<Vec<PoseRow>, DatasetError> {
     let file = File::open(path).map_err(io(path))?;
     let row_err = |line: usize, message: String| DatasetError::Row {
         path: path.to_path_buf(),
@@ -233,7 +233,7 @@ pub fn read_poses(path: &Path) -> Result<Vec<Sample>, DatasetError> {
         if line.trim().is_empty() {
             continue;
         }
-        let s = Sample::parse_row(&line).map_err(|m| row_err(n, m))?;
+        let s = PoseRow::parse_row(&line).map_err(|m| row_err(n, m))?;
         if let Some(first) = names.insert(s.file.clone(), n) {
             return Err(row_err(
                 n,

@@ -66,7 +66,7 @@ impl SplitWriter {
     /// (the sample's `file` is replaced); returns the name.
     pub fn write_image(
         &mut self,
-        sample: Sample,
+        sample: PoseRow,
         image: &RgbImage,
     ) -> Result<String, DatasetError> {
         let name = self.next_file_name();
@@ -87,7 +87,7 @@ impl SplitWriter {
             source,
         })?;
         self.write_encoded(
-            Sample {
+            PoseRow {
                 file: name.clone(),
                 ..sample
             },
@@ -97,7 +97,7 @@ impl SplitWriter {
     }
 
     /// Writes an already encoded frame under `sample.file` and appends its row.
-    pub fn write_encoded(&mut self, sample: Sample, bytes: &[u8]) -> Result<(), DatasetError> {
+    pub fn write_encoded(&mut self, sample: PoseRow, bytes: &[u8]) -> Result<(), DatasetError> {
         check_file_name(&sample.file).map_err(|message| DatasetError::Invalid {
             path: self.csv_path.clone(),
             message,

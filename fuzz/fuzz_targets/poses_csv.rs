@@ -1,20 +1,20 @@
 //! `poses.csv`: the row parser on every line, and `dataset::read_poses` on the whole file
 //! (written to a temporary file: the reader takes a path). Never panics; a parsed row written
-//! back with `Sample::to_row` parses again.
+//! back with `PoseRow::to_row` parses again.
 
 #![no_main]
 
 use std::io::Write;
 
-use dataset::Sample;
+use dataset::PoseRow;
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
     if let Ok(text) = std::str::from_utf8(data) {
         for line in text.lines() {
-            if let Ok(s) = Sample::parse_row(line) {
+            if let Ok(s) = PoseRow::parse_row(line) {
                 let row = s.to_row();
-                let again = Sample::parse_row(&row).expect("a written row parses");
+                let again = PoseRow::parse_row(&row).expect("a written row parses");
                 assert_eq!(again.file, s.file);
                 assert_eq!(again.session, s.session);
             }

@@ -75,7 +75,7 @@ pub fn default_init() -> PathBuf {
 
 /// Why a dataset cannot be adapted to, or `None` if it can: too few images, or poses that do
 /// not cover the flight area or the headings.
-pub fn refusal(samples: &[dataset::Sample], flight_area_m: f64) -> Option<String> {
+pub fn refusal(samples: &[dataset::PoseRow], flight_area_m: f64) -> Option<String> {
     if samples.len() < MIN_TRAIN_IMAGES {
         return Some(format!(
             "{} training images; blimp adapt needs at least {MIN_TRAIN_IMAGES} (record longer)",
@@ -483,8 +483,8 @@ mod tests {
         assert!(val.iter().all(|s| s.pose.x_m >= 90.0));
     }
 
-    fn pose(x: f64, y: f64, yaw: f64) -> dataset::Sample {
-        dataset::Sample {
+    fn pose(x: f64, y: f64, yaw: f64) -> dataset::PoseRow {
+        dataset::PoseRow {
             file: String::new(),
             timestamp_s: 0.0,
             position_ned_m: [x, y, -1.5],

@@ -11,7 +11,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use dataset::{DatasetInfo, ImageFormat, ImageInfo, Sample, SplitWriter};
+use dataset::{DatasetInfo, ImageFormat, ImageInfo, PoseRow, SplitWriter};
 use plotters::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -338,7 +338,7 @@ pub fn generate(args: &DatasetArgs, out: &Path) -> anyhow::Result<()> {
                 )?;
                 for (i, bytes) in block.iter().zip(encoded) {
                     let (t, pose) = poses[*i];
-                    let sample = Sample {
+                    let sample = PoseRow {
                         file: writer.next_file_name(),
                         timestamp_s: t,
                         position_ned_m: pose.position_ned_m,
@@ -577,7 +577,7 @@ mod tests {
         let cov = dataset::coverage(
             &poses
                 .iter()
-                .map(|(t, p)| Sample {
+                .map(|(t, p)| PoseRow {
                     file: String::new(),
                     timestamp_s: *t,
                     position_ned_m: p.position_ned_m,

@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use dataset::{DatasetInfo, ImageFormat, ImageInfo, Sample, SplitWriter};
+use dataset::{DatasetInfo, ImageFormat, ImageInfo, PoseRow, SplitWriter};
 use link::endpoint::{Endpoint, EndpointSpec};
 
 use runtime::camera::{self, CameraSpec, CameraWorker, Frame, GlitchStats, WorkerMsg, unix_now_s};
@@ -178,7 +178,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
                         stats.dropped_size += 1;
                         continue;
                     }
-                    let sample = Sample {
+                    let sample = PoseRow {
                         file: String::new(),
                         timestamp_s: frame.timestamp_s,
                         position_ned_m: pose.position_ned_m,

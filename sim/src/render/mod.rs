@@ -50,7 +50,7 @@ pub use scene::{Moved, SceneVariation};
 
 /// A rendered frame and the glitch it carries, if any.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Frame {
+pub struct RenderedFrame {
     /// The image (RGB, 8 bits).
     pub image: RgbImage,
     /// The glitch applied, if any.
@@ -74,16 +74,16 @@ pub fn render_frame(
     effects: &Effects,
     seed: u64,
     previous_pose: Option<&Pose>,
-) -> Frame {
+) -> RenderedFrame {
     let mut rng = SplitMix::new(seed ^ 0xca3e_7a00_f00d_0001);
     let glitch = draw_glitch(effects, camera.width_px, camera.height_px, &mut rng);
     if glitch == Some(Glitch::Frozen) {
         return match previous_pose {
-            Some(prev) => Frame {
+            Some(prev) => RenderedFrame {
                 image: clean_with_effects(room, scene, prev, camera, effects, seed).0,
                 glitch,
             },
-            None => Frame {
+            None => RenderedFrame {
                 image: clean_with_effects(room, scene, pose, camera, effects, seed).0,
                 glitch: None,
             },
@@ -93,7 +93,7 @@ pub fn render_frame(
     if let Some(g) = &glitch {
         apply_glitch(&mut image, g, None, &mut rng);
     }
-    Frame { image, glitch }
+    RenderedFrame { image, glitch }
 }
 
 fn clean_with_effects(
