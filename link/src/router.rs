@@ -13,6 +13,9 @@
 //! after [`POLL_BUDGET`]; the rest waits for the next `poll`. A frame that decodes as a
 //! HEARTBEAT (any type) makes its sender a heartbeat peer of its endpoint
 //! ([`Endpoint::confirm_heartbeat`]), so that floods from new sources cannot push it out.
+//! The router remembers only where each system was last heard, to route replies to it; whether
+//! a ground station is still there is the vehicle's to judge ([`Vehicle::last_gcs_heartbeat`],
+//! which the GCS-loss failsafe reads), from the heartbeats the router hands it.
 //!
 //! With a signing key ([`GcsLinks::enable_signing`], policy in [`crate::signing::GcsSigning`]):
 //! every frame the vehicle sends is signed, and every frame received must verify before it
@@ -83,7 +86,6 @@ pub struct GcsLinks {
     component_id: u8,
     sequence: u8,
     stats: RouterStats,
-    gcs_seen: BTreeMap<(usize, u8), Duration>,
     /// Frames received but not handled yet, per endpoint (at most [`MAX_FRAMES_PER_POLL`]).
     backlog: Vec<VecDeque<Received>>,
     /// Error logging per endpoint.
@@ -147,7 +149,6 @@ impl GcsLinks {
             component_id,
             sequence: 0,
             stats: RouterStats::default(),
-            gcs_seen: BTreeMap::new(),
             received: Vec::new(),
             taps: Vec::new(),
             heard: BTreeMap::new(),
@@ -207,11 +208,6 @@ impl GcsLinks {
             signing: self.signing.stats(),
             ..self.stats
         }
-    }
-
-    /// Last GCS heartbeat time per (endpoint index, GCS system id).
-    pub fn gcs_seen(&self) -> &BTreeMap<(usize, u8), Duration> {
-        &self.gcs_seen
     }
 
     /// Reads every endpoint, hands messages for us to `vehicle`, routes the rest; announces
@@ -291,11 +287,8 @@ impl GcsLinks {
         match frame.decode() {
             Ok((header, msg)) => {
                 self.stats.to_vehicle += 1;
-                if let MavMessage::HEARTBEAT(hb) = &msg {
+                if let MavMessage::HEARTBEAT(_) = &msg {
                     self.endpoints[i].confirm_heartbeat(received.source);
-                    if hb.mavtype == mavlink::dialects::common::MavType::MAV_TYPE_GCS {
-                        self.gcs_seen.insert((i, frame.system_id), now);
-                    }
                 }
                 vehicle.handle_message(now, &header, &msg);
             }

@@ -232,8 +232,9 @@ fn unsigned_frames_change_nothing_and_signed_ones_work() {
         !has_mission_request(&msgs),
         "unsigned MISSION_COUNT started an upload"
     );
-    assert!(
-        rig.links.gcs_seen().is_empty(),
+    assert_eq!(
+        rig.vehicle.last_gcs_heartbeat(),
+        None,
         "unsigned GCS heartbeat counted"
     );
     assert_eq!(rig.links.stats().signing.verify.unsigned, 4);
@@ -253,6 +254,7 @@ fn unsigned_frames_change_nothing_and_signed_ones_work() {
     }
 
     // The same, signed.
+    let unsigned_done = rig.now;
     for msg in [arm(), param_set(42.0), mission_count(), gcs_heartbeat()] {
         let bytes = gcs.signed(&msg);
         gcs.send(&bytes);
@@ -263,7 +265,12 @@ fn unsigned_frames_change_nothing_and_signed_ones_work() {
     assert!(has_ack(&msgs, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM));
     assert_eq!(rig.gcs_timeout_s(), 42.0);
     assert!(has_mission_request(&msgs), "signed MISSION_COUNT");
-    assert_eq!(rig.links.gcs_seen().len(), 1, "signed GCS heartbeat");
+    assert!(
+        rig.vehicle
+            .last_gcs_heartbeat()
+            .is_some_and(|t| t > unsigned_done),
+        "signed GCS heartbeat not counted"
+    );
     assert_eq!(rig.links.stats().signing.verify.accepted, 4);
 }
 

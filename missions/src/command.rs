@@ -497,21 +497,26 @@ pub fn decode_item(raw: &RawItem) -> Result<MissionItem, MavMissionResult> {
 
 /// Decode a whole mission plan and check what needs the whole plan: each item's `seq` equals
 /// its index (`INVALID_SEQUENCE`) and every `DO_JUMP` lands inside the plan (`INVALID_PARAM1`).
-/// The error carries the seq of the offending item.
+/// The error carries the seq of the offending item; every item is decoded before any `DO_JUMP`
+/// target is checked.
 pub fn decode_mission(items: &[RawItem]) -> Result<Vec<MissionItem>, (u16, MavMissionResult)> {
     let count = items.len();
-    let mut out = Vec::with_capacity(count);
-    for (index, raw) in items.iter().enumerate() {
-        if usize::from(raw.seq) != index {
-            return Err((raw.seq, MAV_MISSION_INVALID_SEQUENCE));
-        }
-        let item = decode_item(raw).map_err(|r| (raw.seq, r))?;
+    let out = items
+        .iter()
+        .enumerate()
+        .map(|(index, raw)| {
+            if usize::from(raw.seq) != index {
+                return Err((raw.seq, MAV_MISSION_INVALID_SEQUENCE));
+            }
+            decode_item(raw).map_err(|r| (raw.seq, r))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    for item in &out {
         if let Command::DoJump { target_seq, .. } = item.command
             && usize::from(target_seq) >= count
         {
-            return Err((raw.seq, MAV_MISSION_INVALID_PARAM1));
+            return Err((item.seq, MAV_MISSION_INVALID_PARAM1));
         }
-        out.push(item);
     }
     Ok(out)
 }

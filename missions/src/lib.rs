@@ -11,6 +11,9 @@
 //! - [`MissionServer`]: the vehicle side of the mission protocol for mission, fence and rally
 //!   plans. It does no I/O and reads no clock (quinn-proto style): feed it messages and `now`,
 //!   drain [`MissionServer::poll_transmit`] and [`MissionServer::poll_event`].
+//! - [`DecodedPlan`]: an accepted plan, decoded and validated once by [`validate_plan`] when
+//!   the server takes it; [`MissionServer::decoded`] hands it to the vehicle, beside the wire
+//!   form [`MissionServer::plan`] ([`StoredPlan`]) that downloads and the state directory use.
 //! - [`GeoOrigin`]: local NED <-> geodetic conversion (flat earth, room scale).
 //!
 //! ```
@@ -46,8 +49,8 @@ pub use fence::{
 pub use geo::GeoOrigin;
 pub use raw::{MissionType, MissionTypeAll, RawItem, UnknownEnumValue, mav_cmd, mav_frame};
 pub use server::{
-    Direction, Event, Feasibility, Infeasible, MissionServer, Outgoing, StoredPlan, TransferConfig,
-    TransferFailure, check_item, plan_id, validate_plan,
+    DecodedPlan, Direction, Event, Feasibility, Infeasible, MissionServer, Outgoing, StoredPlan,
+    TransferConfig, TransferFailure, check_item, plan_id, validate_plan,
 };
 
 /// Re-exported so users name the same `MAV_MISSION_RESULT` type as the errors here.

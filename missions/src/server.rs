@@ -37,8 +37,8 @@ use mavlink::dialects::common::{
 };
 use serde::{Deserialize, Serialize};
 
-use crate::command::decode_item;
-use crate::fence::{check_fence_item, check_rally_item, decode_fence, decode_rally};
+use crate::command::{MissionItem, Position, decode_item, decode_mission};
+use crate::fence::{Geofence, check_fence_item, check_rally_item, decode_fence, decode_rally};
 use crate::raw::{MissionType, RawItem};
 
 use MavMissionResult::{
@@ -98,6 +98,40 @@ impl Default for StoredPlan {
     }
 }
 
+/// A plan decoded and validated once, by [`validate_plan`]: what the vehicle flies, fences
+/// itself with or returns to. The [`MissionServer`] keeps one per plan type beside its wire form
+/// ([`StoredPlan`]) and hands it out with [`MissionServer::decoded`], so nothing downstream
+/// decodes raw items again.
+#[derive(Clone, Debug, PartialEq)]
+pub enum DecodedPlan {
+    /// A mission: its items in order (`seq` equal to the index), every `DO_JUMP` inside it.
+    Mission(Vec<MissionItem>),
+    /// A geofence; an empty one allows everything.
+    Fence(Geofence),
+    /// Rally points (return-to-launch targets), in order.
+    Rally(Vec<Position>),
+}
+
+impl DecodedPlan {
+    /// The empty plan of a type (what `count = 0` or `MISSION_CLEAR_ALL` leaves).
+    pub fn empty(t: MissionType) -> Self {
+        match t {
+            MissionType::Mission => Self::Mission(Vec::new()),
+            MissionType::Fence => Self::Fence(Geofence::default()),
+            MissionType::Rally => Self::Rally(Vec::new()),
+        }
+    }
+
+    /// Which plan this is.
+    pub fn mission_type(&self) -> MissionType {
+        match self {
+            Self::Mission(_) => MissionType::Mission,
+            Self::Fence(_) => MissionType::Fence,
+            Self::Rally(_) => MissionType::Rally,
+        }
+    }
+}
+
 /// The opaque id of a list of items: 32-bit FNV-1a over every field, mapped away from 0.
 pub fn plan_id(items: &[RawItem]) -> u32 {
     let mut h: u32 = 0x811c_9dc5;
@@ -135,19 +169,27 @@ pub fn check_item(t: MissionType, raw: &RawItem) -> Result<(), MavMissionResult>
     }
 }
 
-/// Check a whole plan of type `t`: every item, seqs `0..n`, and what spans items (DO_JUMP
-/// targets, fence polygon vertex runs). The error carries the seq of the offending item.
-pub fn validate_plan(t: MissionType, items: &[RawItem]) -> Result<(), (u16, MavMissionResult)> {
-    for (index, raw) in items.iter().enumerate() {
-        if usize::from(raw.seq) != index {
-            return Err((raw.seq, MAV_MISSION_INVALID_SEQUENCE));
-        }
-        check_item(t, raw).map_err(|r| (raw.seq, r))?;
-    }
+/// Check a whole plan of type `t` and decode it: every item, seqs `0..n`, and what spans items
+/// (DO_JUMP targets, fence polygon vertex runs). The error carries the seq of the offending
+/// item; every item is checked on its own before anything that spans items.
+pub fn validate_plan(
+    t: MissionType,
+    items: &[RawItem],
+) -> Result<DecodedPlan, (u16, MavMissionResult)> {
     match t {
-        MissionType::Mission => crate::command::decode_mission(items).map(|_| ()),
-        MissionType::Fence => decode_fence(items).map(|_| ()),
-        MissionType::Rally => decode_rally(items).map(|_| ()),
+        // Each checks every item (its seq, then the item) before anything that spans items.
+        MissionType::Mission => decode_mission(items).map(DecodedPlan::Mission),
+        MissionType::Rally => decode_rally(items).map(DecodedPlan::Rally),
+        MissionType::Fence => {
+            // Every item first, so a bad item is blamed before a polygon run it cuts short.
+            for (index, raw) in items.iter().enumerate() {
+                if usize::from(raw.seq) != index {
+                    return Err((raw.seq, MAV_MISSION_INVALID_SEQUENCE));
+                }
+                check_item(t, raw).map_err(|r| (raw.seq, r))?;
+            }
+            decode_fence(items).map(DecodedPlan::Fence)
+        }
     }
 }
 
@@ -167,8 +209,8 @@ pub struct Infeasible {
 /// plan is accepted: an upload it refuses is answered with the refusal's code and leaves the
 /// stored plan as it was.
 pub trait Feasibility: std::fmt::Debug + Send + Sync {
-    /// Whether the vehicle can fly (or use) `items` as its plan of type `t`.
-    fn check(&self, t: MissionType, items: &[RawItem]) -> Result<(), Infeasible>;
+    /// Whether the vehicle can fly (or use) `plan`, already decoded and valid MAVLink.
+    fn check(&self, plan: &DecodedPlan) -> Result<(), Infeasible>;
 }
 
 /// A message for the driver to send.
@@ -230,7 +272,8 @@ pub enum Event {
         reason: String,
     },
     /// A stored plan was replaced (upload accepted, `count = 0`, or `MISSION_CLEAR_ALL`).
-    /// Persist it and reload it into the executor.
+    /// Persist it ([`MissionServer::plan`]) and reload it into the executor
+    /// ([`MissionServer::decoded`]).
     PlanChanged {
         /// Which plan.
         mission_type: MissionType,
@@ -287,13 +330,30 @@ struct Completed {
     opaque_id: u32,
 }
 
+/// One plan type's accepted plan: the wire form (served, persisted) and the same plan decoded.
+#[derive(Clone, Debug)]
+struct Accepted {
+    stored: StoredPlan,
+    decoded: DecodedPlan,
+}
+
+impl Accepted {
+    fn empty(t: MissionType) -> Self {
+        Self {
+            stored: StoredPlan::default(),
+            decoded: DecodedPlan::empty(t),
+        }
+    }
+}
+
 /// The vehicle side of the mission protocol for all three plan types. See the module docs.
 #[derive(Clone, Debug)]
 pub struct MissionServer {
     system_id: u8,
     component_id: u8,
     config: TransferConfig,
-    plans: [StoredPlan; 3],
+    /// Indexed by [`MissionType::index`].
+    plans: [Accepted; 3],
     transfer: Transfer,
     completed: Option<Completed>,
     transmit: VecDeque<Outgoing>,
@@ -325,7 +385,7 @@ impl MissionServer {
             system_id,
             component_id,
             config,
-            plans: Default::default(),
+            plans: MissionType::ALL.map(Accepted::empty),
             transfer: Transfer::Idle,
             completed: None,
             transmit: VecDeque::new(),
@@ -344,9 +404,16 @@ impl MissionServer {
         &self.config
     }
 
-    /// The stored plan of a type.
+    /// The stored plan of a type, in its wire form (what downloads serve and the state
+    /// directory keeps).
     pub fn plan(&self, t: MissionType) -> &StoredPlan {
-        &self.plans[t.index()]
+        &self.plans[t.index()].stored
+    }
+
+    /// The stored plan of a type, decoded (what the vehicle flies): the same plan as
+    /// [`MissionServer::plan`], decoded once when it was accepted.
+    pub fn decoded(&self, t: MissionType) -> &DecodedPlan {
+        &self.plans[t.index()].decoded
     }
 
     /// Replace a stored plan (from the state directory or a file), validated like an upload.
@@ -359,8 +426,11 @@ impl MissionServer {
         if plan.items.len() > usize::from(self.config.max_items) {
             return Err((0, MAV_MISSION_NO_SPACE));
         }
-        validate_plan(t, &plan.items)?;
-        self.plans[t.index()] = StoredPlan::new(plan.items);
+        let decoded = validate_plan(t, &plan.items)?;
+        self.plans[t.index()] = Accepted {
+            stored: StoredPlan::new(plan.items),
+            decoded,
+        };
         self.completed = None;
         Ok(())
     }
@@ -533,7 +603,7 @@ impl MissionServer {
             return;
         }
         if count == 0 {
-            let id = self.replace_plan(t, Vec::new());
+            let id = self.replace_plan(t, Vec::new(), DecodedPlan::empty(t));
             self.send_ack(gcs, MAV_MISSION_ACCEPTED, mt, id);
             return;
         }
@@ -595,11 +665,14 @@ impl MissionServer {
         }
         let items = std::mem::take(items);
         self.transfer = Transfer::Idle;
-        if let Err((seq, result)) = validate_plan(t, &items) {
-            self.reject(gcs, t, Some(seq), result);
-            return;
-        }
-        if let Some(Err(e)) = self.feasibility.as_ref().map(|f| f.check(t, &items)) {
+        let decoded = match validate_plan(t, &items) {
+            Ok(decoded) => decoded,
+            Err((seq, result)) => {
+                self.reject(gcs, t, Some(seq), result);
+                return;
+            }
+        };
+        if let Some(Err(e)) = self.feasibility.as_ref().map(|f| f.check(&decoded)) {
             self.events.push_back(Event::Infeasible {
                 mission_type: t,
                 seq: e.seq,
@@ -608,7 +681,7 @@ impl MissionServer {
             self.reject(gcs, t, Some(e.seq), e.result);
             return;
         }
-        let id = self.replace_plan(t, items);
+        let id = self.replace_plan(t, items, decoded);
         self.completed = Some(Completed {
             gcs,
             mission_type: t,
@@ -639,7 +712,7 @@ impl MissionServer {
             }
             _ => false,
         };
-        if usize::from(seq) >= self.plans[t.index()].items.len() {
+        if usize::from(seq) >= self.plans[t.index()].stored.items.len() {
             self.send_ack(gcs, MAV_MISSION_INVALID_SEQUENCE, mt, 0);
             if tracked {
                 self.transfer = Transfer::Idle;
@@ -672,7 +745,7 @@ impl MissionServer {
             Some(_) => self.abandon(),
             None => {}
         }
-        let count = self.plans[t.index()].items.len() as u16;
+        let count = self.plans[t.index()].stored.items.len() as u16;
         self.send_count(gcs, t);
         if count > 0 {
             self.transfer = Transfer::Download {
@@ -728,10 +801,10 @@ impl MissionServer {
         }
         self.completed = None;
         let id = match MissionType::from_mav(mt) {
-            Some(t) => self.replace_plan(t, Vec::new()),
+            Some(t) => self.replace_plan(t, Vec::new(), DecodedPlan::empty(t)),
             None => {
                 for t in MissionType::ALL {
-                    self.replace_plan(t, Vec::new());
+                    self.replace_plan(t, Vec::new(), DecodedPlan::empty(t));
                 }
                 0
             }
@@ -741,10 +814,11 @@ impl MissionServer {
 
     // ---- helpers ----
 
-    fn replace_plan(&mut self, t: MissionType, items: Vec<RawItem>) -> u32 {
-        let plan = StoredPlan::new(items);
-        let id = plan.opaque_id;
-        self.plans[t.index()] = plan;
+    /// `decoded` is `items` decoded (by [`validate_plan`], or empty for empty `items`).
+    fn replace_plan(&mut self, t: MissionType, items: Vec<RawItem>, decoded: DecodedPlan) -> u32 {
+        let stored = StoredPlan::new(items);
+        let id = stored.opaque_id;
+        self.plans[t.index()] = Accepted { stored, decoded };
         self.events.push_back(Event::PlanChanged {
             mission_type: t,
             opaque_id: id,
@@ -803,7 +877,7 @@ impl MissionServer {
     }
 
     fn send_count(&mut self, gcs: Gcs, t: MissionType) {
-        let plan = &self.plans[t.index()];
+        let plan = &self.plans[t.index()].stored;
         let message = MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
             count: plan.items.len() as u16,
             target_system: gcs.0,
@@ -815,7 +889,7 @@ impl MissionServer {
     }
 
     fn send_item(&mut self, gcs: Gcs, t: MissionType, seq: u16) {
-        if let Some(item) = self.plans[t.index()].items.get(usize::from(seq)) {
+        if let Some(item) = self.plans[t.index()].stored.items.get(usize::from(seq)) {
             let message = MavMessage::MISSION_ITEM_INT(item.to_item_int(gcs.0, gcs.1));
             self.push(gcs, message);
         }

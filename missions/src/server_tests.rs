@@ -257,7 +257,8 @@ fn plan_for(t: MissionType) -> Vec<RawItem> {
 #[test]
 fn fixtures_are_valid() {
     for t in MissionType::ALL {
-        assert_eq!(validate_plan(t, &plan_for(t)), Ok(()), "{t:?}");
+        let decoded = validate_plan(t, &plan_for(t)).expect("a valid fixture");
+        assert_eq!(decoded.mission_type(), t, "{t:?}");
     }
 }
 
@@ -272,6 +273,8 @@ fn upload_each_type() {
         assert_ne!(ack.opaque_id, 0);
         assert_eq!(h.server.plan(t).items, items);
         assert_eq!(h.server.plan(t).opaque_id, ack.opaque_id);
+        // The vehicle gets the plan decoded, as the upload was validated.
+        assert_eq!(Ok(h.server.decoded(t)), validate_plan(t, &items).as_ref());
         assert_eq!(
             h.events(),
             vec![Event::PlanChanged {
@@ -285,6 +288,7 @@ fn upload_each_type() {
                 h.server.plan(other).items.is_empty(),
                 "other plans untouched"
             );
+            assert_eq!(h.server.decoded(other), &DecodedPlan::empty(other));
         }
     }
 }
@@ -391,12 +395,17 @@ fn clear_all_one_type_and_all_types() {
     assert!(matches!(&out[..], [MavMessage::MISSION_ACK(a)] if a.mavtype == MAV_MISSION_ACCEPTED));
     assert!(h.server.plan(MissionType::Fence).items.is_empty());
     assert!(!h.server.plan(MissionType::Mission).items.is_empty());
+    assert_eq!(
+        h.server.decoded(MissionType::Fence),
+        &DecodedPlan::empty(MissionType::Fence)
+    );
     h.send(&QGC, clear_all(MavMissionType::MAV_MISSION_TYPE_ALL));
     let out = h.out();
     assert!(matches!(&out[..], [MavMessage::MISSION_ACK(a)]
         if a.mavtype == MAV_MISSION_ACCEPTED && a.mission_type == MavMissionType::MAV_MISSION_TYPE_ALL));
     for t in MissionType::ALL {
         assert!(h.server.plan(t).items.is_empty());
+        assert_eq!(h.server.decoded(t), &DecodedPlan::empty(t));
     }
     assert_eq!(h.events().len(), 4);
 }

@@ -328,7 +328,9 @@ proptest! {
             for (i, t) in MissionType::ALL.into_iter().enumerate() {
                 let plan = server.plan(t);
                 prop_assert!(plan.items.len() <= 5);
-                prop_assert_eq!(validate_plan(t, &plan.items), Ok(()));
+                // The decoded plan handed to the vehicle is the stored one, decoded.
+                let decoded = validate_plan(t, &plan.items);
+                prop_assert_eq!(decoded.as_ref(), Ok(server.decoded(t)));
                 prop_assert_eq!(plan.opaque_id, plan_id(&plan.items));
                 prop_assert_ne!(plan.opaque_id, 0);
                 if *plan != before[i] {

@@ -151,8 +151,8 @@ impl Vehicle {
             MavCmd::MAV_CMD_MISSION_START => {
                 let first = (p[0] > 0.0 && p[0].is_finite()).then_some(p[0] as u16);
                 // The fence or the limits may have changed since the upload.
-                let plan = self.missions.plan(MissionType::Mission).items.clone();
-                missions::Feasibility::check(&self.plan_feasibility(), MissionType::Mission, &plan)
+                let plan = self.missions.decoded(MissionType::Mission);
+                missions::Feasibility::check(&self.plan_feasibility(), plan)
                     .map_err(|e| Refuse::Denied(format!("mission not flyable: {}", e.reason)))?;
                 self.manual = false;
                 self.autopilot

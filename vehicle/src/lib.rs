@@ -25,7 +25,7 @@ use std::time::Duration;
 use autopilot::{Autopilot, ControlOutput, Event as ApEvent, Mode, PoseEstimate, Wrench, mix};
 use mavlink::dialects::common::*;
 use mavlink::{MavHeader, Message};
-use missions::{GeoOrigin, MissionServer, MissionType, TransferConfig};
+use missions::{DecodedPlan, GeoOrigin, MissionServer, MissionType, TransferConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::gondola::Battery;
@@ -243,7 +243,9 @@ pub struct Vehicle {
     now: Duration,
     last_input: StepInput,
     last_output: ControlOutput,
-    gcs_heartbeats: BTreeMap<(u8, u8), Duration>,
+    /// When the last ground-station heartbeat arrived (`now` of [`Vehicle::handle_message`]);
+    /// `None` until the first. The one record of GCS liveness: the GCS-loss failsafe reads it.
+    last_gcs_heartbeat: Option<Duration>,
     gcs_failsafe_active: bool,
     localization_lost_since: Option<Duration>,
     localization_failsafe_active: bool,
@@ -308,7 +310,7 @@ impl Vehicle {
             now: Duration::ZERO,
             last_input: StepInput::default(),
             last_output: ControlOutput::default(),
-            gcs_heartbeats: BTreeMap::new(),
+            last_gcs_heartbeat: None,
             gcs_failsafe_active: false,
             localization_lost_since: None,
             localization_failsafe_active: false,
@@ -367,6 +369,14 @@ impl Vehicle {
     /// The last control step's output (PID terms, target).
     pub fn last_output(&self) -> &ControlOutput {
         &self.last_output
+    }
+
+    /// When the last ground-station heartbeat (a HEARTBEAT of `MAV_TYPE_GCS` that reached
+    /// [`Vehicle::handle_message`]; with signing on, the link driver passes only verified
+    /// frames) arrived, on the `now` scale of the driver; `None`: none yet. The GCS-loss
+    /// failsafe counts its timeout from here.
+    pub fn last_gcs_heartbeat(&self) -> Option<Duration> {
+        self.last_gcs_heartbeat
     }
 
     /// Milliseconds since the vehicle's first step (MAVLink time_boot_ms).
@@ -453,7 +463,8 @@ impl Vehicle {
         }
         match msg {
             MavMessage::HEARTBEAT(hb) if hb.mavtype == MavType::MAV_TYPE_GCS => {
-                self.gcs_heartbeats.insert(from, now);
+                // The latest from any GCS: one still talking keeps the link alive.
+                self.last_gcs_heartbeat = Some(self.last_gcs_heartbeat.map_or(now, |t| t.max(now)));
                 if self.gcs_failsafe_active {
                     self.gcs_failsafe_active = false;
                     self.text(MavSeverity::MAV_SEVERITY_INFO, "GCS link regained".into());
@@ -942,72 +953,40 @@ impl Vehicle {
         }
     }
 
+    /// Hands the server's decoded plan of `mission_type` to the autopilot (mission steps,
+    /// rally points) or the failsafes (fence).
     fn apply_plan(&mut self, mission_type: MissionType) {
-        match mission_type {
-            MissionType::Mission => {
-                let plan = self.missions.plan(MissionType::Mission);
-                match missions::decode_mission(&plan.items) {
-                    Ok(items) => {
-                        let start = self.last_input.pose.position_ned_m;
-                        let steps = steps::to_steps(
-                            &items,
-                            &self.config.origin,
-                            start,
-                            self.settings.autopilot.guidance.takeoff_height_m,
-                        );
-                        // A mission cleared in flight: hold where the blimp is, at its height
-                        // (as PX4 does), not where the station was last captured.
-                        if steps.is_empty() && self.mode() == VehicleMode::Auto(Mode::Auto) {
-                            let pose = self.last_input.pose;
-                            let _ = self.autopilot.set_mode(Mode::Hold, &pose);
-                            self.mode_changed();
-                        }
-                        self.autopilot.set_mission(steps);
-                    }
-                    Err((seq, e)) => {
-                        self.text(
-                            MavSeverity::MAV_SEVERITY_ERROR,
-                            format!("stored mission invalid at item {seq}: {e:?}"),
-                        );
-                    }
+        match self.missions.decoded(mission_type) {
+            DecodedPlan::Mission(items) => {
+                let start = self.last_input.pose.position_ned_m;
+                let steps = steps::to_steps(
+                    items,
+                    &self.config.origin,
+                    start,
+                    self.settings.autopilot.guidance.takeoff_height_m,
+                );
+                // A mission cleared in flight: hold where the blimp is, at its height
+                // (as PX4 does), not where the station was last captured.
+                if steps.is_empty() && self.mode() == VehicleMode::Auto(Mode::Auto) {
+                    let pose = self.last_input.pose;
+                    let _ = self.autopilot.set_mode(Mode::Hold, &pose);
+                    self.mode_changed();
                 }
+                self.autopilot.set_mission(steps);
                 self.mission_current_sent = None;
                 self.schedule.trigger(ids::MISSION_CURRENT, self.now);
             }
-            MissionType::Fence => {
-                let plan = self.missions.plan(MissionType::Fence);
-                match missions::decode_fence(&plan.items) {
-                    Ok(f) if f.is_empty() => self.fence = None,
-                    Ok(f) => self.fence = Some(f),
-                    Err((seq, e)) => {
-                        self.fence = None;
-                        self.text(
-                            MavSeverity::MAV_SEVERITY_ERROR,
-                            format!("stored fence invalid at item {seq}: {e:?}"),
-                        );
-                    }
-                }
+            DecodedPlan::Fence(f) => {
+                self.fence = (!f.is_empty()).then(|| f.clone());
                 self.fence_breached = false;
             }
-            MissionType::Rally => {
-                let plan = self.missions.plan(MissionType::Rally);
-                match missions::decode_rally(&plan.items) {
-                    Ok(points) => {
-                        let home = self.autopilot.home_ned_m();
-                        let ned = points
-                            .iter()
-                            .map(|p| p.resolve(&self.config.origin, home))
-                            .collect();
-                        self.autopilot.set_rally_points(ned);
-                    }
-                    Err((seq, e)) => {
-                        self.autopilot.set_rally_points(Vec::new());
-                        self.text(
-                            MavSeverity::MAV_SEVERITY_ERROR,
-                            format!("stored rally points invalid at item {seq}: {e:?}"),
-                        );
-                    }
-                }
+            DecodedPlan::Rally(points) => {
+                let home = self.autopilot.home_ned_m();
+                let ned = points
+                    .iter()
+                    .map(|p| p.resolve(&self.config.origin, home))
+                    .collect();
+                self.autopilot.set_rally_points(ned);
             }
         }
     }
@@ -1040,8 +1019,7 @@ impl Vehicle {
         let fs = self.settings.failsafe;
         // GCS link loss: armed, in every mode but a landing or a return (those already end the
         // flight); in auto only with FS_GCS_AUTO.
-        let last_gcs = self.gcs_heartbeats.values().max().copied();
-        if let Some(last) = last_gcs {
+        if let Some(last) = self.last_gcs_heartbeat {
             let lost =
                 now.saturating_sub(last).as_secs_f64() > fs.gcs_timeout_s * self.peer_clock_scale;
             let acts_in_mode = match self.mode() {

@@ -6,9 +6,7 @@
 use std::fmt;
 
 use autopilot::Step;
-use missions::{
-    Feasibility, GeoOrigin, Geofence, Infeasible, MavMissionResult, MissionType, RawItem,
-};
+use missions::{DecodedPlan, Feasibility, GeoOrigin, Geofence, Infeasible, MavMissionResult};
 use serde::{Deserialize, Serialize};
 
 /// The room the blimp flies in: the walls and the ceiling, in the room frame (local NED, origin
@@ -280,7 +278,7 @@ pub struct PlanFeasibility {
 }
 
 impl Feasibility for PlanFeasibility {
-    fn check(&self, t: MissionType, items: &[RawItem]) -> Result<(), Infeasible> {
+    fn check(&self, plan: &DecodedPlan) -> Result<(), Infeasible> {
         let refuse = |seq: u16, e: TargetError| Infeasible {
             seq,
             result: match e {
@@ -292,35 +290,24 @@ impl Feasibility for PlanFeasibility {
             },
             reason: format!("item {seq}: {e}"),
         };
-        match t {
-            MissionType::Mission => {
-                let decoded =
-                    missions::decode_mission(items).map_err(|(seq, result)| Infeasible {
-                        seq,
-                        result,
-                        reason: format!("item {seq}: {result:?}"),
-                    })?;
+        match plan {
+            DecodedPlan::Mission(items) => {
                 let steps = super::steps::to_steps(
-                    &decoded,
+                    items,
                     &self.check.origin,
                     self.start_ned_m,
                     self.takeoff_height_m,
                 );
                 self.check.steps(&steps).map_err(|(seq, e)| refuse(seq, e))
             }
-            MissionType::Rally => {
-                let points = missions::decode_rally(items).map_err(|(seq, result)| Infeasible {
-                    seq,
-                    result,
-                    reason: format!("rally point {seq}: {result:?}"),
-                })?;
+            DecodedPlan::Rally(points) => {
                 for (i, p) in points.iter().enumerate() {
                     let ned = p.resolve(&self.check.origin, self.home_ned_m);
                     self.check.position(ned).map_err(|e| refuse(i as u16, e))?;
                 }
                 Ok(())
             }
-            MissionType::Fence => Ok(()),
+            DecodedPlan::Fence(_) => Ok(()),
         }
     }
 }
