@@ -96,9 +96,14 @@ pub fn timestamp_at(unix_now: Duration) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::endpoint::Source as FrameSource;
+    use crate::frame::RawFrame;
     use crate::frame::{FrameDecoder, encode};
+    use crate::store::StateDir;
     use mavlink::MavHeader;
+    use mavlink::Message;
     use mavlink::dialects::common::{COMMAND_LONG_DATA, HEARTBEAT_DATA, MavCmd};
+    use mavlink::dialects::common::{MavMessage, SETUP_SIGNING_DATA};
 
     /// Generated once with pymavlink 2.4.50 (`MAVLink.signing`: key SHA-256 of
     /// "blimp test vector", link id 3, timestamp 0x0123456789AB, sysid 255, compid 190):
