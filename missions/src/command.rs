@@ -1,5 +1,6 @@
 //! Typed mission items: positions, commands, and the decoder from [`RawItem`].
 
+use geometry::wrap_pi;
 use mavlink::dialects::common::MavMissionResult;
 use serde::{Deserialize, Serialize};
 
@@ -305,16 +306,6 @@ pub struct MissionItem {
     pub command: Command,
     /// Move on to the next item when this one completes.
     pub autocontinue: bool,
-}
-
-/// Wrap an angle to (-pi, pi].
-pub(crate) fn wrap_pi(a: f64) -> f64 {
-    use std::f64::consts::{PI, TAU};
-    let mut w = a.rem_euclid(TAU);
-    if w > PI {
-        w -= TAU;
-    }
-    w
 }
 
 /// An integer-valued parameter in `0..=u16::MAX`.

@@ -372,7 +372,9 @@ impl SimulatedBlimp {
         let p = s.roll_rate_radps - s.yaw_rate_radps * sp;
         let q = s.pitch_rate_radps * cr + s.yaw_rate_radps * sr * cp;
         let r = -s.pitch_rate_radps * sr + s.yaw_rate_radps * cr * cp;
-        // Specific force (acceleration minus gravity) rotated from NED into the body frame.
+        // Specific force (acceleration minus gravity) rotated from NED into the body frame. Written
+        // out, not `geometry::body_to_ned(..).inverse_transform_vector`: its rows round in another
+        // order (`cy * sp * sr` against `sr * sp * cy`), so the IMU's last bits would change.
         let a = self.plant.acceleration_ned_mps2();
         let f = [a[0], a[1], a[2] - GRAVITY_MPS2];
         let fx = cp * cy * f[0] + cp * sy * f[1] - sp * f[2];

@@ -1,5 +1,6 @@
 //! The downward single-beam time-of-flight laser (VL53L1X-like).
 
+use geometry::{Vector3, body_to_ned};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -9,6 +10,13 @@ use crate::plant::BlimpState;
 
 /// Random stream of the laser (the wind uses another stream of the same seed).
 const LASER_STREAM: u64 = 2;
+
+/// The NED z component of the beam, which points along the body's down axis: `cos roll *
+/// cos pitch`, the factor from slant range to height (`<= 0`: tilted past the horizon).
+fn beam_vertical_component(state: &BlimpState) -> f64 {
+    let beam_ned = body_to_ned(state.yaw_rad, state.pitch_rad, state.roll_rad) * Vector3::z();
+    beam_ned.z
+}
 
 /// Parameters of the downward laser.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -70,7 +78,7 @@ impl Laser {
         let p = if p.is_nan() { 0.0 } else { p.clamp(0.0, 1.0) };
         let dropped = self.rng.gen_bool(p);
         let noise: f64 = StandardNormal.sample(&mut self.rng);
-        let tilt = state.roll_rad.cos() * state.pitch_rad.cos();
+        let tilt = beam_vertical_component(state);
         if dropped || tilt <= 0.0 {
             return None;
         }
@@ -93,7 +101,7 @@ impl Laser {
         let p = if p.is_nan() { 0.0 } else { p.clamp(0.0, 1.0) };
         let dropped = self.rng.gen_bool(p);
         let noise: f64 = StandardNormal.sample(&mut self.rng);
-        let tilt = state.roll_rad.cos() * state.pitch_rad.cos();
+        let tilt = beam_vertical_component(state);
         if dropped || tilt <= 0.0 {
             return LaserSample::NoReturn;
         }

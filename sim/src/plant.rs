@@ -2,9 +2,9 @@
 //! gondola pendulum, four lagged, thrust-limited motors, floor and ceiling contact, and a seeded
 //! air-current disturbance.
 
-use std::f64::consts::{PI, TAU};
 use std::time::Duration;
 
+use geometry::{Vector2, heading_to_ned, wrap_pi};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -244,12 +244,6 @@ impl BlimpState {
     }
 }
 
-/// Wraps an angle to (-pi, pi].
-pub(crate) fn wrap_pi(angle_rad: f64) -> f64 {
-    let r = angle_rad.rem_euclid(TAU);
-    if r > PI { r - TAU } else { r }
-}
-
 /// The simulated blimp: integrates [`BlimpState`] at the fixed [`PHYSICS_STEP`].
 ///
 /// Model (all in the room's NED frame):
@@ -373,10 +367,12 @@ impl Plant {
         let m_xy = c.mass_kg + c.added_mass_xy_kg;
         let m_z = c.mass_kg + c.added_mass_z_kg;
         let forward_n = t_left + t_right;
-        let (sin_yaw, cos_yaw) = s.yaw_rad.sin_cos();
+        // Heading frame (forward, right) -> (north, east) at the start of the step.
+        let heading = heading_to_ned(s.yaw_rad);
+        let forward_ne = heading * Vector2::x();
         let f_ext = [
-            forward_n * cos_yaw + self.wind[0] + steady[0],
-            forward_n * sin_yaw + self.wind[1] + steady[1],
+            forward_n * forward_ne.x + self.wind[0] + steady[0],
+            forward_n * forward_ne.y + self.wind[1] + steady[1],
             -(t_v1 + t_v2) + c.net_weight_n + self.wind[2],
         ];
         let v_old = s.velocity_ned_mps;
@@ -441,8 +437,8 @@ impl Plant {
             s.roll_rate_radps = 0.0;
             s.pitch_rate_radps = 0.0;
         } else {
-            let accel_forward = accel[0] * cos_yaw + accel[1] * sin_yaw;
-            let accel_right = -accel[0] * sin_yaw + accel[1] * cos_yaw;
+            let accel_heading = heading.inverse_transform_vector(&Vector2::new(accel[0], accel[1]));
+            let (accel_forward, accel_right) = (accel_heading.x, accel_heading.y);
             let m_rz = c.mass_kg * c.cg_below_cb_m;
             let restoring = m_rz * GRAVITY_MPS2;
             let pitch_torque = c.thrust_line_below_cb_m * forward_n
@@ -488,6 +484,8 @@ impl Plant {
 
 #[cfg(test)]
 mod tests {
+    use std::f64::consts::PI;
+
     use super::*;
 
     fn calm() -> WindConfig {
@@ -719,9 +717,6 @@ mod tests {
 
     #[test]
     fn yaw_wraps_into_half_open_interval() {
-        assert_eq!(wrap_pi(PI), PI);
-        assert_eq!(wrap_pi(-PI), PI);
-        assert!((wrap_pi(3.0 * PI / 2.0) + PI / 2.0).abs() < 1e-12);
         assert_eq!(BlimpState::on_floor(1.0, 2.0, -PI).yaw_rad, PI);
     }
 

@@ -8,7 +8,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::Sample;
 use crate::error::{Result, VisionError};
-use crate::models::{LocNet, Pose2, wrap_pi};
+use geometry::wrap_pi_f32;
+
+use crate::models::{LocNet, Pose2};
 
 /// Settings of [`ablate`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -56,7 +58,7 @@ pub struct AblationMap {
 
 fn errors(pred: Pose2, truth: Pose2) -> (f32, f32) {
     let pos = (pred.x_m - truth.x_m).hypot(pred.y_m - truth.y_m);
-    let head = wrap_pi(pred.yaw_rad - truth.yaw_rad).abs().to_degrees();
+    let head = wrap_pi_f32(pred.yaw_rad - truth.yaw_rad).abs().to_degrees();
     (pos, head)
 }
 

@@ -13,7 +13,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::Samples;
 use crate::error::{Result, VisionError};
-use crate::models::{LocNet, Pose2, outputs_to_poses, wrap_pi};
+use geometry::wrap_pi_f32;
+
+use crate::models::{LocNet, Pose2, outputs_to_poses};
 use crate::plot;
 
 /// One evaluated sample.
@@ -46,7 +48,7 @@ impl Prediction {
     }
     /// Absolute heading error, degrees in [0, 180].
     pub fn heading_err_deg(&self) -> f32 {
-        wrap_pi(self.pred.yaw_rad - self.truth.yaw_rad)
+        wrap_pi_f32(self.pred.yaw_rad - self.truth.yaw_rad)
             .abs()
             .to_degrees()
     }

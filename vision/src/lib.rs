@@ -51,7 +51,7 @@ pub use modelfile::{FORMAT, average, load, load_state_dict, load_torchvision_vgg
 pub use models::{
     Architecture, Compact, CompactConfig, ConvBackend, LocNet, ModelSpec, Normalisation, Pose2,
     Provenance, Vgg16, Vgg16Config, VggHead, adaptive_avg_pool2d, images_to_tensor,
-    outputs_to_poses, wrap_pi,
+    outputs_to_poses,
 };
 pub use optim::{SgdMomentum, SgdParams, StepLr};
 pub use train::{

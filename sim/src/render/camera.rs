@@ -1,6 +1,7 @@
 //! The onboard camera: intrinsics (a wide FPV lens by default), its mounting on the gondola, and
 //! the pose it is carried at.
 
+use geometry::{Vector3, body_to_ned};
 use serde::{Deserialize, Serialize};
 
 use crate::BlimpState;
@@ -108,22 +109,6 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-/// Body-to-NED rotation, ZYX (yaw, pitch, roll); columns are the body's forward, right, down axes.
-fn body_to_ned(yaw: f64, pitch: f64, roll: f64) -> [[f64; 3]; 3] {
-    let (sy, cy) = yaw.sin_cos();
-    let (sp, cp) = pitch.sin_cos();
-    let (sr, cr) = roll.sin_cos();
-    [
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ]
-}
-
-fn mul(r: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
-    [dot(r[0], v), dot(r[1], v), dot(r[2], v)]
-}
-
 impl CameraModel {
     /// A model of the given size with the other defaults.
     pub fn with_size(width_px: u32, height_px: u32) -> Self {
@@ -176,17 +161,18 @@ impl CameraModel {
     /// The camera's origin and axes in the room frame at `pose`.
     pub fn frame(&self, pose: &Pose) -> CameraFrame {
         let r = body_to_ned(pose.yaw_rad, pose.pitch_rad, pose.roll_rad);
+        // The camera's axes in the body frame: forward and down tilted up by `tilt_deg` about
+        // the body's right axis.
         let (st, ct) = self.tilt_deg.to_radians().sin_cos();
-        let forward = mul(&r, [ct, 0.0, -st]);
-        let down = mul(&r, [st, 0.0, ct]);
-        let right = mul(&r, [0.0, 1.0, 0.0]);
-        let off = mul(&r, self.offset_body_m);
-        let p = pose.position_ned_m;
+        let forward = r * Vector3::new(ct, 0.0, -st);
+        let down = r * Vector3::new(st, 0.0, ct);
+        let right = r * Vector3::y();
+        let origin = Vector3::from(pose.position_ned_m) + r * Vector3::from(self.offset_body_m);
         CameraFrame {
-            origin: [p[0] + off[0], p[1] + off[1], p[2] + off[2]],
-            right,
-            down,
-            forward,
+            origin: origin.into(),
+            right: right.into(),
+            down: down.into(),
+            forward: forward.into(),
         }
     }
 

@@ -5,10 +5,9 @@ pub mod compact;
 pub mod conv;
 pub mod vgg;
 
-use std::f32::consts::PI;
-
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use geometry::wrap_pi_f32;
 use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -156,20 +155,11 @@ impl Pose2 {
             Self {
                 x_m: o[0],
                 y_m: o[1],
-                yaw_rad: wrap_pi(yaw),
+                yaw_rad: wrap_pi_f32(yaw),
             },
             norm,
         )
     }
-}
-
-/// Wraps an angle to (-pi, pi].
-pub fn wrap_pi(a: f32) -> f32 {
-    let mut a = (a + PI).rem_euclid(2.0 * PI) - PI;
-    if a <= -PI {
-        a += 2.0 * PI;
-    }
-    a
 }
 
 #[derive(Debug, Clone)]
