@@ -53,7 +53,7 @@ impl Default for EstimatorConfig {
 
 /// One measurement set at time `time` (any field may be missing).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Fix {
+pub struct Measurement {
     /// Horizontal position, local NED (x north, y east), m.
     pub xy_m: Option<[f64; 2]>,
     /// Heading, rad.
@@ -197,7 +197,7 @@ impl Estimator {
         self.raw
     }
 
-    fn update_raw(&mut self, now: Duration, fix: Fix) -> [bool; 3] {
+    fn update_raw(&mut self, now: Duration, fix: Measurement) -> [bool; 3] {
         let parts = [
             (0usize, fix.xy_m.map(|p| p[0])),
             (1, fix.xy_m.map(|p| p[1])),
@@ -267,7 +267,7 @@ impl Estimator {
 
     /// Fuses one measurement set taken at `now`. Returns which parts were accepted, in the
     /// order (xy, yaw, height); a missing part counts as not accepted.
-    pub fn update(&mut self, now: Duration, fix: Fix) -> [bool; 3] {
+    pub fn update(&mut self, now: Duration, fix: Measurement) -> [bool; 3] {
         if self.raw {
             return self.update_raw(now, fix);
         }
@@ -373,7 +373,7 @@ mod tests {
             let x = 0.2 * time;
             est.update(
                 t(i * 1000 / 30),
-                Fix {
+                Measurement {
                     xy_m: Some([x, -0.1 * time]),
                     yaw_rad: Some(0.5),
                     height_m: Some(1.8),
@@ -392,7 +392,7 @@ mod tests {
         for i in 0..60u64 {
             est.update(
                 t(i * 33),
-                Fix {
+                Measurement {
                     xy_m: Some([1.0, 1.0]),
                     yaw_rad: Some(0.0),
                     height_m: Some(1.5),
@@ -401,7 +401,7 @@ mod tests {
         }
         let accepted = est.update(
             t(60 * 33),
-            Fix {
+            Measurement {
                 xy_m: Some([3.0, -2.0]),
                 yaw_rad: Some(2.0),
                 height_m: Some(1.5),
@@ -424,9 +424,9 @@ mod tests {
             let yaw = wrap_pi(2.5 + 0.5 * i as f64 / 30.0);
             let acc = est.update(
                 t(i * 1000 / 30),
-                Fix {
+                Measurement {
                     yaw_rad: Some(yaw),
-                    ..Fix::default()
+                    ..Measurement::default()
                 },
             );
             assert!(acc[1], "step {i}: yaw {yaw} rejected");
@@ -447,7 +447,7 @@ mod tests {
         let mut est = Estimator::raw();
         est.update(
             t(0),
-            Fix {
+            Measurement {
                 xy_m: Some([1.0, 1.0]),
                 yaw_rad: Some(3.1),
                 height_m: Some(1.5),
@@ -455,7 +455,7 @@ mod tests {
         );
         let acc = est.update(
             t(100),
-            Fix {
+            Measurement {
                 xy_m: Some([3.0, -2.0]),
                 yaw_rad: Some(-3.1),
                 height_m: Some(1.5),
@@ -477,9 +477,9 @@ mod tests {
         for i in 0..30u64 {
             est.update(
                 t(i * 33),
-                Fix {
+                Measurement {
                     xy_m: Some([0.0, 0.0]),
-                    ..Fix::default()
+                    ..Measurement::default()
                 },
             );
         }
@@ -488,9 +488,9 @@ mod tests {
         for i in 30..60u64 {
             last = est.update(
                 t(i * 33),
-                Fix {
+                Measurement {
                     xy_m: Some([2.0, 0.0]),
-                    ..Fix::default()
+                    ..Measurement::default()
                 },
             );
         }

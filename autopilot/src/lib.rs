@@ -37,7 +37,7 @@ mod pid;
 pub use angle::{bearing_rad, horizontal_distance_m, wrap_pi};
 pub use config::{AutopilotConfig, GuidanceConfig, Steering};
 pub use controller::{Autopilot, ControlOutput, Event, Mode, PoseEstimate, Refusal};
-pub use estimator::{Estimator, EstimatorConfig, Fix};
+pub use estimator::{Estimator, EstimatorConfig, Measurement};
 pub use guidance::{Leg, distance_to_path_m};
 pub use mixer::{MixerConfig, MixerOutput, ThrustCurve, Wrench, mix};
 pub use navigator::{NavEvent, NavPose, NavSettings, Navigator, Step, Target};

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use autopilot::{Estimator, Fix, PoseEstimate};
+use autopilot::{Estimator, Measurement, PoseEstimate};
 use link::endpoint::EndpointSpec;
 use link::frame::{RawFrame, encode};
 use link::router::GcsLinks;
@@ -282,7 +282,7 @@ impl Bridge {
         let height = self.client.laser_height_m(now);
         let accepted = self.estimator.update(
             now,
-            Fix {
+            Measurement {
                 xy_m: fix.map(|f| [f.x_m, f.y_m]),
                 yaw_rad: fix.map(|f| f.yaw_rad),
                 height_m: height,

@@ -47,6 +47,7 @@
 #![warn(missing_docs)]
 
 mod battery;
+mod blimp;
 mod config;
 mod gondola;
 mod laser;
@@ -54,7 +55,8 @@ mod plant;
 pub mod render;
 
 pub use battery::{Battery, BatteryConfig};
+pub use blimp::SimulatedBlimp;
 pub use config::{ConfigError, SimConfig};
-pub use gondola::{GondolaConfig, GondolaCounters, OUTBOX_CAPACITY, SimulatedBlimp};
+pub use gondola::{GondolaConfig, GondolaCounters, OUTBOX_CAPACITY};
 pub use laser::{Laser, LaserConfig, LaserSample};
 pub use plant::{BlimpState, PHYSICS_STEP, Plant, PlantConfig, WindConfig};

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use vision::{Pose2, Sample};
+use vision::{LabelledImage, Pose2};
 
 /// `blimp ablate` arguments.
 #[derive(Clone, Debug, clap::Args)]
@@ -41,7 +41,7 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
             .get(i)
             .with_context(|| format!("test split has {} images, no index {i}", sp.samples.len()))?;
         let image = sp.load_image(i)?;
-        let sample = Sample {
+        let sample = LabelledImage {
             image: image.clone(),
             pose: Pose2 {
                 x_m: s.position_ned_m[0] as f32,

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use vision::{InMemorySamples, Sample, Samples, TrainConfig, TrainHooks};
+use vision::{InMemorySamples, LabelledImage, Samples, TrainConfig, TrainHooks};
 
 use crate::cmd::train::{SplitSamples, glitch_augmentation, parse_device};
 
@@ -104,7 +104,7 @@ pub fn refusal(samples: &[dataset::PoseRow], flight_area_m: f64) -> Option<Strin
 /// Splits training samples into (train, validation): a whole session held out (the one whose
 /// size is nearest a tenth of the data) when there are three or more, else the last tenth of
 /// every session.
-pub fn hold_out(samples: Vec<Sample>) -> (Vec<Sample>, Vec<Sample>) {
+pub fn hold_out(samples: Vec<LabelledImage>) -> (Vec<LabelledImage>, Vec<LabelledImage>) {
     let mut sessions: Vec<(String, usize)> = Vec::new();
     for s in &samples {
         match sessions.iter_mut().find(|(n, _)| *n == s.session) {
@@ -148,7 +148,7 @@ pub fn hold_out(samples: Vec<Sample>) -> (Vec<Sample>, Vec<Sample>) {
 }
 
 /// At most `max` samples, evenly spaced.
-fn thin(samples: Vec<Sample>, max: usize) -> Vec<Sample> {
+fn thin(samples: Vec<LabelledImage>, max: usize) -> Vec<LabelledImage> {
     if samples.len() <= max {
         return samples;
     }
@@ -279,8 +279,8 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         spec.provenance.room
     );
 
-    let mut train: Vec<Sample> = Vec::new();
-    let mut val: Vec<Sample> = Vec::new();
+    let mut train: Vec<LabelledImage> = Vec::new();
+    let mut val: Vec<LabelledImage> = Vec::new();
     let mut tests: Vec<(String, SplitSamples)> = Vec::new();
     let mut rooms = Vec::new();
     let mut sources = Vec::new();
@@ -451,8 +451,8 @@ fn render_args(
 mod tests {
     use super::*;
 
-    fn sample(session: &str, i: usize) -> Sample {
-        Sample {
+    fn sample(session: &str, i: usize) -> LabelledImage {
+        LabelledImage {
             image: sim::render::RgbImage::new(2, 2),
             pose: vision::Pose2 {
                 x_m: i as f32,
@@ -477,7 +477,7 @@ mod tests {
 
     #[test]
     fn with_fewer_sessions_the_last_tenth_of_each_is_held_out() {
-        let all: Vec<Sample> = (0..100).map(|i| sample("0", i)).collect();
+        let all: Vec<LabelledImage> = (0..100).map(|i| sample("0", i)).collect();
         let (train, val) = hold_out(all);
         assert_eq!((train.len(), val.len()), (90, 10));
         assert!(val.iter().all(|s| s.pose.x_m >= 90.0));

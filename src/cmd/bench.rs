@@ -17,7 +17,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use autopilot::{Autopilot, AutopilotConfig, Estimator, EstimatorConfig, Fix, Step};
+use autopilot::{Autopilot, AutopilotConfig, Estimator, EstimatorConfig, Measurement, Step};
 use link::frame::FrameDecoder;
 use link::router::GcsLinks;
 use mavlink::dialects::common::MavMessage;
@@ -273,7 +273,7 @@ pub fn control_step_ns(n: usize) -> f64 {
     let mut now = Duration::ZERO;
     est.update(
         now,
-        Fix {
+        Measurement {
             xy_m: Some([0.0, 0.0]),
             yaw_rad: Some(0.0),
             height_m: Some(1.8),
@@ -286,7 +286,7 @@ pub fn control_step_ns(n: usize) -> f64 {
         now += dt;
         est.update(
             now,
-            Fix {
+            Measurement {
                 xy_m: Some([pos[0], pos[1]]),
                 yaw_rad: Some(yaw),
                 height_m: Some(-pos[2]),

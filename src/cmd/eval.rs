@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use vision::Sample;
+use vision::LabelledImage;
 
 use super::train::{SplitSamples, parse_device};
 
@@ -69,7 +69,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
 
 /// Which samples [`runtime::camera::GlitchDetector`] flags, looking at each session's frames in
 /// order (as a camera would deliver them).
-fn glitch_flags(samples: &[Sample]) -> Vec<bool> {
+fn glitch_flags(samples: &[LabelledImage]) -> Vec<bool> {
     let mut detector = runtime::camera::GlitchDetector::default();
     let mut session: Option<&str> = None;
     samples

@@ -4,12 +4,12 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use vision::{Architecture, CompactConfig, Pose2, Sample, Samples, TrainConfig, TrainHooks};
+use vision::{Architecture, CompactConfig, LabelledImage, Pose2, Samples, TrainConfig, TrainHooks};
 
 /// A dataset split as training samples, decoded into memory once (a 15,000-image split at
 /// 128x128 is about 0.7 GB).
 pub struct SplitSamples {
-    samples: Vec<Sample>,
+    samples: Vec<LabelledImage>,
     room: String,
 }
 
@@ -30,7 +30,7 @@ impl SplitSamples {
             .map(|i| {
                 let s = &sp.samples[i];
                 let image = sp.load_image(i)?;
-                Ok(Sample {
+                Ok(LabelledImage {
                     image,
                     pose: Pose2 {
                         x_m: s.position_ned_m[0] as f32,
@@ -48,12 +48,12 @@ impl SplitSamples {
     }
 
     /// The samples, in the split's order.
-    pub fn into_samples(self) -> Vec<Sample> {
+    pub fn into_samples(self) -> Vec<LabelledImage> {
         self.samples
     }
 
     /// The samples, in the split's order, borrowed.
-    pub fn samples(&self) -> &[Sample] {
+    pub fn samples(&self) -> &[LabelledImage] {
         &self.samples
     }
 
@@ -76,7 +76,7 @@ impl Samples for SplitSamples {
         self.samples.len()
     }
 
-    fn get(&self, i: usize) -> vision::Result<Sample> {
+    fn get(&self, i: usize) -> vision::Result<LabelledImage> {
         Ok(self.samples[i].clone())
     }
 }

@@ -8,7 +8,7 @@
 
 use image::{Rgb, RgbImage};
 use vision::{
-    AblationConfig, Architecture, CompactConfig, InMemorySamples, Pose2, Sample, SgdParams,
+    AblationConfig, Architecture, CompactConfig, InMemorySamples, LabelledImage, Pose2, SgdParams,
     TrainConfig, TrainHooks,
 };
 
@@ -31,7 +31,7 @@ fn synthetic(n: usize, seed: u64, session: &str) -> InMemorySamples {
                     img.put_pixel(xx, yy, Rgb([255, 255, 255]));
                 }
             }
-            Sample {
+            LabelledImage {
                 image: img,
                 pose: Pose2 {
                     x_m: x,

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use image::{Rgb, RgbImage};
 use serde::{Deserialize, Serialize};
 
-use crate::data::Sample;
+use crate::data::LabelledImage;
 use crate::error::{Result, VisionError};
 use geometry::wrap_pi_f32;
 
@@ -63,7 +63,7 @@ fn errors(pred: Pose2, truth: Pose2) -> (f32, f32) {
 }
 
 /// Runs the occlusion ablation of `net` on one sample.
-pub fn ablate(net: &LocNet, sample: &Sample, config: AblationConfig) -> Result<AblationMap> {
+pub fn ablate(net: &LocNet, sample: &LabelledImage, config: AblationConfig) -> Result<AblationMap> {
     let [h, w] = net.input_hw();
     if config.patch == 0 || config.stride == 0 || config.patch > h.min(w) {
         return Err(VisionError::Config(format!(

@@ -14,7 +14,7 @@ use crate::models::Pose2;
 
 /// One labelled image.
 #[derive(Debug, Clone)]
-pub struct Sample {
+pub struct LabelledImage {
     /// The camera image (any size; it is resized to the model's input size).
     pub image: RgbImage,
     /// The true pose (from motion capture or the simulator).
@@ -33,18 +33,18 @@ pub trait Samples: Sync {
     }
     /// The sample at `index` (< `len()`). Errors are reported as
     /// [`crate::VisionError::Sample`].
-    fn get(&self, index: usize) -> Result<Sample>;
+    fn get(&self, index: usize) -> Result<LabelledImage>;
 }
 
 /// Samples held in memory.
 #[derive(Debug, Clone, Default)]
-pub struct InMemorySamples(pub Vec<Sample>);
+pub struct InMemorySamples(pub Vec<LabelledImage>);
 
 impl Samples for InMemorySamples {
     fn len(&self) -> usize {
         self.0.len()
     }
-    fn get(&self, index: usize) -> Result<Sample> {
+    fn get(&self, index: usize) -> Result<LabelledImage> {
         self.0
             .get(index)
             .cloned()

@@ -13,46 +13,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::Samples;
 use crate::error::{Result, VisionError};
-use geometry::wrap_pi_f32;
 
-use crate::models::{LocNet, Pose2, outputs_to_poses};
+use crate::models::{LocNet, outputs_to_poses};
 use crate::plot;
 
-/// One evaluated sample.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Prediction {
-    /// Index in the sample source.
-    pub index: usize,
-    /// Session of the sample.
-    pub session: String,
-    /// True pose.
-    pub truth: Pose2,
-    /// Estimated pose.
-    pub pred: Pose2,
-    /// Raw network output `(x, y, cos, sin)`.
-    pub raw: [f32; 4],
-}
-
-impl Prediction {
-    /// |x error|, metres.
-    pub fn x_err_m(&self) -> f32 {
-        (self.pred.x_m - self.truth.x_m).abs()
-    }
-    /// |y error|, metres.
-    pub fn y_err_m(&self) -> f32 {
-        (self.pred.y_m - self.truth.y_m).abs()
-    }
-    /// 2-D position error, metres.
-    pub fn pos_err_m(&self) -> f32 {
-        self.x_err_m().hypot(self.y_err_m())
-    }
-    /// Absolute heading error, degrees in [0, 180].
-    pub fn heading_err_deg(&self) -> f32 {
-        wrap_pi_f32(self.pred.yaw_rad - self.truth.yaw_rad)
-            .abs()
-            .to_degrees()
-    }
-}
+pub use crate::results::Prediction;
 
 /// Summary statistics of a set of absolute errors.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -411,6 +376,7 @@ pub fn write_eval_report(report: &EvalReport, dir: &Path) -> Result<Vec<PathBuf>
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::models::Pose2;
 
     #[test]
     fn stats_match_numpy() {

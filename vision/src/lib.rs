@@ -40,11 +40,12 @@ mod modelfile;
 mod models;
 mod optim;
 mod plot;
+mod results;
 mod train;
 
 pub use ablation::{AblationConfig, AblationMap, ablate, write_ablation};
 pub use bench::{InferenceTiming, TrainStepTiming, bench_inference, bench_train_step};
-pub use data::{AugmentFn, ColourJitter, InMemorySamples, Sample, Samples};
+pub use data::{AugmentFn, ColourJitter, InMemorySamples, LabelledImage, Samples};
 pub use error::{ModelFileProblem, Result, VisionError};
 pub use eval::{ErrorStats, EvalReport, Prediction, SessionReport, evaluate, write_eval_report};
 pub use modelfile::{FORMAT, average, load, load_state_dict, load_torchvision_vgg16, save};

@@ -5,8 +5,7 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use crate::error::{Result, VisionError};
-use crate::eval::Prediction;
-use crate::train::EpochStats;
+use crate::results::{EpochStats, Prediction};
 
 fn perr<E: std::fmt::Display>(path: &Path) -> impl Fn(E) -> VisionError + '_ {
     move |e| VisionError::Plot {

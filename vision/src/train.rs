@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::data::{AugmentFn, ColourJitter, Sample, Samples};
+use crate::data::{AugmentFn, ColourJitter, LabelledImage, Samples};
 use crate::error::{Result, VisionError};
 use crate::eval::{predict_all, summarise_errors};
 use crate::modelfile::{self, OPTIM_PREFIX};
@@ -146,26 +146,7 @@ impl Default for TrainHooks<'_> {
     }
 }
 
-/// Figures of one epoch.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpochStats {
-    /// Epoch, 0-based.
-    pub epoch: usize,
-    /// Learning rate used.
-    pub lr: f64,
-    /// Mean L1 training loss.
-    pub train_loss: f32,
-    /// Mean L1 validation loss (`None` without a validation set).
-    pub val_loss: Option<f32>,
-    /// Mean validation 2-D position error, metres.
-    pub val_pos_err_m: Option<f32>,
-    /// Mean validation heading error, degrees.
-    pub val_heading_err_deg: Option<f32>,
-    /// Training throughput, images per second (forward + backward + update + loading).
-    pub images_per_s: f32,
-    /// Wall time of the epoch including validation, seconds.
-    pub seconds: f32,
-}
+pub use crate::results::EpochStats;
 
 /// What [`train`] produced.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -193,7 +174,7 @@ impl Samples for NoSamples {
         0
     }
 
-    fn get(&self, _: usize) -> Result<Sample> {
+    fn get(&self, _: usize) -> Result<LabelledImage> {
         Err(VisionError::EmptySet("validation"))
     }
 }

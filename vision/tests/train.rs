@@ -5,7 +5,7 @@
 use candle_core::Device;
 use image::{Rgb, RgbImage};
 use vision::{
-    AblationConfig, Architecture, CompactConfig, EpochStats, InMemorySamples, Pose2, Sample,
+    AblationConfig, Architecture, CompactConfig, EpochStats, InMemorySamples, LabelledImage, Pose2,
     SgdParams, TrainConfig, TrainHooks,
 };
 
@@ -29,7 +29,7 @@ fn synthetic(n: usize, seed: u64, session: &str) -> InMemorySamples {
                 img.put_pixel(xx, yy, Rgb([255, 255, 255]));
             }
         }
-        s.push(Sample {
+        s.push(LabelledImage {
             image: img,
             pose: Pose2 {
                 x_m: x,
