@@ -30,12 +30,12 @@ def free_udp_port() -> int:
 
 
 class Bridge:
-    """A `blimp sim --serve` process; stops it (SIGTERM, then SIGKILL) on exit."""
+    """A `blimp serve` (or `blimp sim`) process; stops it (SIGTERM, then SIGKILL) on exit."""
 
     def __init__(self, args, log_path):
         # The MAVLink service tests fly on the `truth` localization: they test the services,
         # not the CNN (tests/closed_loop.rs flies the CNN).
-        if args and args[0] == "sim" and "--localization" not in args:
+        if args and args[0] in ("sim", "serve") and "--localization" not in args:
             args = [args[0], "--localization", "truth", *args[1:]]
         self.log = open(log_path, "w")
         self.proc = subprocess.Popen([str(blimp_bin()), *args], stdout=self.log, stderr=subprocess.STDOUT)
@@ -73,7 +73,7 @@ SPEED = "5"  # simulated seconds per wall second: keeps flights short
 
 @pytest.fixture
 def serve(bridge_factory, tmp_path):
-    """Starts `blimp sim --serve` sending to a fresh UDP port and returns a connected
+    """Starts `blimp serve` sending to a fresh UDP port and returns a connected
     pymavlink ground station (gcs.Gcs). `state` is the --state-dir (default: a temp dir);
     extra arguments go to the bridge. The bridge is stopped at the end of the test."""
     from gcs import Gcs

@@ -1,4 +1,4 @@
-"""What ground stations rely on, checked with pymavlink against `blimp sim --serve` (issue 17):
+"""What ground stations rely on, checked with pymavlink against `blimp serve` (issue 17):
 TIMESYNC answered as PX4 does, the pre-arm bit of SYS_STATUS telling exactly when arming would
 succeed, MISSION_CLEAR_ALL in flight holding in place, plans that leave the fence or the height
 limit refused at upload with the item named, takeoff's own sub-mode, ArduPilot Blimp's mode

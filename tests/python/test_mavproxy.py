@@ -1,4 +1,4 @@
-"""MAVProxy 1.8.75 typed at its prompt (its stdin) flies a mission on `blimp sim --serve`:
+"""MAVProxy 1.8.75 typed at its prompt (its stdin) flies a mission on `blimp serve`:
 `wp load`, `arm throttle`, `mode AUTO`, `mode RTL`. MAVProxy treats a MAV_TYPE_AIRSHIP that is
 not PX4 as ArduPilot Blimp and sends Blimp's mode numbers; a pymavlink observer on a second
 link checks what the vehicle does."""

@@ -34,7 +34,7 @@ def key_file(tmp_path):
 
 @pytest.fixture
 def ground(bridge_factory, tmp_path):
-    """start(keys, *extra): a `blimp sim --serve` sending to one pymavlink GCS per entry of
+    """start(keys, *extra): a `blimp serve` sending to one pymavlink GCS per entry of
     `keys` (a key: that GCS signs with it; None: it does not sign). Returns (bridge, [Gcs])."""
     opened = []
 

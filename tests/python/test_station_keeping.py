@@ -1,5 +1,5 @@
 """pymavlink flies a guided setpoint stream (SET_POSITION_TARGET_LOCAL_NED, as offboard tools
-send it) against `blimp sim --serve --localization truth` in still air: once there, the
+send it) against `blimp serve --localization truth` in still air: once there, the
 LOCAL_POSITION_NED the vehicle reports stays on the point (issue 17: the old controller
 circled it at 0.2-0.7 m)."""
 
