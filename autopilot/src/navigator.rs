@@ -483,7 +483,7 @@ impl Navigator {
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
+    #[allow(clippy::too_many_arguments)] // the hold point, its radius, time and heading, and the event sink
     fn arrive_and_hold(
         &mut self,
         now: Duration,

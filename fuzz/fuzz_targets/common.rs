@@ -1,7 +1,7 @@
 //! Input decoding shared by the protocol targets: bytes -> a script of timed MAVLink messages,
 //! each carried as real wire bytes through `link::frame::FrameDecoder`.
 
-#![allow(dead_code)]
+#![allow(dead_code)] // shared by several fuzz targets, each of which uses a part
 
 use std::time::Duration;
 

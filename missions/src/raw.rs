@@ -422,7 +422,7 @@ pub fn mav_frame(frame: u8) -> Option<MavFrame> {
 }
 
 #[cfg(test)]
-#[allow(deprecated)]
+#[allow(deprecated)] // the legacy MISSION_ITEM form is converted both ways here
 mod tests {
     use super::*;
 

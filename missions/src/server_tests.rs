@@ -334,7 +334,7 @@ fn legacy_mission_request_is_answered_with_item_int() {
     h.server
         .set_plan(MissionType::Mission, StoredPlan::new(square_mission()))
         .expect("valid");
-    #[allow(deprecated)]
+    #[allow(deprecated)] // the legacy MISSION_REQUEST, on purpose
     let req = MavMessage::MISSION_REQUEST(MISSION_REQUEST_DATA {
         seq: 2,
         target_system: 1,
@@ -828,7 +828,7 @@ fn too_many_items_is_no_space() {
 }
 
 #[test]
-#[allow(deprecated)]
+#[allow(deprecated)] // the legacy MISSION_ITEM upload, on purpose
 fn legacy_float_items_upload() {
     let mut h = Harness::new();
     let o = GeoOrigin::default();

@@ -364,7 +364,7 @@ pub fn generate(args: &DatasetArgs, out: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments)] // one block of the render job: its poses, the scene, the camera and the output
 fn render_block(
     block: &[usize],
     poses: &[(f64, Pose)],

@@ -48,13 +48,6 @@ impl Vehicle {
                 );
                 MavResult::MAV_RESULT_DENIED
             }
-            Err(Refuse::Failed(why)) => {
-                self.text(
-                    MavSeverity::MAV_SEVERITY_WARNING,
-                    format!("{command:?} failed: {why}").replace("MAV_CMD_", ""),
-                );
-                MavResult::MAV_RESULT_FAILED
-            }
             Err(Refuse::Invalid(why)) => {
                 self.text(
                     MavSeverity::MAV_SEVERITY_WARNING,
@@ -402,7 +395,7 @@ impl Vehicle {
                                 properties: MavModeProperty::empty(),
                                 number_modes: n as u8,
                                 mode_index: i as u8 + 1,
-                                standard_mode: super::standard_mode(m.standard_mode()),
+                                standard_mode: crate::telemetry::standard_mode(m.standard_mode()),
                                 mode_name: m.name().into(),
                             }));
                     }
@@ -457,7 +450,5 @@ impl Vehicle {
 pub(super) enum Refuse {
     Unsupported,
     Denied(String),
-    #[allow(dead_code)]
-    Failed(String),
     Invalid(String),
 }

@@ -210,7 +210,7 @@ fn with_scratch<R>(n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
 
 /// `dst[m x n] = (accumulate ? dst : 0) + lhs[m x k] * rhs[k x n]`, single-threaded.
 /// Matrices are given as (slice, row stride, column stride).
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments)] // BLAS-style: the dimensions and strides are the arguments
 fn matmul(
     m: usize,
     n: usize,
@@ -232,7 +232,7 @@ fn matmul(
 
 /// [`matmul`], split across rayon's threads by `gemm` itself when `parallel` (and the product
 /// is large enough for `gemm` to bother).
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments)] // BLAS-style: the dimensions and strides are the arguments
 fn matmul_with(
     m: usize,
     n: usize,
@@ -295,7 +295,7 @@ fn matmul_with(
 }
 
 /// im2col of output pixels `p0 .. p0 + np` of image `b` into `col` (`np` rows of `kkc`).
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments)] // the pixel range and the layer geometry are the arguments
 fn im2col(
     x: &[f32],
     v: View,
@@ -592,7 +592,7 @@ struct ConvBwd {
 impl ConvBwd {
     /// Gradients from image `bi`: input gradient into `gxb` (if wanted), weight and bias
     /// gradients added into `acc`.
-    #[allow(clippy::too_many_arguments)]
+    #[allow(clippy::too_many_arguments)] // one image's slices of every tensor of the layer
     fn image(
         &self,
         x: &[f32],

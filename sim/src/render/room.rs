@@ -253,7 +253,7 @@ pub enum RoomError {
 
 impl Default for Room {
     fn default() -> Self {
-        #[allow(clippy::expect_used)]
+        #[allow(clippy::expect_used)] // a constant of this crate, parsed by a unit test
         Self::from_toml(DEFAULT_ROOM_TOML).expect("the shipped default room parses")
     }
 }
