@@ -1,7 +1,8 @@
 //! The running blimp system under the `blimp` commands: configuration, the bridge between the
-//! sans-IO vehicle and its links, the lock-step SITL and the wall-clock fly loop, camera
-//! sources, the CNN localizer, motion-capture pairing, the paper's experiment, its report and
-//! plots, and the gondola emulator loop. The `blimp` binary (the root package: `main.rs` and
+//! sans-IO vehicle and its links, its two schedulers that take `now` (the lock-step SITL,
+//! [`sitl`], and the wall-clock fly loop, [`fly::FlyLoop`]), camera sources and the one camera
+//! thread ([`camera`]), the CNN step from frame to fix ([`cnn`]), motion-capture pairing, the
+//! paper's experiment, its flight log, report and plots, and the gondola emulator loop. The `blimp` binary (the root package: `main.rs` and
 //! `cmd/`) parses arguments and calls into this crate.
 
 pub mod bridge;
