@@ -10,25 +10,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use link::frame::{FrameDecoder, encode};
-use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use runtime::bridge::BridgeOptions;
 use runtime::fly::{FlyOptions, FlyReport};
-use sim::render::{CameraModel, Pose, Room, SceneVariation, render};
+use sim::render::{CameraModel, Room, SceneVariation, render};
 
-const GCS: MavHeader = MavHeader {
-    system_id: 255,
-    component_id: 190,
-    sequence: 0,
-};
-
-/// The pose the replayed frames were taken from (and the motion capture reports).
-const POSE: Pose = Pose {
-    position_ned_m: [0.4, -0.3, -1.5],
-    yaw_rad: 0.5,
-    roll_rad: 0.0,
-    pitch_rad: 0.0,
-};
+#[path = "../runtime/tests/support/fly_scene.rs"]
+mod fly_scene;
+use fly_scene::{GCS, Heard, POSE, arm, gcs_heartbeat, mocap};
 
 /// `N` distinct UDP ports, free at the time of asking, for `blimp fly` to bind (`udpin`). The
 /// `N` sockets are held at once, so no port repeats. Bind the test's own sockets (which ask the
@@ -157,18 +146,14 @@ fn fly_in_background(opts: FlyOptions) -> std::thread::JoinHandle<anyhow::Result
     std::thread::spawn(move || runtime::fly::run(&opts, &Arc::new(AtomicBool::new(false))))
 }
 
-/// What the ground station heard.
-#[derive(Default, Debug)]
-struct Heard {
-    arm_result: Option<MavResult>,
-    texts: String,
-    local_positions: Vec<[f32; 2]>,
-    latency_ms: Option<f32>,
-}
-
 /// A ground station on `sock` talking to the bridge on `port`: heartbeats at 2 Hz, an ARM command
 /// at `arm_at`, listening until `until`.
-fn ground_station(sock: &UdpSocket, port: u16, arm_at: Duration, until: Duration) -> Heard {
+fn ground_station(
+    sock: &UdpSocket,
+    port: u16,
+    arm_at: Duration,
+    until: Duration,
+) -> Heard<Duration> {
     sock.set_read_timeout(Some(Duration::from_millis(20)))
         .expect("timeout");
     let to = format!("127.0.0.1:{port}");
@@ -181,47 +166,19 @@ fn ground_station(sock: &UdpSocket, port: u16, arm_at: Duration, until: Duration
     while start.elapsed() < until {
         let t = start.elapsed();
         if t >= next_hb {
-            let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                mavtype: MavType::MAV_TYPE_GCS,
-                autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
-                base_mode: MavModeFlag::empty(),
-                system_status: MavState::MAV_STATE_ACTIVE,
-                ..Default::default()
-            });
-            let _ = sock.send_to(&encode(GCS, &hb), &to);
+            let _ = sock.send_to(&encode(GCS, &gcs_heartbeat()), &to);
             next_hb += Duration::from_millis(500);
         }
         if t >= arm_at && !armed_sent {
             armed_sent = true;
-            let arm = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-                command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-                param1: 1.0,
-                target_system: 1,
-                target_component: 1,
-                ..Default::default()
-            });
-            let _ = sock.send_to(&encode(GCS, &arm), &to);
+            let _ = sock.send_to(&encode(GCS, &arm()), &to);
         }
         if let Ok(n) = sock.recv(&mut buf) {
             dec.push(&buf[..n]);
         }
         while let Some(f) = dec.next_frame() {
-            let Ok((_, msg)) = f.decode() else { continue };
-            match msg {
-                MavMessage::COMMAND_ACK(a) if a.command == MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
-                    heard.arm_result = Some(a.result);
-                }
-                MavMessage::STATUSTEXT(s) => {
-                    heard
-                        .texts
-                        .push_str(String::from_utf8_lossy(&s.text[..]).trim_end_matches('\0'));
-                    heard.texts.push('\n');
-                }
-                MavMessage::LOCAL_POSITION_NED(p) => heard.local_positions.push([p.x, p.y]),
-                MavMessage::NAMED_VALUE_FLOAT(v) if &v.name[..] == b"LOC_LAT_MS" => {
-                    heard.latency_ms = Some(v.value);
-                }
-                _ => {}
+            if let Ok((_, msg)) = f.decode() {
+                heard.hear(t, msg);
             }
         }
     }
@@ -236,17 +193,7 @@ fn motion_capture(
     stop: Arc<AtomicBool>,
 ) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
-        let (s, c) = (
-            (POSE.yaw_rad / 2.0).sin() as f32,
-            (POSE.yaw_rad / 2.0).cos() as f32,
-        );
-        let msg = MavMessage::ATT_POS_MOCAP(ATT_POS_MOCAP_DATA {
-            q: [c, 0.0, 0.0, s],
-            x: POSE.position_ned_m[0] as f32,
-            y: POSE.position_ned_m[1] as f32,
-            z: POSE.position_ned_m[2] as f32,
-            ..Default::default()
-        });
+        let msg = mocap();
         while !stop.load(Ordering::Relaxed) {
             let _ = sock.send_to(&encode(GCS, &msg), ("127.0.0.1", port));
             std::thread::sleep(Duration::from_millis(20));
@@ -283,7 +230,7 @@ fn fly_arms_localizes_and_reports_live_error_against_motion_capture() {
     let report = fly.join().expect("join").expect("fly");
 
     assert_eq!(
-        heard.arm_result,
+        heard.arm_result.map(|(_, r)| r),
         Some(MavResult::MAV_RESULT_ACCEPTED),
         "pre-flight checks should pass: {}",
         heard.texts
@@ -293,7 +240,10 @@ fn fly_arms_localizes_and_reports_live_error_against_motion_capture() {
     let err = (f64::from(last[0]) - POSE.position_ned_m[0])
         .hypot(f64::from(last[1]) - POSE.position_ned_m[1]);
     assert!(err < 0.5, "published {last:?}, frames from {POSE:?}");
-    assert!(heard.latency_ms.is_some_and(|ms| ms >= 0.0), "{heard:?}");
+    assert!(
+        heard.latency_ms.last().is_some_and(|&ms| ms >= 0.0),
+        "{heard:?}"
+    );
     // 30 Hz replay for ~5 s.
     assert!(report.frames >= 100, "{report:?}");
     assert!(
@@ -356,7 +306,7 @@ fn fly_refuses_to_arm_with_the_reason() {
         let report = fly.join().expect("join").expect("fly");
         drop(gondola);
         assert_eq!(
-            heard.arm_result,
+            heard.arm_result.map(|(_, r)| r),
             Some(MavResult::MAV_RESULT_DENIED),
             "{reason}: {heard:?}"
         );

@@ -9,28 +9,16 @@ use std::net::UdpSocket;
 use std::time::Duration;
 
 use link::frame::{FrameDecoder, RawFrame, encode};
-use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use runtime::bridge::{Bridge, BridgeOptions};
 use runtime::camera::{Frame, GlitchStats, WorkerMsg};
 use runtime::cnn::{FrameFix, fix_frame, model_px};
 use runtime::flight_log::{FlightLog, Keep};
 use runtime::fly::{FlyLoop, FlyReport, LoopSettings, Now};
-use sim::render::{CameraModel, Pose, Room, SceneVariation, render};
+use sim::render::{CameraModel, Room, SceneVariation, render};
 
-const GCS: MavHeader = MavHeader {
-    system_id: 255,
-    component_id: 190,
-    sequence: 0,
-};
-
-/// The pose the camera frames are taken from (and the motion capture reports).
-const POSE: Pose = Pose {
-    position_ned_m: [0.4, -0.3, -1.5],
-    yaw_rad: 0.5,
-    roll_rad: 0.0,
-    pitch_rad: 0.0,
-};
+mod support;
+use support::fly_scene::{GCS, Heard, POSE, arm, gcs_heartbeat, mocap};
 
 /// The virtual wall clock at the loop's start (any Unix time after 2015, for signing).
 const UNIX_START: Duration = Duration::from_secs(1_800_000_000);
@@ -47,22 +35,13 @@ struct Scenario {
     until: Duration,
 }
 
-/// What the ground station heard.
-#[derive(Default, Debug)]
-struct Heard {
-    arm_result: Option<(Duration, MavResult)>,
-    texts: String,
-    local_positions: Vec<[f32; 2]>,
-    latency_ms: Vec<f32>,
-}
-
 /// Control steps taken, and when.
 #[derive(Default, Debug)]
 struct Steps {
     at: Vec<Duration>,
 }
 
-fn run(s: &Scenario) -> (Heard, FlyReport, Steps) {
+fn run(s: &Scenario) -> (Heard<Duration>, FlyReport, Steps) {
     let net = runtime::cnn::load_model(&runtime::cnn::default_model_path()).expect("model");
     let px = model_px(&net);
     let gcs = UdpSocket::bind("127.0.0.1:0").expect("bind");
@@ -105,19 +84,7 @@ fn run(s: &Scenario) -> (Heard, FlyReport, Steps) {
             &CameraModel::with_size(w, h),
         )
     });
-    let mocap = {
-        let (sin, cos) = (
-            (POSE.yaw_rad / 2.0).sin() as f32,
-            (POSE.yaw_rad / 2.0).cos() as f32,
-        );
-        MavMessage::ATT_POS_MOCAP(ATT_POS_MOCAP_DATA {
-            q: [cos, 0.0, 0.0, sin],
-            x: POSE.position_ned_m[0] as f32,
-            y: POSE.position_ned_m[1] as f32,
-            z: POSE.position_ned_m[2] as f32,
-            ..Default::default()
-        })
-    };
+    let mocap = mocap();
 
     let to = format!("127.0.0.1:{port}");
     let frame_period = Duration::from_secs(1) / 30;
@@ -164,25 +131,12 @@ fn run(s: &Scenario) -> (Heard, FlyReport, Steps) {
         }
         // The ground station: heartbeats at 2 Hz, one ARM.
         if t.as_millis().is_multiple_of(500) {
-            let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                mavtype: MavType::MAV_TYPE_GCS,
-                autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
-                base_mode: MavModeFlag::empty(),
-                system_status: MavState::MAV_STATE_ACTIVE,
-                ..Default::default()
-            });
-            gcs.send_to(&encode(GCS, &hb), &to).expect("send");
+            gcs.send_to(&encode(GCS, &gcs_heartbeat()), &to)
+                .expect("send");
         }
         if t >= s.arm_at && !armed_sent {
             armed_sent = true;
-            let arm = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-                command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-                param1: 1.0,
-                target_system: 1,
-                target_component: 1,
-                ..Default::default()
-            });
-            gcs.send_to(&encode(GCS, &arm), &to).expect("send");
+            gcs.send_to(&encode(GCS, &arm()), &to).expect("send");
         }
         // The gondola's microcontroller, one millisecond of physics.
         if let Some(g) = &mut gondola {
@@ -213,21 +167,8 @@ fn run(s: &Scenario) -> (Heard, FlyReport, Steps) {
             gcs_rx.push(&buf[..n]);
         }
         while let Some(f) = gcs_rx.next_frame() {
-            let Ok((_, msg)) = f.decode() else { continue };
-            match msg {
-                MavMessage::COMMAND_ACK(a) if a.command == MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
-                    heard.arm_result = Some((t, a.result));
-                }
-                MavMessage::STATUSTEXT(st) => {
-                    let text = String::from_utf8_lossy(&st.text[..]);
-                    heard.texts.push_str(text.trim_end_matches('\0'));
-                    heard.texts.push('\n');
-                }
-                MavMessage::LOCAL_POSITION_NED(p) => heard.local_positions.push([p.x, p.y]),
-                MavMessage::NAMED_VALUE_FLOAT(v) if &v.name[..] == b"LOC_LAT_MS" => {
-                    heard.latency_ms.push(v.value);
-                }
-                _ => {}
+            if let Ok((_, msg)) = f.decode() {
+                heard.hear(t, msg);
             }
         }
         t += tick;
