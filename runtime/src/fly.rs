@@ -140,6 +140,8 @@ pub struct LoopSettings {
     pub with_truth: bool,
     /// Print status lines (and the vehicle's messages) on stdout.
     pub progress: bool,
+    /// The camera source as written on the command line, for those lines.
+    pub camera: String,
 }
 
 /// `blimp fly`'s loop as a scheduler without I/O: camera results, gondola frames, motion-capture
@@ -252,7 +254,7 @@ impl FlyLoop {
                 if let Some(e) = &err {
                     tracing::error!("camera stopped: {e}");
                 } else if self.settings.progress && !self.camera_ended {
-                    println!("camera: no more frames");
+                    println!("camera {}: no more frames", self.settings.camera);
                 }
                 self.camera_error = self.camera_error.take().or(err);
                 self.camera_ended = true;
@@ -490,12 +492,14 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
         truth_tolerance_s: opts.truth_tolerance_s,
         with_truth: truth_link.is_some(),
         progress: opts.progress,
+        camera: opts.camera.to_string(),
     };
     let mut fly = FlyLoop::new(bridge, settings, log, gondola_signing);
 
     let start = Instant::now();
     let deadline = opts.duration_s.map(|s| Duration::from_secs_f64(s.max(0.0)));
     let mut frames: Vec<RawFrame> = Vec::new();
+    let mut truth_frames: Vec<RawFrame> = Vec::new();
     while !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| start.elapsed() < d) {
         // Between steps: serve the ground stations until the next step is due.
         loop {
@@ -524,7 +528,7 @@ pub fn run(opts: &FlyOptions, stop: &Arc<AtomicBool>) -> anyhow::Result<FlyRepor
             fly.announce(severity, text);
         }
         if let Some(link) = &mut truth_link {
-            let mut truth_frames = Vec::new();
+            truth_frames.clear();
             if let Err(e) = link.poll_recv(&mut truth_frames) {
                 tracing::warn!("motion-capture link: {e}");
             }

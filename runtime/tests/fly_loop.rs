@@ -65,6 +65,7 @@ fn run(s: &Scenario) -> (Heard<Duration>, FlyReport, Steps) {
             truth_tolerance_s: 0.1,
             with_truth: s.truth,
             progress: false,
+            camera: "virtual".into(),
         },
         FlightLog::new(None, Keep::Report).expect("log"),
         None,
