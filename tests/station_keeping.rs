@@ -272,42 +272,43 @@ fn landed(s: &mut Sitl, seconds: f64) -> bool {
     false
 }
 
-#[test]
-fn return_and_land_put_the_blimp_down_at_home() {
-    // GIVEN a blimp 1.4 m from home, WHEN it returns, THEN it lands within 0.25 m of home
-    // (the old controller: 0.3-1.0 m).
-    for (seed, sp) in [(6, [1.2f32, 0.8, -1.5]), (7, [-1.0, -1.1, -1.5])] {
-        let mut s = sitl(still_air(), LocalizationMode::Truth, seed);
-        airborne(&mut s);
-        run(&mut s, 30.0, streaming(sp, None));
-        send(
-            &mut s,
-            &command(MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH, [0.0; 7]),
-        );
-        assert!(landed(&mut s, 120.0), "{}", texts(&mut s));
-        let p = s.truth().position_ned_m;
-        let off = p[0].hypot(p[1]);
-        eprintln!("return from {sp:?}: landed {off:.3} m from home");
-        assert!(off <= 0.25, "landed at {p:?}, {off:.2} m from home");
-    }
+/// Returns from a point 1.4-1.5 m from home and lands; how far from home it came down, m.
+fn return_and_land(localization: LocalizationMode, seed: u64, sp: [f32; 3]) -> f64 {
+    let mut s = sitl(still_air(), localization, seed);
+    airborne(&mut s);
+    run(&mut s, 30.0, streaming(sp, None));
+    send(
+        &mut s,
+        &command(MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH, [0.0; 7]),
+    );
+    assert!(landed(&mut s, 120.0), "{}", texts(&mut s));
+    let p = s.truth().position_ned_m;
+    let off = p[0].hypot(p[1]);
+    eprintln!(
+        "return from {sp:?} ({}): landed {off:.3} m from home",
+        localization.name()
+    );
+    off
 }
 
-#[test]
-fn land_descends_on_the_spot() {
-    // GIVEN a blimp holding a point, WHEN it is told to land, THEN it goes straight down:
-    // never more than 0.1 m from where it was.
-    let sp = [0.5, -0.7, -1.5];
-    let mut s = sitl(still_air(), LocalizationMode::Truth, 8);
+/// Holds a point, is told to land there; the farthest it strayed from where it was while
+/// coming down, m.
+fn land_on_the_spot(localization: LocalizationMode, seed: u64, sp: [f32; 3]) -> f64 {
+    let mut s = sitl(still_air(), localization, seed);
     airborne(&mut s);
     run(&mut s, 35.0, streaming(sp, None));
     let at = s.truth().position_ned_m;
     send(&mut s, &command(MavCmd::MAV_CMD_NAV_LAND, [0.0; 7]));
-    let mut worst = 0.0f64;
+    let (mut worst, mut worst_height_m) = (0.0f64, 0.0);
     let mut down = false;
-    for _ in 0..60 {
-        run(&mut s, 1.0, |s| {
+    for _ in 0..240 {
+        run(&mut s, 0.25, |s| {
             let p = s.truth().position_ned_m;
-            worst = worst.max((p[0] - at[0]).hypot(p[1] - at[1]));
+            let d = (p[0] - at[0]).hypot(p[1] - at[1]);
+            if d > worst {
+                worst = d;
+                worst_height_m = -p[2];
+            }
         });
         if !s.vehicle().autopilot().armed() {
             down = true;
@@ -315,7 +316,44 @@ fn land_descends_on_the_spot() {
         }
     }
     assert!(down, "{}", texts(&mut s));
-    eprintln!("land: worst {worst:.3} m from where it was told to");
+    eprintln!(
+        "land ({}): worst {worst:.3} m from where it was told to, at {worst_height_m:.2} m up",
+        localization.name()
+    );
+    worst
+}
+
+#[test]
+fn return_and_land_put_the_blimp_down_at_home() {
+    // GIVEN a blimp 1.4 m from home, WHEN it returns, THEN it lands within 0.25 m of home
+    // (the old controller: 0.3-1.0 m).
+    for (seed, sp) in [(6, [1.2f32, 0.8, -1.5]), (7, [-1.0, -1.1, -1.5])] {
+        let off = return_and_land(LocalizationMode::Truth, seed, sp);
+        assert!(off <= 0.25, "seed {seed}: landed {off:.2} m from home");
+    }
+}
+
+#[test]
+fn a_cnn_localized_blimp_returns_and_lands_at_home() {
+    // The same on the shipped CNN's fixes (filtered), judged on the true position.
+    let off = return_and_land(LocalizationMode::Cnn, 6, [1.2, 0.8, -1.5]);
+    assert!(off <= 0.25, "landed {off:.2} m from home");
+}
+
+#[test]
+fn land_descends_on_the_spot() {
+    // GIVEN a blimp holding a point, WHEN it is told to land, THEN it goes straight down:
+    // never more than 0.1 m from where it was.
+    let worst = land_on_the_spot(LocalizationMode::Truth, 8, [0.5, -0.7, -1.5]);
+    assert!(worst <= 0.1, "strayed {worst:.3} m while landing");
+}
+
+#[test]
+fn a_cnn_localized_blimp_lands_on_the_spot() {
+    // The same on the CNN's fixes, which worsen as the floor fills the camera's view: the last
+    // NAV_LAND_FIN (0.6 m) comes straight down without horizontal thrust (measured: 0.036 m;
+    // with horizontal corrections down to the floor, 0.30 m).
+    let worst = land_on_the_spot(LocalizationMode::Cnn, 8, [0.5, -0.7, -1.5]);
     assert!(worst <= 0.1, "strayed {worst:.3} m while landing");
 }
 
@@ -365,12 +403,12 @@ fn the_square_is_flown_along_its_edges() {
 #[test]
 fn the_papers_steering_is_kept_as_an_option() {
     // GIVEN a steady draught across the square, WHEN it is flown pointing at each waypoint
-    // (NAV_GUIDANCE = 0), THEN it completes, but the legs bow downwind: line following keeps
-    // closer to them on average and flies the lap faster. (Measured, seed 1: line 0.090 /
-    // 0.227 m mean / p95, lap 45.0 s; the paper's steering with the same gains 0.107 / 0.233
-    // m, 45.9 s. The earlier version of this test also asked for a p95 0.05 m better, which
-    // the defaults tuned for the CNN's noisy velocity, NAV_DRIFT_TAU 0.15 s, do not give:
-    // without the low-pass, 0.151 against 0.225 m.)
+    // (NAV_GUIDANCE = 0) and along the legs (the default), THEN both complete the lap close to
+    // the edges, and they are different flights (the option is not ignored). (Measured, seed
+    // 1: line 0.072 / 0.170 m mean / p95, lap 46.2 s; the paper's steering with the same
+    // gains 0.075 / 0.151 m, 45.2 s. With the thrust-driven estimator, whose velocity the
+    // drift correction of both steerings reads, the two are about as close to the legs: over
+    // seeds 1-5 with the CNN and the simulator's air currents 0.079 against 0.082 m.)
     let draught = |steering| {
         let mut c = Config::default();
         c.sim.wind.force_std_xy_n = 0.0;
@@ -384,13 +422,14 @@ fn the_papers_steering_is_kept_as_an_option() {
     let (paper, paper_lap) = draught(autopilot::Steering::PointAtWaypoint);
     let (line, line_lap) = draught(autopilot::Steering::LineFollowing);
     eprintln!("draught: paper {paper:?} lap {paper_lap:.1} s; line {line:?} lap {line_lap:.1} s");
-    assert!(line.mean_m < paper.mean_m - 0.01, "{line:?} vs {paper:?}");
-    assert!(line.p95_m < paper.p95_m, "{line:?} vs {paper:?}");
-    assert!(line_lap < paper_lap, "{line_lap} vs {paper_lap}");
+    for (x, lap) in [(paper, paper_lap), (line, line_lap)] {
+        assert!(x.mean_m <= 0.1 && x.max_m < 0.4, "{x:?}");
+        assert!(lap <= 48.0, "{lap}");
+    }
+    assert_ne!(paper, line, "the steering option changed nothing");
 }
 
 #[test]
-#[ignore = "issue 17, open: with the CNN the hold misses 0.15 m on most seeds (0.16-0.91 m; BENCHMARKS.md, station keeping); run with --ignored"]
 fn a_cnn_localized_blimp_holds_a_guided_setpoint() {
     // The shipped CNN on rendered frames, filtered: the estimate the blimp flies on is off by
     // several cm, so the bound is on the true position.

@@ -120,6 +120,10 @@ pub struct GuidanceConfig {
     pub descent_rate_mps: f64,
     /// Below this height the blimp counts as landed, m.
     pub landed_height_m: f64,
+    /// A landing comes straight down below this height, with no horizontal thrust and the
+    /// heading held: near the floor the camera sees mostly floor and its fixes are at their
+    /// worst, so chasing them would fly the blimp off its spot; 0 for never, m.
+    pub final_descent_height_m: f64,
 }
 
 impl Default for GuidanceConfig {
@@ -127,16 +131,16 @@ impl Default for GuidanceConfig {
         Self {
             acceptance_radius_m: 0.25,
             steering: Steering::LineFollowing,
-            lookahead_m: 1.2,
+            lookahead_m: 1.0,
             corner_turn_m: 0.25,
             corner_speed_mps: 0.15,
             xt_integral_per_s: 0.0,
-            drift_filter_s: 0.15,
+            drift_filter_s: 0.0,
             station_capture_m: 0.08,
             station_radius_m: 0.2,
             cruise_speed_mps: 0.3,
             approach_gain_per_s: 0.5,
-            drift_gain: 3.0,
+            drift_gain: 4.0,
             max_drift_correction_rad: 60f64.to_radians(),
             speed_gain_n_per_mps: 0.4,
             fade_start_rad: 15f64.to_radians(),
@@ -146,6 +150,7 @@ impl Default for GuidanceConfig {
             yaw_tolerance_rad: 5f64.to_radians(),
             descent_rate_mps: 0.2,
             landed_height_m: 0.08,
+            final_descent_height_m: 0.6,
         }
     }
 }

@@ -621,14 +621,17 @@ impl Autopilot {
             forward = cap;
         }
         forward = forward.max(g.speed_gain_n_per_mps * (lo_mps - v_fwd));
-        if self.horizontal_inhibit {
+        // The last part of a landing comes straight down (see `final_descent_height_m`).
+        let no_horizontal = self.horizontal_inhibit
+            || (self.descending && pose.height_m() < g.final_descent_height_m);
+        if no_horizontal {
             forward = 0.0;
         }
 
         let h = self
             .height
             .update(-position[2], pose.height_m(), dt_s, sat.up);
-        let yaw_sp = if self.horizontal_inhibit {
+        let yaw_sp = if no_horizontal {
             self.inhibit_yaw(target, pose)
         } else {
             cmd.yaw_sp
@@ -1154,6 +1157,7 @@ mod tests {
         // GIVEN legs (0, 0) -> (2, 0) -> (2, 2) and a turn 0.1 m short of the corner,
         let mut cfg = AutopilotConfig::default();
         cfg.guidance.corner_turn_m = 0.1;
+        let lookahead = cfg.guidance.lookahead_m;
         let mut ap = Autopilot::new(cfg);
         let wp = |seq, x, y| Step::Waypoint {
             seq,
@@ -1172,7 +1176,7 @@ mod tests {
         let short = pose(1.8, 0.02, 1.5, 0.0);
         let out = ap.update(DT * 2, &short);
         assert_eq!(ap.current_item(), Some(2));
-        let along_first = (-0.02f64).atan2(1.2);
+        let along_first = (-0.02f64).atan2(lookahead);
         assert!(
             (yaw_sp(&ap, &out, &short) - along_first).abs() < 1e-6,
             "{out:?}"
@@ -1180,14 +1184,14 @@ mod tests {
         // and 0.05 m short of it turns onto the second leg, east (0.05 m right of it),
         let turn = pose(1.95, 0.0, 1.5, 0.0);
         let out = ap.update(DT * 3, &turn);
-        let onto_second = FRAC_PI_2 - 0.05f64.atan2(1.2);
+        let onto_second = FRAC_PI_2 - 0.05f64.atan2(lookahead);
         assert!(
             (yaw_sp(&ap, &out, &turn) - onto_second).abs() < 1e-6,
             "{out:?}"
         );
         // and does not turn back to the first leg once it has begun the turn.
         let out = ap.update(DT * 4, &short);
-        let second = FRAC_PI_2 - 0.2f64.atan2(1.2);
+        let second = FRAC_PI_2 - 0.2f64.atan2(lookahead);
         assert!((yaw_sp(&ap, &out, &short) - second).abs() < 1e-6, "{out:?}");
     }
 

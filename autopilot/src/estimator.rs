@@ -1,7 +1,13 @@
-//! Pose estimator: a constant-velocity Kalman filter per axis (x, y, z, yaw) that fuses
-//! localization fixes (x, y, heading) and laser heights, with innovation gating so that one
+//! Pose estimator: a Kalman filter per axis (x, y, z, yaw) that fuses localization fixes (x,
+//! y, heading), laser heights and the gyro's yaw rate, with innovation gating so that one
 //! absurd fix (a glitched camera frame) does not yank the estimate. Heading innovations are
 //! wrapped to (-pi, pi]. Velocities come from the filter.
+//!
+//! The horizontal motion model is driven by the forward thrust the motors were commanded
+//! ([`Estimator::set_forward_thrust`]) through the blimp's mass and drag ([`ThrustModel`]):
+//! between fixes the velocity follows what the thrust does, and the fixes only correct it,
+//! so the velocity the guidance steers by is not the derivative of noisy camera fixes. What
+//! the model does not know (air currents, a wrong mass) is the process noise.
 
 use std::time::Duration;
 
@@ -34,6 +40,62 @@ pub struct EstimatorConfig {
     /// After this many consecutive rejections on one axis the filter re-initialises on the
     /// measurement (the estimate, not the measurement, was wrong).
     pub max_consecutive_rejections: u32,
+    /// Standard deviation of a gyro yaw-rate measurement, rad/s.
+    pub gyro_yaw_rate_std_radps: f64,
+    /// The thrust-driven horizontal motion model.
+    pub thrust_model: ThrustModel,
+}
+
+/// How the forward thrust moves the blimp horizontally: `m dv/dt = T heading - (c + k |v|) v`
+/// (the force along the nose, linear and quadratic drag on the horizontal velocity), the
+/// thrust following its command with a first-order lag. Defaults: GT-MAB's identified mass,
+/// added mass and damping (the simulator's plant uses the same figures; a lab with another
+/// envelope sets its own).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ThrustModel {
+    /// Use the model; off, the horizontal motion model is constant velocity (white-noise
+    /// acceleration, `accel_std_mps2`).
+    pub enabled: bool,
+    /// Mass including helium and the horizontal added mass, kg (> 0). Default 0.1715.
+    pub mass_kg: f64,
+    /// Linear horizontal damping, N*s/m (>= 0). Default 0.0125.
+    pub linear_damping_nspm: f64,
+    /// Quadratic horizontal drag, N*s^2/m^2 (>= 0). Default 0.22.
+    pub quadratic_drag_ns2pm2: f64,
+    /// Time constant of the motors' thrust, s (>= 0; 0: the thrust is the command at once).
+    /// Default 0.1.
+    pub motor_time_constant_s: f64,
+    /// White-noise acceleration of what the model does not explain (air currents, model
+    /// error), m/s^2 (1 sigma); replaces `accel_std_mps2` while the model runs. Default 0.05.
+    pub accel_std_mps2: f64,
+}
+
+impl Default for ThrustModel {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            mass_kg: 0.1249 + 0.0466,
+            linear_damping_nspm: 0.0125,
+            quadratic_drag_ns2pm2: 0.22,
+            motor_time_constant_s: 0.1,
+            accel_std_mps2: 0.05,
+        }
+    }
+}
+
+/// The thrust model integrates in steps of at most this, s.
+const MODEL_STEP_S: f64 = 0.02;
+
+/// A gyro yaw rate beyond this is not a measurement, rad/s.
+const MAX_YAW_RATE_RADPS: f64 = 20.0;
+
+/// The forward thrust driving the motion model: as commanded and as the motors deliver it
+/// (lagged), N.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Thrust {
+    commanded_n: f64,
+    delivered_n: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -47,6 +109,8 @@ impl Default for EstimatorConfig {
             height_std_m: 0.01,
             gate_sigma: 4.0,
             max_consecutive_rejections: 15,
+            gyro_yaw_rate_std_radps: 0.02,
+            thrust_model: ThrustModel::default(),
         }
     }
 }
@@ -60,6 +124,8 @@ pub struct Measurement {
     pub yaw_rad: Option<f64>,
     /// Height above the floor, m.
     pub height_m: Option<f64>,
+    /// Yaw rate from the gyro, rad/s (positive clockwise seen from above).
+    pub yaw_rate_radps: Option<f64>,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -82,11 +148,18 @@ impl Axis {
         }
     }
 
-    fn predict(&mut self, dt: f64, accel_std: f64) {
+    /// Moves the state `dt` on under a known acceleration `accel` (0: constant velocity),
+    /// with white-noise acceleration `accel_std` on top.
+    fn predict(&mut self, dt: f64, accel_std: f64, accel: f64) {
         if !self.initialised || dt <= 0.0 {
             return;
         }
-        self.x[0] += self.x[1] * dt;
+        if accel == 0.0 {
+            self.x[0] += self.x[1] * dt;
+        } else {
+            self.x[0] += self.x[1] * dt + 0.5 * accel * dt * dt;
+            self.x[1] += accel * dt;
+        }
         if self.angular {
             self.x[0] = wrap_pi(self.x[0]);
         }
@@ -141,6 +214,28 @@ impl Axis {
         ];
         true
     }
+
+    /// Fuses a measurement of the rate (the second state); not gated (a gyro does not glitch
+    /// the way a camera does; non-finite or absurd rates are refused by the caller).
+    fn update_rate(&mut self, z: f64, std: f64) {
+        if !self.initialised {
+            return;
+        }
+        let s = self.p[1][1] + std * std;
+        let innov = z - self.x[1];
+        let k0 = self.p[0][1] / s;
+        let k1 = self.p[1][1] / s;
+        self.x[0] += k0 * innov;
+        self.x[1] += k1 * innov;
+        if self.angular {
+            self.x[0] = wrap_pi(self.x[0]);
+        }
+        let [[p00, p01], [p10, p11]] = self.p;
+        self.p = [
+            [p00 - k0 * p10, p01 - k0 * p11],
+            [p10 - k1 * p10, p11 - k1 * p11],
+        ];
+    }
 }
 
 /// Counters for telemetry.
@@ -162,6 +257,7 @@ pub struct Estimator {
     stats: EstimatorStats,
     raw: bool,
     last_seen: [Option<Duration>; 4],
+    thrust: Option<Thrust>,
 }
 
 impl Estimator {
@@ -179,6 +275,7 @@ impl Estimator {
             stats: EstimatorStats::default(),
             raw: false,
             last_seen: [None; 4],
+            thrust: None,
         }
     }
 
@@ -246,20 +343,71 @@ impl Estimator {
         self.stats
     }
 
+    /// The forward thrust the motors were just commanded, N (positive pushes the nose
+    /// ahead): it drives the horizontal motion model from `now` on (see [`ThrustModel`]).
+    /// A non-finite value counts as no thrust. Ignored by the raw mode.
+    pub fn set_forward_thrust(&mut self, now: Duration, forward_n: f64) {
+        if self.raw {
+            return;
+        }
+        // The thrust commanded so far acted up to now.
+        self.predict_to(now);
+        let commanded_n = if forward_n.is_finite() {
+            forward_n
+        } else {
+            0.0
+        };
+        let delivered_n = self.thrust.map_or(0.0, |t| t.delivered_n);
+        self.thrust = Some(Thrust {
+            commanded_n,
+            delivered_n,
+        });
+    }
+
     fn predict_to(&mut self, now: Duration) {
         let dt = self
             .time
             .map_or(0.0, |t| now.saturating_sub(t).as_secs_f64());
         let c = self.config;
-        let stds = [
-            c.accel_std_mps2,
-            c.accel_std_mps2,
-            c.vertical_accel_std_mps2,
-            c.yaw_accel_std_radps2,
-        ];
-        for (axis, std) in self.axes.iter_mut().zip(stds) {
-            axis.predict(dt, std);
+        let model = c.thrust_model;
+        let driven = model.enabled
+            && model.mass_kg > 0.0
+            && self.axes[0].initialised
+            && self.axes[1].initialised
+            && self.axes[3].initialised;
+        match self.thrust.as_mut().filter(|_| driven && dt > 0.0) {
+            Some(thrust) => {
+                let steps = (dt / MODEL_STEP_S).ceil().max(1.0);
+                let h = dt / steps;
+                let lag = if model.motor_time_constant_s > 0.0 {
+                    1.0 - (-h / model.motor_time_constant_s).exp()
+                } else {
+                    1.0
+                };
+                let (sin, cos) = self.axes[3].x[0].sin_cos();
+                for _ in 0..steps as u32 {
+                    thrust.delivered_n += lag * (thrust.commanded_n - thrust.delivered_n);
+                    let v = [self.axes[0].x[1], self.axes[1].x[1]];
+                    let damping = model.linear_damping_nspm.max(0.0)
+                        + model.quadratic_drag_ns2pm2.max(0.0) * v[0].hypot(v[1]);
+                    let f = thrust.delivered_n;
+                    let a = [
+                        (f * cos - damping * v[0]) / model.mass_kg,
+                        (f * sin - damping * v[1]) / model.mass_kg,
+                    ];
+                    for (axis, a) in self.axes[..2].iter_mut().zip(a) {
+                        axis.predict(h, model.accel_std_mps2, a);
+                    }
+                }
+            }
+            None => {
+                for axis in &mut self.axes[..2] {
+                    axis.predict(dt, c.accel_std_mps2, 0.0);
+                }
+            }
         }
+        self.axes[2].predict(dt, c.vertical_accel_std_mps2, 0.0);
+        self.axes[3].predict(dt, c.yaw_accel_std_radps2, 0.0);
         if self.time.is_none_or(|t| now > t) {
             self.time = Some(now);
         }
@@ -306,6 +454,12 @@ impl Estimator {
                 c.gate_sigma,
                 c.max_consecutive_rejections,
             );
+        }
+        if let Some(r) = fix
+            .yaw_rate_radps
+            .filter(|r| r.is_finite() && r.abs() <= MAX_YAW_RATE_RADPS)
+        {
+            self.axes[3].update_rate(r, c.gyro_yaw_rate_std_radps);
         }
         if let Some(h) = fix.height_m {
             accepted[2] = self.axes[2].update(
@@ -377,6 +531,7 @@ mod tests {
                     xy_m: Some([x, -0.1 * time]),
                     yaw_rad: Some(0.5),
                     height_m: Some(1.8),
+                    ..Measurement::default()
                 },
             );
         }
@@ -396,6 +551,7 @@ mod tests {
                     xy_m: Some([1.0, 1.0]),
                     yaw_rad: Some(0.0),
                     height_m: Some(1.5),
+                    ..Measurement::default()
                 },
             );
         }
@@ -405,6 +561,7 @@ mod tests {
                 xy_m: Some([3.0, -2.0]),
                 yaw_rad: Some(2.0),
                 height_m: Some(1.5),
+                ..Measurement::default()
             },
         );
         assert_eq!(accepted, [false, false, true]);
@@ -451,6 +608,7 @@ mod tests {
                 xy_m: Some([1.0, 1.0]),
                 yaw_rad: Some(3.1),
                 height_m: Some(1.5),
+                ..Measurement::default()
             },
         );
         let acc = est.update(
@@ -459,6 +617,7 @@ mod tests {
                 xy_m: Some([3.0, -2.0]),
                 yaw_rad: Some(-3.1),
                 height_m: Some(1.5),
+                ..Measurement::default()
             },
         );
         assert_eq!(acc, [true, true, true]);
@@ -496,5 +655,135 @@ mod tests {
         }
         assert!(last[0]);
         assert!((est.estimate(t(59 * 33)).position_ned_m[0] - 2.0).abs() < 0.1);
+    }
+
+    /// Seeded noise for the tests: approximately normal (the sum of 12 uniforms), 1 sigma.
+    struct Noise(u64);
+
+    impl Noise {
+        fn next(&mut self) -> f64 {
+            let mut sum = 0.0;
+            for _ in 0..12 {
+                self.0 = self
+                    .0
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                sum += (self.0 >> 11) as f64 / (1u64 << 53) as f64;
+            }
+            sum - 6.0
+        }
+    }
+
+    /// Flies a point mass (forward thrust switching between 0.08 N, reverse and nothing,
+    /// heading turning) whose physics the model gets wrong: 10 % heavier, 20 % less drag and
+    /// a steady 1.5 mN draught it does not know; fixes with 5 cm and 1.5 degree noise at 30 Hz
+    /// and a gyro. Returns the rms velocity error and rms yaw-rate error of the estimate.
+    fn fly(config: EstimatorConfig, gyro: bool) -> (f64, f64) {
+        let model = ThrustModel::default();
+        let mut est = Estimator::new(config);
+        let mut noise = Noise(7);
+        let (mut p, mut v, mut yaw) = ([0.0f64; 2], [0.0f64; 2], 0.0f64);
+        let mut delivered = 0.0;
+        let (mut sq_v, mut sq_r, mut n) = (0.0, 0.0, 0.0);
+        let dt = 1.0 / 30.0;
+        for i in 0..900u64 {
+            let time = i as f64 * dt;
+            let thrust = match (time / 5.0) as u32 % 3 {
+                0 => 0.08,
+                1 => -0.04,
+                _ => 0.0,
+            };
+            let rate = 0.4 * (time / 3.0).sin();
+            est.set_forward_thrust(t(i * 1000 / 30), thrust);
+            // The truth over the next period, in fine steps.
+            for _ in 0..10 {
+                let h = dt / 10.0;
+                delivered +=
+                    (1.0 - (-h / model.motor_time_constant_s).exp()) * (thrust - delivered);
+                let damping = 0.8
+                    * (model.linear_damping_nspm + model.quadratic_drag_ns2pm2 * v[0].hypot(v[1]));
+                let mass_kg = 1.1 * model.mass_kg;
+                let a = [
+                    (delivered * yaw.cos() - damping * v[0]) / mass_kg,
+                    (delivered * yaw.sin() - damping * v[1] + 0.0015) / mass_kg,
+                ];
+                for k in 0..2 {
+                    p[k] += v[k] * h + 0.5 * a[k] * h * h;
+                    v[k] += a[k] * h;
+                }
+                yaw = wrap_pi(yaw + rate * h);
+            }
+            let now = t((i + 1) * 1000 / 30);
+            est.update(
+                now,
+                Measurement {
+                    xy_m: Some([p[0] + 0.05 * noise.next(), p[1] + 0.05 * noise.next()]),
+                    yaw_rad: Some(wrap_pi(yaw + 0.026 * noise.next())),
+                    height_m: Some(1.5),
+                    yaw_rate_radps: gyro.then_some(rate),
+                },
+            );
+            if i >= 60 {
+                let e = est.estimate(now);
+                sq_v +=
+                    (e.velocity_ned_mps[0] - v[0]).powi(2) + (e.velocity_ned_mps[1] - v[1]).powi(2);
+                sq_r += (e.yaw_rate_radps - rate).powi(2);
+                n += 1.0;
+            }
+        }
+        ((sq_v / n).sqrt(), (sq_r / n).sqrt())
+    }
+
+    #[test]
+    fn the_thrust_model_and_the_gyro_steady_the_rates() {
+        // GIVEN fixes as noisy as the CNN's, WHEN the blimp thrusts, brakes and turns, THEN
+        // with the commanded thrust as the model's input the velocity error is less than half
+        // of the constant-velocity filter's, and with the gyro the yaw-rate error a fifth.
+        let mut constant_velocity = EstimatorConfig::default();
+        constant_velocity.thrust_model.enabled = false;
+        let (v_cv, r_cv) = fly(constant_velocity, false);
+        let (v_model, r_gyro) = fly(EstimatorConfig::default(), true);
+        eprintln!(
+            "velocity rms {v_model:.4} vs {v_cv:.4} m/s, yaw rate rms {r_gyro:.4} vs {r_cv:.4} rad/s"
+        );
+        assert!(
+            v_model < 0.5 * v_cv,
+            "velocity rms {v_model:.4} vs {v_cv:.4} m/s"
+        );
+        assert!(
+            r_gyro < 0.2 * r_cv,
+            "yaw rate rms {r_gyro:.4} vs {r_cv:.4} rad/s"
+        );
+        // And the model's velocity is good in absolute terms: a few cm/s.
+        assert!(v_model < 0.04, "{v_model}");
+    }
+
+    #[test]
+    fn bad_thrust_and_gyro_values_do_not_poison_the_estimate() {
+        let mut est = Estimator::new(EstimatorConfig::default());
+        for i in 0..30u64 {
+            est.set_forward_thrust(t(i * 33), if i % 2 == 0 { f64::NAN } else { f64::INFINITY });
+            est.update(
+                t(i * 33 + 1),
+                Measurement {
+                    xy_m: Some([1.0, 2.0]),
+                    yaw_rad: Some(0.3),
+                    height_m: Some(1.5),
+                    yaw_rate_radps: Some(if i % 2 == 0 { f64::NAN } else { 1e9 }),
+                },
+            );
+        }
+        let e = est.estimate(t(30 * 33));
+        assert!(
+            e.position_ned_m
+                .iter()
+                .chain(&e.velocity_ned_mps)
+                .all(|x| x.is_finite()),
+            "{e:?}"
+        );
+        assert!(
+            (e.position_ned_m[0] - 1.0).abs() < 0.05 && (e.yaw_rad - 0.3).abs() < 0.02,
+            "{e:?}"
+        );
     }
 }

@@ -286,6 +286,7 @@ impl Bridge {
                 xy_m: fix.map(|f| [f.x_m, f.y_m]),
                 yaw_rad: fix.map(|f| f.yaw_rad),
                 height_m: height,
+                yaw_rate_radps: self.client.heading_rate_radps(now),
             },
         );
         if accepted[0] && accepted[1] {
@@ -315,6 +316,13 @@ impl Bridge {
         };
         self.gcs.poll(now, &mut self.vehicle);
         let controls = self.vehicle.step(now, &input);
+        // The thrust just commanded drives the estimator's motion model until the next step.
+        let mixer = &self.vehicle.settings().autopilot.mixer;
+        self.estimator.set_forward_thrust(
+            now,
+            mixer.left.thrust_n(f64::from(controls[0]))
+                + mixer.right.thrust_n(f64::from(controls[1])),
+        );
         self.confirm_writes();
         let cmd = self.client.command(now, controls);
         let header = MavHeader {

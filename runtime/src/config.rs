@@ -131,11 +131,39 @@ impl Config {
             ("estimator.position_std_m", e.position_std_m),
             ("estimator.yaw_std_rad", e.yaw_std_rad),
             ("estimator.height_std_m", e.height_std_m),
+            (
+                "estimator.gyro_yaw_rate_std_radps",
+                e.gyro_yaw_rate_std_radps,
+            ),
+            (
+                "estimator.thrust_model.accel_std_mps2",
+                e.thrust_model.accel_std_mps2,
+            ),
         ] {
             // Variances of zero (or that square to zero) divide by zero in the filter.
             within(key, v, 1e-6, 100.0)?;
         }
         within("estimator.gate_sigma", e.gate_sigma, 0.1, 1000.0)?;
+        let m = &e.thrust_model;
+        within("estimator.thrust_model.mass_kg", m.mass_kg, 1e-3, 100.0)?;
+        within(
+            "estimator.thrust_model.linear_damping_nspm",
+            m.linear_damping_nspm,
+            0.0,
+            100.0,
+        )?;
+        within(
+            "estimator.thrust_model.quadratic_drag_ns2pm2",
+            m.quadratic_drag_ns2pm2,
+            0.0,
+            100.0,
+        )?;
+        within(
+            "estimator.thrust_model.motor_time_constant_s",
+            m.motor_time_constant_s,
+            0.0,
+            10.0,
+        )?;
         let l = &self.localization;
         within("localization.position_std_m", l.position_std_m, 0.0, 10.0)?;
         within(
@@ -367,6 +395,14 @@ mod tests {
             (
                 "[estimator]\nposition_std_m = 0.0\n",
                 "estimator.position_std_m = 0",
+            ),
+            (
+                "[estimator.thrust_model]\nmass_kg = 0.0\n",
+                "estimator.thrust_model.mass_kg = 0",
+            ),
+            (
+                "[estimator]\ngyro_yaw_rate_std_radps = nan\n",
+                "estimator.gyro_yaw_rate_std_radps = NaN",
             ),
             (
                 "[estimator]\ngate_sigma = -inf\n",

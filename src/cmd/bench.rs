@@ -277,6 +277,7 @@ pub fn control_step_ns(n: usize) -> f64 {
             xy_m: Some([0.0, 0.0]),
             yaw_rad: Some(0.0),
             height_m: Some(1.8),
+            ..Measurement::default()
         },
     );
     ap.arm(&est.estimate(now));
@@ -290,6 +291,7 @@ pub fn control_step_ns(n: usize) -> f64 {
                 xy_m: Some([pos[0], pos[1]]),
                 yaw_rad: Some(yaw),
                 height_m: Some(-pos[2]),
+                ..Measurement::default()
             },
         );
         let pose = est.estimate(now);

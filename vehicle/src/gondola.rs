@@ -52,6 +52,8 @@ pub struct GondolaLinkConfig {
     pub silence_timeout_s: f64,
     /// A laser reading older than this is stale, s.
     pub laser_timeout_s: f64,
+    /// An IMU sample older than this is stale (for the estimator's yaw rate), s.
+    pub imu_timeout_s: f64,
     /// Our component id on the gondola link (the autopilot).
     pub component_id: u8,
 }
@@ -61,6 +63,7 @@ impl Default for GondolaLinkConfig {
         Self {
             silence_timeout_s: 1.5,
             laser_timeout_s: 0.3,
+            imu_timeout_s: 0.3,
             component_id: 1,
         }
     }
@@ -77,6 +80,7 @@ pub struct GondolaClient {
     laser_limits_m: Option<(f64, f64)>,
     battery: Battery,
     gyro: Option<Gyro>,
+    imu_received: Option<Duration>,
     specific_force_g: Option<[f64; 3]>,
     ignored: u64,
 }
@@ -93,6 +97,7 @@ impl GondolaClient {
             laser_limits_m: None,
             battery: Battery::default(),
             gyro: None,
+            imu_received: None,
             specific_force_g: None,
             ignored: 0,
         }
@@ -162,6 +167,7 @@ impl GondolaClient {
                     q_radps: f64::from(imu.ygyro) / 1000.0,
                     r_radps: f64::from(imu.zgyro) / 1000.0,
                 });
+                self.imu_received = Some(now);
             }
             _ => self.ignored += 1,
         }
@@ -197,6 +203,19 @@ impl GondolaClient {
     /// Gyro rates, if the gondola sends SCALED_IMU.
     pub fn gyro(&self) -> Option<Gyro> {
         self.gyro
+    }
+
+    /// The rate of the heading (the Euler yaw rate, `(q sin roll + r cos roll) / cos pitch`)
+    /// from the last IMU sample if it is fresh, rad/s; `None` without a fresh sample or when
+    /// the gondola is tilted past 60 degrees.
+    pub fn heading_rate_radps(&self, now: Duration) -> Option<f64> {
+        let fresh = self
+            .imu_received
+            .is_some_and(|t| now.saturating_sub(t).as_secs_f64() <= self.config.imu_timeout_s);
+        let g = self.gyro.filter(|_| fresh)?;
+        let (roll, pitch) = self.tilt_rad().unwrap_or((0.0, 0.0));
+        (pitch.cos() >= 0.5)
+            .then(|| (g.q_radps * roll.sin() + g.r_radps * roll.cos()) / pitch.cos())
     }
 
     /// Roll and pitch from the accelerometer's gravity direction, rad (exact at rest; the

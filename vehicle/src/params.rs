@@ -186,6 +186,12 @@ const TABLE: &[ParamDef] = &[
     real!("NAV_LOOKAHEAD", 0.1, 5.0, autopilot.guidance.lookahead_m),
     real!("NAV_CRN_TURN", 0.0, 1.0, autopilot.guidance.corner_turn_m),
     real!("NAV_CRN_SPD", 0.0, 1.0, autopilot.guidance.corner_speed_mps),
+    real!(
+        "NAV_LAND_FIN",
+        0.0,
+        3.0,
+        autopilot.guidance.final_descent_height_m
+    ),
     real!("NAV_XT_I", 0.0, 2.0, autopilot.guidance.xt_integral_per_s),
     real!("NAV_DRIFT_TAU", 0.0, 5.0, autopilot.guidance.drift_filter_s),
     real!(
