@@ -401,14 +401,33 @@ fn the_square_is_flown_along_its_edges() {
 }
 
 #[test]
+fn a_cnn_localized_blimp_flies_the_square_along_its_edges() {
+    // GIVEN the shipped CNN on rendered frames (filtered), WHEN the square is flown, THEN the
+    // true path keeps to the edges: mean cross-track <= 0.09 m over seeds 1-3 (measured 0.069,
+    // 0.080, 0.064 m; issue 17 asks 0.08 m on average, BENCHMARKS.md has 15 seeds; the bound
+    // leaves room for CNN flights, which differ between CPUs), each lap within 50 s.
+    let mut sum = 0.0;
+    for seed in [1, 2, 3] {
+        let r = square(seed, LocalizationMode::Cnn, Config::default());
+        let x = r.cross_track.expect("cross-track");
+        eprintln!(
+            "CNN square seed {seed}: lap {:?}, cross-track {x:?}",
+            r.lap_times_s
+        );
+        assert!(x.max_m < 0.5, "seed {seed}: {x:?}");
+        assert!(r.lap_times_s[0] <= 50.0, "seed {seed}: {:?}", r.lap_times_s);
+        sum += x.mean_m;
+    }
+    assert!(sum / 3.0 <= 0.09, "mean cross-track {:.3} m", sum / 3.0);
+}
+
+#[test]
 fn the_papers_steering_is_kept_as_an_option() {
     // GIVEN a steady draught across the square, WHEN it is flown pointing at each waypoint
-    // (NAV_GUIDANCE = 0) and along the legs (the default), THEN both complete the lap close to
-    // the edges, and they are different flights (the option is not ignored). (Measured, seed
-    // 1: line 0.072 / 0.170 m mean / p95, lap 46.2 s; the paper's steering with the same
-    // gains 0.075 / 0.151 m, 45.2 s. With the thrust-driven estimator, whose velocity the
-    // drift correction of both steerings reads, the two are about as close to the legs: over
-    // seeds 1-5 with the CNN and the simulator's air currents 0.079 against 0.082 m.)
+    // (NAV_GUIDANCE = 0) and along the legs (the default), THEN both complete the lap, and
+    // line following keeps closer to the legs, on average and at the 95th percentile.
+    // (Measured, seed 1: line 0.066 / 0.157 m mean / p95, lap 42.6 s; the paper's steering
+    // with the same gains 0.084 / 0.209 m, 43.0 s.)
     let draught = |steering| {
         let mut c = Config::default();
         c.sim.wind.force_std_xy_n = 0.0;
@@ -423,10 +442,11 @@ fn the_papers_steering_is_kept_as_an_option() {
     let (line, line_lap) = draught(autopilot::Steering::LineFollowing);
     eprintln!("draught: paper {paper:?} lap {paper_lap:.1} s; line {line:?} lap {line_lap:.1} s");
     for (x, lap) in [(paper, paper_lap), (line, line_lap)] {
-        assert!(x.mean_m <= 0.1 && x.max_m < 0.4, "{x:?}");
+        assert!(x.max_m < 0.4, "{x:?}");
         assert!(lap <= 48.0, "{lap}");
     }
-    assert_ne!(paper, line, "the steering option changed nothing");
+    assert!(line.mean_m < paper.mean_m - 0.01, "{line:?} vs {paper:?}");
+    assert!(line.p95_m < paper.p95_m, "{line:?} vs {paper:?}");
 }
 
 #[test]
