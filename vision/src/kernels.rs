@@ -44,8 +44,10 @@ use rayon::prelude::*;
 use std::cell::RefCell;
 
 mod infer;
+mod oihw;
 mod stack;
 pub(crate) use infer::{InferConv, InferLayer, conv_chain_relu, linear};
+pub use oihw::conv2d_nhwc_oihw;
 pub use stack::{StackConv, conv_stack_nhwc};
 
 /// Target size (in f32s) of one im2col tile buffer: about 1 MB, so a tile and its slice of the

@@ -5,7 +5,9 @@
 use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use vision::kernels::{ConvSpec, StackConv, conv_stack_nhwc, conv2d_nhwc, max_pool2x2_nhwc};
+use vision::kernels::{
+    ConvSpec, StackConv, conv_stack_nhwc, conv2d_nhwc, conv2d_nhwc_oihw, max_pool2x2_nhwc,
+};
 
 fn rand_vec(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
@@ -219,6 +221,43 @@ fn forward_matches_candle_conv2d_for_contiguous_and_strided_inputs() {
         );
         let d = max_abs_diff(&got, &want);
         assert!(d < 1e-4, "case {i}: strided input differs by {d}");
+    }
+}
+
+#[test]
+fn kernel_in_pytorch_layout_gives_the_permuted_kernels_numbers_bit_for_bit() {
+    for (i, c) in CASES.iter().enumerate() {
+        let inp = inputs(c, 200 + i as u64);
+        let run = |oihw: bool| {
+            // A fresh graph each time: the same variables, the same random output weights.
+            let y = if oihw {
+                conv2d_nhwc_oihw(&inp.x_var, &inp.w_oikk, &inp.b, c.spec).unwrap()
+            } else {
+                ours(&inp.x_var, &inp.w_oikk, &inp.b, c.spec)
+            };
+            let r = Tensor::from_vec(
+                rand_vec(&mut ChaCha8Rng::seed_from_u64(12), y.elem_count()),
+                y.dims(),
+                &Device::Cpu,
+            )
+            .unwrap();
+            let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let grads: Vec<Vec<f32>> = [inp.x_var.as_tensor(), &inp.w_oikk, &inp.b]
+                .iter()
+                .map(|v| flat(g.get(v).unwrap()))
+                .collect();
+            (flat(&y), grads)
+        };
+        let (y_perm, g_perm) = run(false);
+        let (y_oihw, g_oihw) = run(true);
+        assert_eq!(y_perm, y_oihw, "case {i}: output");
+        for (n, (a, b)) in ["input", "weight", "bias"]
+            .iter()
+            .zip(g_perm.iter().zip(&g_oihw))
+        {
+            assert_eq!(a, b, "case {i}: {n} gradient");
+        }
     }
 }
 

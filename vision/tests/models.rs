@@ -169,6 +169,70 @@ fn vgg16_fast_and_candle_backends_agree() {
     }
 }
 
+/// Output and the gradient of every variable (by name) of an L1 loss on `xs` against `ys`.
+fn output_and_gradients(net: &LocNet, xs: &Tensor, ys: &Tensor) -> (Tensor, Vec<(String, Tensor)>) {
+    let out = net.forward(xs).unwrap();
+    let grads = vision::l1_loss(&out, ys).unwrap().backward().unwrap();
+    let g = net
+        .named_vars()
+        .into_iter()
+        .map(|(n, v)| {
+            let g = grads
+                .get(&v)
+                .unwrap_or_else(|| panic!("no gradient for {n}"));
+            (n, g.clone())
+        })
+        .collect();
+    (out, g)
+}
+
+fn max_abs(t: &Tensor) -> f32 {
+    t.abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn vgg16_fast_and_candle_backends_agree_on_gradients() {
+    // The training path of the `Fast` backend (custom ops, kernels in PyTorch's layout)
+    // against Candle's own conv2d, max-pool and autograd. Tolerance: max |difference| at most
+    // 1e-4 of the reference gradient's max |value|, per variable.
+    for head in [VggHead::Linear, VggHead::Classifier] {
+        let mut net = vgg(16, head, [64, 48]);
+        let xs = input(2, 64, 48, 9);
+        // Targets below every output: with two images an L1 loss can otherwise cancel the
+        // bias gradients exactly (opposite signs), which would hide a wrong one.
+        let ys = Tensor::from_vec(
+            (0..8).map(|i| -10.0 - i as f32).collect::<Vec<_>>(),
+            (2, 4),
+            &Device::Cpu,
+        )
+        .unwrap();
+        net.set_backend(ConvBackend::Fast);
+        let (out_fast, g_fast) = output_and_gradients(&net, &xs, &ys);
+        net.set_backend(ConvBackend::Candle);
+        let (out_ref, g_ref) = output_and_gradients(&net, &xs, &ys);
+        let d = max_abs_diff(&out_fast, &out_ref);
+        assert!(d < 1e-4, "{head:?}: outputs differ by {d}");
+        assert_eq!(g_fast.len(), g_ref.len());
+        for ((n, a), (_, b)) in g_fast.iter().zip(&g_ref) {
+            assert_eq!(a.dims(), b.dims(), "{head:?}: {n}");
+            let scale = max_abs(b);
+            assert!(scale > 0.0, "{head:?}: {n} has a zero gradient");
+            let d = max_abs_diff(a, b) / scale;
+            assert!(
+                d < 1e-4,
+                "{head:?}: gradient of {n} differs by {d} (relative)"
+            );
+        }
+    }
+}
+
 #[test]
 fn adaptive_avg_pool_matches_pytorch_bins() {
     // PyTorch AdaptiveAvgPool2d((7,7)) on a 10-wide row: bins [0,2) [1,3) [2,5) [4,6) [5,8) [7,9) [8,10)

@@ -4,7 +4,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use crate::kernels::{ConvSpec, InferConv, StackConv, conv2d_nhwc};
+use crate::kernels::{ConvSpec, InferConv, StackConv, conv2d_nhwc_oihw};
 
 /// Which convolution implementation a model uses. Both give the same numbers (tested); they
 /// differ in speed and in activation layout.
@@ -111,12 +111,12 @@ impl Conv {
     }
 
     /// NHWC in, NHWC out (contiguous), via the custom ops: `conv(relu(x))` if `relu_input`,
-    /// else `conv(x)`.
+    /// else `conv(x)`. The kernel goes to the op in its own layout ([`conv2d_nhwc_oihw`]: no
+    /// permuted copy per call, one gradient entry per kernel).
     pub(crate) fn forward_nhwc(&self, x: &Tensor, relu_input: bool) -> Result<Tensor> {
-        let w = self.weight_nhwc()?;
-        conv2d_nhwc(
+        conv2d_nhwc_oihw(
             x,
-            &w,
+            &self.weight,
             &self.bias,
             ConvSpec {
                 stride: self.stride,

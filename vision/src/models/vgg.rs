@@ -165,7 +165,7 @@ impl Vgg16 {
                 for l in &self.features {
                     x = match l {
                         Layer::Conv(c) => c.forward_nchw(&x, true)?,
-                        Layer::Pool => x.max_pool2d(2)?,
+                        Layer::Pool => max_pool2x2_nchw(&x)?,
                     };
                 }
                 x
@@ -310,6 +310,22 @@ impl Vgg16 {
             .map(|l| l.weight().elem_count() + l.bias().map_or(0, Tensor::elem_count))
             .sum::<usize>()
     }
+}
+
+/// 2x2 max-pool with stride 2 on NCHW (floor) from Candle's reshape and `max`, whose
+/// backward pass is right: Candle 0.11's own `max_pool2d` scales its gradient by 1/4 (it
+/// divides by the window's size where it means the number of maxima), so VGG-16's five pools
+/// would shrink the gradient of the first layers 1024-fold. An exact tie of maxima gives each
+/// of them the whole gradient (PyTorch: the first one only); with the ReLU before the pool
+/// only ties at zero are likely, and those get no gradient through the ReLU either way.
+fn max_pool2x2_nchw(x: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let (ho, wo) = (h / 2, w / 2);
+    x.narrow(2, 0, 2 * ho)?
+        .narrow(3, 0, 2 * wo)?
+        .reshape((b, c, ho, 2, wo, 2))?
+        .max(5)?
+        .max(3)
 }
 
 /// PyTorch's `AdaptiveAvgPool2d((oh, ow))` on NCHW: output cell `i` averages input rows
