@@ -86,11 +86,7 @@ impl SgdMomentum {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            if let Some((v, b)) = fused_update_cpu(p, var.as_tensor(), g, buf.as_ref()) {
-                var.set(&Tensor::from_vec(v, var.shape(), var.device())?)?;
-                if p.momentum != 0.0 {
-                    *buf = Some(Tensor::from_vec(b, var.shape(), var.device())?);
-                }
+            if update_in_place_cpu(p, var.as_tensor(), g, buf)? {
                 continue;
             }
             let mut d = if p.weight_decay != 0.0 {
@@ -121,7 +117,9 @@ impl SgdMomentum {
         self.step(&grads)
     }
 
-    /// The momentum buffers that exist, by variable name (for checkpoints).
+    /// The momentum buffers that exist, by variable name (for checkpoints). The tensors are
+    /// the optimiser's own, which later steps update in place: save (or copy) them before the
+    /// next step.
     pub fn buffers(&self) -> Vec<(String, Tensor)> {
         self.vars
             .iter()
@@ -144,7 +142,8 @@ impl SgdMomentum {
                 self.vars[i].1.dims()
             )));
         }
-        self.bufs[i] = Some(t.to_device(self.vars[i].1.device())?);
+        // A copy: the steps update the buffer in place, and `t` is the caller's.
+        self.bufs[i] = Some(t.to_device(self.vars[i].1.device())?.copy()?);
         Ok(())
     }
 }
@@ -174,75 +173,128 @@ impl StepLr {
     }
 }
 
-/// The update of [`SgdMomentum::step`] for one variable in one multi-threaded pass over plain
-/// slices (contiguous f32 CPU tensors; `None` otherwise, and the caller uses Candle's ops):
-/// `(new value, new momentum buffer)`, the buffer empty without momentum. The same f32
-/// operations in the same order as the Candle expression (`x * s` is Candle's `affine`,
-/// `x * s + 0`), so the same numbers; it saves a dozen tensor passes (and Candle's thread
-/// hand-offs) per variable and step.
-fn fused_update_cpu(
+/// The update of [`SgdMomentum::step`] for one variable, in place, on contiguous f32 CPU
+/// tensors (`Ok(false)`, nothing done, otherwise: the caller uses Candle's ops): the momentum
+/// buffer in one multi-threaded pass, then the variable in another. The same f32 operations
+/// in the same order as the Candle expression (`x * s` is Candle's `affine`, `x * s + 0`), so
+/// the same numbers; it saves a dozen tensor passes, their allocations and Candle's thread
+/// hand-offs per variable and step.
+fn update_in_place_cpu(
     p: SgdParams,
     var: &Tensor,
     g: &Tensor,
-    buf: Option<&Tensor>,
-) -> Option<(Vec<f32>, Vec<f32>)> {
-    use rayon::prelude::*;
-    if !var.device().is_cpu() || var.dtype() != candle_core::DType::F32 {
-        return None;
+    buf: &mut Option<Tensor>,
+) -> Result<bool> {
+    let cpu_f32 = |t: &Tensor| {
+        t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && t.is_contiguous()
+    };
+    if !cpu_f32(var) || g.dims() != var.dims() || buf.as_ref().is_some_and(|b| !cpu_f32(b)) {
+        return Ok(false);
     }
-    let g = g.contiguous().ok()?;
-    let mut ts = vec![var, &g];
-    ts.extend(buf);
-    let (wd, mu, damp, lr) = (
-        p.weight_decay as f32,
-        p.momentum as f32,
-        (1.0 - p.dampening) as f32,
-        p.lr as f32,
-    );
-    let affine = |x: f32, s: f32| x * s + 0.0;
-    crate::kernels::with_cpu_f32(&ts, |s| {
-        let (v, g) = (s[0], s[1]);
-        let b = s.get(2).copied();
-        if g.len() != v.len() || b.is_some_and(|b| b.len() != v.len()) {
-            return None;
+    let g = g.contiguous()?;
+    if p.momentum != 0.0 {
+        match buf {
+            Some(b) => b.inplace_op3(&g, var, &Pass::Buffer(p))?,
+            None => {
+                // First step: the buffer is `d`.
+                let b = var.copy()?;
+                b.inplace_op3(&g, var, &Pass::FirstBuffer(p))?;
+                *buf = Some(b);
+            }
         }
-        let n = v.len();
-        let mut new_v = vec![0f32; n];
-        let mut new_b = vec![0f32; if p.momentum != 0.0 { n } else { 0 }];
-        const CHUNK: usize = 1 << 14;
-        let one = |i0: usize, nv: &mut [f32], nb: &mut [f32]| {
-            for j in 0..nv.len() {
-                let i = i0 + j;
-                let mut d = if wd != 0.0 {
-                    g[i] + affine(v[i], wd)
+    }
+    let b = buf.as_ref().filter(|_| p.momentum != 0.0).unwrap_or(&g);
+    var.inplace_op3(&g, b, &Pass::Value(p))?;
+    Ok(true)
+}
+
+/// Elements per task of the update passes.
+const CHUNK: usize = 1 << 14;
+
+/// One pass of [`update_in_place_cpu`], an in-place op with two sources. With
+/// `d = g + weight_decay * v` (`g` without weight decay):
+enum Pass {
+    /// On the new momentum buffer, sources `g`, `v`: `b = d`.
+    FirstBuffer(SgdParams),
+    /// On the momentum buffer, sources `g`, `v`: `b = momentum * b + (1 - dampening) * d`.
+    Buffer(SgdParams),
+    /// On the variable, sources `g`, `b` (`b` is `g` without momentum): `v = v - lr * u`, where
+    /// `u = d + momentum * b` with Nesterov momentum, `b` with plain momentum, `d` without.
+    Value(SgdParams),
+}
+
+/// `x * s + 0`: Candle's `affine`, which `tensor * f64` is.
+#[inline]
+fn affine(x: f32, s: f32) -> f32 {
+    x * s + 0.0
+}
+
+/// Contiguous f32 data of a CPU operand of an in-place op.
+fn operand<'a>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+) -> candle_core::Result<&'a [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (candle_core::CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
+        _ => candle_core::bail!("sgd update: expected contiguous f32 operands"),
+    }
+}
+
+impl candle_core::InplaceOp3 for Pass {
+    fn name(&self) -> &'static str {
+        "blimp-sgd-momentum"
+    }
+
+    fn cpu_fwd(
+        &self,
+        dst: &mut candle_core::CpuStorage,
+        dst_l: &candle_core::Layout,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        use rayon::prelude::*;
+        let (g, other) = (operand(s1, l1)?, operand(s2, l2)?);
+        let (candle_core::CpuStorage::F32(dv), Some((lo, hi))) = (dst, dst_l.contiguous_offsets())
+        else {
+            candle_core::bail!("sgd update: expected a contiguous f32 destination");
+        };
+        let dst = &mut dv[lo..hi];
+        if g.len() != dst.len() || other.len() != dst.len() {
+            candle_core::bail!("sgd update: operands of different sizes");
+        }
+        let (Pass::FirstBuffer(p) | Pass::Buffer(p) | Pass::Value(p)) = *self;
+        let (wd, mu, damp, lr) = (
+            p.weight_decay as f32,
+            p.momentum as f32,
+            (1.0 - p.dampening) as f32,
+            p.lr as f32,
+        );
+        let d = |g: f32, v: f32| if wd != 0.0 { g + affine(v, wd) } else { g };
+        let one = |x: &mut f32, g: f32, o: f32| match self {
+            // `x` is the buffer and `o` the variable.
+            Pass::FirstBuffer(_) => *x = d(g, o),
+            Pass::Buffer(_) => *x = affine(*x, mu) + affine(d(g, o), damp),
+            // `x` is the variable and `o` the buffer.
+            Pass::Value(_) => {
+                let u = if p.momentum == 0.0 {
+                    d(g, *x)
+                } else if p.nesterov {
+                    d(g, *x) + affine(o, mu)
                 } else {
-                    g[i]
+                    o
                 };
-                if p.momentum != 0.0 {
-                    let bb = match b {
-                        None => d,
-                        Some(b) => affine(b[i], mu) + affine(d, damp),
-                    };
-                    d = if p.nesterov { d + affine(bb, mu) } else { bb };
-                    nb[j] = bb;
-                }
-                nv[j] = v[i] - affine(d, lr);
+                *x -= affine(u, lr);
             }
         };
-        if p.momentum != 0.0 {
-            new_v
-                .par_chunks_mut(CHUNK)
-                .zip(new_b.par_chunks_mut(CHUNK))
-                .enumerate()
-                .for_each(|(c, (nv, nb))| one(c * CHUNK, nv, nb));
-        } else {
-            new_v
-                .par_chunks_mut(CHUNK)
-                .enumerate()
-                .for_each(|(c, nv)| one(c * CHUNK, nv, &mut []));
-        }
-        Some((new_v, new_b))
-    })
-    .ok()
-    .flatten()
+        dst.par_chunks_mut(CHUNK)
+            .zip(g.par_chunks(CHUNK).zip(other.par_chunks(CHUNK)))
+            .for_each(|(x, (g, o))| {
+                for ((x, &g), &o) in x.iter_mut().zip(g).zip(o) {
+                    one(x, g, o);
+                }
+            });
+        Ok(())
+    }
 }

@@ -154,3 +154,75 @@ fn step_lr_matches_torch_step_lr() {
     assert!((restart.lr(45) - 0.01).abs() < 1e-12);
     assert!((restart.lr(48) - 0.01 * 0.729).abs() < 1e-12);
 }
+
+#[test]
+fn the_update_is_the_candle_expression_bit_for_bit() {
+    // The CPU update runs in place on plain slices; it must give exactly what the Candle
+    // expression (the other devices' path) gives, step after step. 40,000 elements: several
+    // of the update's chunks.
+    let dev = Device::Cpu;
+    let n = 40_000;
+    let vals = |seed: u32| -> Vec<f32> {
+        (0..n as u32)
+            .map(|i| ((i.wrapping_mul(2654435761) ^ seed) % 20001) as f32 / 10000.0 - 1.0)
+            .collect()
+    };
+    for params in [
+        BASE,
+        SgdParams {
+            dampening: 0.1,
+            weight_decay: 0.01,
+            ..BASE
+        },
+        SgdParams {
+            nesterov: true,
+            weight_decay: 0.1,
+            ..BASE
+        },
+        SgdParams {
+            momentum: 0.0,
+            weight_decay: 0.05,
+            ..BASE
+        },
+    ] {
+        let w = Var::from_vec(vals(1), n, &dev).unwrap();
+        let mut opt = SgdMomentum::new(vec![("w".into(), w.clone())], params).unwrap();
+        let (mut v, mut buf) = (Tensor::from_vec(vals(1), n, &dev).unwrap(), None::<Tensor>);
+        for step in 0..3u32 {
+            let g = Tensor::from_vec(vals(10 + step), n, &dev).unwrap();
+            // The fallback of `SgdMomentum::step`, written out.
+            let mut d = if params.weight_decay != 0.0 {
+                (&g + (&v * params.weight_decay).unwrap()).unwrap()
+            } else {
+                g.clone()
+            };
+            if params.momentum != 0.0 {
+                let b = match buf.take() {
+                    None => d.copy().unwrap(),
+                    Some(b) => ((b * params.momentum).unwrap()
+                        + (&d * (1.0 - params.dampening)).unwrap())
+                    .unwrap(),
+                };
+                d = if params.nesterov {
+                    (d + (&b * params.momentum).unwrap()).unwrap()
+                } else {
+                    b.clone()
+                };
+                buf = Some(b);
+            }
+            v = (&v - (d * params.lr).unwrap()).unwrap();
+            // The optimiser, with the same gradient (a graph whose gradient for `w` is `g`).
+            let loss = (w.as_tensor() * &g).unwrap().sum_all().unwrap();
+            opt.backward_step(&loss).unwrap();
+            assert_eq!(
+                w.to_vec1::<f32>().unwrap(),
+                v.to_vec1::<f32>().unwrap(),
+                "{params:?}, step {step}"
+            );
+        }
+        if let Some(b) = &buf {
+            let (_, ours) = &opt.buffers()[0];
+            assert_eq!(ours.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+        }
+    }
+}
