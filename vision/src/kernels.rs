@@ -43,9 +43,11 @@ use candle_core::{
 use rayon::prelude::*;
 use std::cell::RefCell;
 
+mod chain;
 mod infer;
 mod oihw;
 mod stack;
+pub use chain::{ChainConv, conv_pool_chain_nhwc};
 pub(crate) use infer::{InferConv, InferLayer, conv_chain_relu, linear};
 pub use oihw::conv2d_nhwc_oihw;
 pub use stack::{StackConv, conv_stack_nhwc};
@@ -813,25 +815,12 @@ impl CustomOp1 for MaxPool2 {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = contiguous(s, l, "maxpool x")?;
         let d = l.dims();
-        let (b, h, w, c) = (d[0], d[1], d[2], d[3]);
-        let (ho, wo) = (h / 2, w / 2);
-        let mut out = vec![0f32; b * ho * wo * c];
-        if out.is_empty() {
-            return Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, c))));
-        }
-        out.par_chunks_mut(wo * c).enumerate().for_each(|(row, o)| {
-            let (bi, oy) = (row / ho, row % ho);
-            let r0 = ((bi * h + 2 * oy) * w) * c;
-            let r1 = r0 + w * c;
-            for ox in 0..wo {
-                for ch in 0..c {
-                    let i = 2 * ox * c + ch;
-                    let v = [x[r0 + i], x[r0 + i + c], x[r1 + i], x[r1 + i + c]];
-                    o[ox * c + ch] = v[argmax4(v)];
-                }
-            }
-        });
-        Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, c))))
+        let dims = [d[0], d[1], d[2], d[3]];
+        let out = max_pool2x2(x, dims);
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((d[0], d[1] / 2, d[2] / 2, d[3])),
+        ))
     }
     fn bwd(
         &self,
@@ -861,32 +850,64 @@ impl CustomOp2 for MaxPool2Grad {
         let x = contiguous(s1, l1, "maxpool x")?;
         let gy = contiguous(s2, l2, "maxpool grad")?;
         let d = l1.dims();
-        let (b, h, w, c) = (d[0], d[1], d[2], d[3]);
-        let (ho, wo) = (h / 2, w / 2);
-        let mut gx = vec![0f32; b * h * w * c];
-        if ho == 0 || wo == 0 {
-            return Ok((CpuStorage::F32(gx), l1.shape().clone()));
-        }
-        gx.par_chunks_mut(h * w * c)
-            .enumerate()
-            .for_each(|(bi, gxb)| {
-                // One chunk = two input rows = one output row (an odd last row gets no gradient).
-                for (oy, gxr) in gxb.chunks_exact_mut(2 * w * c).take(ho).enumerate() {
-                    let r0 = ((bi * h + 2 * oy) * w) * c;
-                    let r1 = r0 + w * c;
-                    let go = &gy[(bi * ho + oy) * wo * c..(bi * ho + oy + 1) * wo * c];
-                    for ox in 0..wo {
-                        for ch in 0..c {
-                            let i = 2 * ox * c + ch;
-                            let v = [x[r0 + i], x[r0 + i + c], x[r1 + i], x[r1 + i + c]];
-                            let at = [i, i + c, w * c + i, w * c + i + c][argmax4(v)];
-                            gxr[at] += go[ox * c + ch];
-                        }
-                    }
-                }
-            });
+        let gx = max_pool2x2_grad(x, [d[0], d[1], d[2], d[3]], gy);
         Ok((CpuStorage::F32(gx), l1.shape().clone()))
     }
+}
+
+/// 2x2 max-pool, stride 2, of contiguous NHWC `x` with `dims` `[B, H, W, C]`: contiguous
+/// `[B, H/2, W/2, C]` (floor; ties to the first maximum in row-major window order).
+pub(crate) fn max_pool2x2(x: &[f32], dims: [usize; 4]) -> Vec<f32> {
+    let [b, h, w, c] = dims;
+    let (ho, wo) = (h / 2, w / 2);
+    let mut out = vec![0f32; b * ho * wo * c];
+    if out.is_empty() {
+        return out;
+    }
+    out.par_chunks_mut(wo * c).enumerate().for_each(|(row, o)| {
+        let (bi, oy) = (row / ho, row % ho);
+        let r0 = ((bi * h + 2 * oy) * w) * c;
+        let r1 = r0 + w * c;
+        for ox in 0..wo {
+            for ch in 0..c {
+                let i = 2 * ox * c + ch;
+                let v = [x[r0 + i], x[r0 + i + c], x[r1 + i], x[r1 + i + c]];
+                o[ox * c + ch] = v[argmax4(v)];
+            }
+        }
+    });
+    out
+}
+
+/// The gradient of [`max_pool2x2`] with respect to its input `x` (`dims` `[B, H, W, C]`),
+/// given the output's gradient `gy`: each output's gradient goes to its window's (first)
+/// maximum; an odd last row or column gets none.
+pub(crate) fn max_pool2x2_grad(x: &[f32], dims: [usize; 4], gy: &[f32]) -> Vec<f32> {
+    let [_, h, w, c] = dims;
+    let (ho, wo) = (h / 2, w / 2);
+    let mut gx = vec![0f32; x.len()];
+    if ho == 0 || wo == 0 {
+        return gx;
+    }
+    gx.par_chunks_mut(h * w * c)
+        .enumerate()
+        .for_each(|(bi, gxb)| {
+            // One chunk = two input rows = one output row (an odd last row gets no gradient).
+            for (oy, gxr) in gxb.chunks_exact_mut(2 * w * c).take(ho).enumerate() {
+                let r0 = ((bi * h + 2 * oy) * w) * c;
+                let r1 = r0 + w * c;
+                let go = &gy[(bi * ho + oy) * wo * c..(bi * ho + oy + 1) * wo * c];
+                for ox in 0..wo {
+                    for ch in 0..c {
+                        let i = 2 * ox * c + ch;
+                        let v = [x[r0 + i], x[r0 + i + c], x[r1 + i], x[r1 + i + c]];
+                        let at = [i, i + c, w * c + i, w * c + i + c][argmax4(v)];
+                        gxr[at] += go[ox * c + ch];
+                    }
+                }
+            }
+        });
+    gx
 }
 
 /// Makes glibc keep freed buffers of up to 32 MB in the heap instead of unmapping them (and

@@ -6,7 +6,8 @@ use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use vision::kernels::{
-    ConvSpec, StackConv, conv_stack_nhwc, conv2d_nhwc, conv2d_nhwc_oihw, max_pool2x2_nhwc,
+    ChainConv, ConvSpec, StackConv, conv_pool_chain_nhwc, conv_stack_nhwc, conv2d_nhwc,
+    conv2d_nhwc_oihw, max_pool2x2_nhwc,
 };
 
 fn rand_vec(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
@@ -610,5 +611,108 @@ fn conv_stack_matches_the_chain_of_single_convolutions() {
     assert!(plain.is_ok());
     let bad = [convs[0], convs[2]];
     let err = conv_stack_nhwc(&x, &bad).unwrap_err().to_string();
+    assert!(err.contains("layer 1"), "{err}");
+}
+
+/// A four-layer conv / max-pool chain (pools after layers 0 and 2, a stride 2, odd sizes) as
+/// `conv_pool_chain_nhwc` and as the per-layer ops: the same output and the same gradients
+/// for every kernel, bias and the (NCHW, strided) input, bit for bit; with an untracked input,
+/// no input gradient and the same parameter gradients.
+#[test]
+fn conv_pool_chain_is_the_per_layer_ops_bit_for_bit() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let (b, h, w) = (2, 23, 18);
+    // (cin, cout, stride, pool after)
+    let layers = [
+        (3usize, 6usize, 1usize, true),
+        (6, 8, 1, false),
+        (8, 8, 2, true),
+        (8, 5, 1, false),
+    ];
+    let x_nchw = Var::from_vec(
+        rand_vec(&mut rng, b * 3 * h * w),
+        (b, 3, h, w),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let params: Vec<(Var, Var)> = layers
+        .iter()
+        .map(|&(cin, cout, _, _)| {
+            (
+                Var::from_vec(
+                    rand_vec(&mut rng, 9 * cin * cout),
+                    (cout, cin, 3, 3),
+                    &Device::Cpu,
+                )
+                .unwrap(),
+                Var::from_vec(rand_vec(&mut rng, cout), cout, &Device::Cpu).unwrap(),
+            )
+        })
+        .collect();
+    let chain: Vec<ChainConv> = params
+        .iter()
+        .zip(&layers)
+        .map(|((w, bias), l)| ChainConv {
+            w,
+            b: bias,
+            stride: l.2,
+            pad: 1,
+            pool: l.3,
+        })
+        .collect();
+    let per_layer = |x: &Tensor| {
+        let mut y = x.clone();
+        for (i, ((w, bias), l)) in params.iter().zip(&layers).enumerate() {
+            let spec = ConvSpec {
+                stride: l.2,
+                pad: 1,
+                relu_input: i > 0,
+            };
+            y = conv2d_nhwc_oihw(&y, w, bias, spec).unwrap();
+            if l.3 {
+                y = max_pool2x2_nhwc(&y).unwrap();
+            }
+        }
+        y
+    };
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for tracked_input in [true, false] {
+        let x = if tracked_input {
+            x_nchw.permute((0, 2, 3, 1)).unwrap()
+        } else {
+            x_nchw.as_tensor().detach().permute((0, 2, 3, 1)).unwrap()
+        };
+        let want = per_layer(&x);
+        let got = conv_pool_chain_nhwc(&x, &chain).unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert_eq!(flat(&got), flat(&want), "output");
+        let r = Tensor::from_vec(
+            rand_vec(&mut ChaCha8Rng::seed_from_u64(22), want.elem_count()),
+            want.dims(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let g_want = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_got = (got * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        for (i, (w, bias)) in params.iter().enumerate() {
+            for (name, v) in [("kernel", w), ("bias", bias)] {
+                let (a, b) = (g_got.get(v).unwrap(), g_want.get(v).unwrap());
+                assert_eq!(flat(a), flat(b), "layer {i}: {name} gradient");
+            }
+        }
+        match (g_got.get(&x_nchw), g_want.get(&x_nchw)) {
+            (Some(a), Some(b)) => {
+                assert!(tracked_input);
+                assert_eq!(flat(a), flat(b), "input gradient");
+            }
+            (None, None) => assert!(!tracked_input),
+            _ => panic!("input gradient in one and not the other"),
+        }
+    }
+    // A kernel that does not fit its input is refused, naming the layer.
+    let bad = [chain[0], chain[2]];
+    let err = conv_pool_chain_nhwc(&x_nchw.permute((0, 2, 3, 1)).unwrap(), &bad)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("layer 1"), "{err}");
 }

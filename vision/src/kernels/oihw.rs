@@ -96,7 +96,7 @@ pub(crate) fn pack_oihw(w: &[f32], cout: usize, cin: usize, kk: usize) -> Vec<f3
 }
 
 /// The inverse of [`pack_oihw`]: `[KK, Cin, Cout]` -> `[Cout, Cin, KK]`, into `out`.
-fn unpack_to_oihw(g: &[f32], cout: usize, cin: usize, kk: usize, out: &mut [f32]) {
+pub(crate) fn unpack_to_oihw(g: &[f32], cout: usize, cin: usize, kk: usize, out: &mut [f32]) {
     if out.is_empty() {
         return;
     }

@@ -4,7 +4,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use crate::kernels::{ConvSpec, InferConv, StackConv, conv2d_nhwc_oihw};
+use crate::kernels::{ChainConv, InferConv, StackConv};
 
 /// Which convolution implementation a model uses. Both give the same numbers (tested); they
 /// differ in speed and in activation layout.
@@ -110,20 +110,16 @@ impl Conv {
         }
     }
 
-    /// NHWC in, NHWC out (contiguous), via the custom ops: `conv(relu(x))` if `relu_input`,
-    /// else `conv(x)`. The kernel goes to the op in its own layout ([`conv2d_nhwc_oihw`]: no
-    /// permuted copy per call, one gradient entry per kernel).
-    pub(crate) fn forward_nhwc(&self, x: &Tensor, relu_input: bool) -> Result<Tensor> {
-        conv2d_nhwc_oihw(
-            x,
-            &self.weight,
-            &self.bias,
-            ConvSpec {
-                stride: self.stride,
-                pad: self.pad,
-                relu_input,
-            },
-        )
+    /// This layer in a [`crate::kernels::conv_pool_chain_nhwc`] (the kernel in its own
+    /// layout), followed there by a 2x2 max-pool if `pool`.
+    pub(crate) fn chain_conv(&self, pool: bool) -> ChainConv<'_> {
+        ChainConv {
+            w: &self.weight,
+            b: &self.bias,
+            stride: self.stride,
+            pad: self.pad,
+            pool,
+        }
     }
 
     /// NCHW in, NCHW out, via Candle's `conv2d`.

@@ -24,7 +24,9 @@ use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::conv::{Conv, ConvBackend};
-use crate::kernels::{InferLayer, View, conv_chain_relu, max_pool2x2_nhwc, with_cpu_f32};
+use crate::kernels::{
+    ChainConv, InferLayer, View, conv_chain_relu, conv_pool_chain_nhwc, with_cpu_f32,
+};
 
 /// torchvision cfg "D": channel counts, 0 = max-pool.
 const CFG_D: [usize; 18] = [
@@ -144,21 +146,23 @@ impl Vgg16 {
     pub fn forward_t(&self, xs: &Tensor, train: bool) -> Result<Tensor> {
         let feats = match self.config.backend {
             ConvBackend::Fast => {
-                // ReLU is fused into the next convolution's input (it commutes with max-pool:
-                // relu(pool(y)) = pool(relu(y))); the last one runs on the final map.
-                let mut x = xs.permute((0, 2, 3, 1))?;
-                let mut pending_relu = false;
+                // One chain op per convolution, the max-pools inside them, the activations
+                // outside Candle's gradient store (`conv_pool_chain_nhwc`). ReLU is fused into
+                // the next convolution's input (it commutes with max-pool: relu(pool(y)) =
+                // pool(relu(y))); the last one runs on the final map.
+                let mut chain: Vec<ChainConv> = Vec::with_capacity(self.features.len());
                 for l in &self.features {
-                    x = match l {
-                        Layer::Conv(c) => {
-                            let y = c.forward_nhwc(&x, pending_relu)?;
-                            pending_relu = true;
-                            y
+                    match (l, chain.last_mut()) {
+                        (Layer::Conv(c), _) => chain.push(c.chain_conv(false)),
+                        (Layer::Pool, Some(prev)) if !prev.pool => prev.pool = true,
+                        (Layer::Pool, _) => {
+                            candle_core::bail!("vgg16: a max-pool that follows no convolution")
                         }
-                        Layer::Pool => max_pool2x2_nhwc(&x)?,
-                    };
+                    }
                 }
-                x.relu()?.permute((0, 3, 1, 2))?
+                conv_pool_chain_nhwc(&xs.permute((0, 2, 3, 1))?, &chain)?
+                    .relu()?
+                    .permute((0, 3, 1, 2))?
             }
             ConvBackend::Candle => {
                 let mut x = xs.clone();

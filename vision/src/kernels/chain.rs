@@ -1,0 +1,392 @@
+//! A chain of convolutions and max-pools (VGG's feature stack) for training, whose
+//! intermediate activations never enter Candle's gradient store.
+//!
+//! Candle's backward pass starts the gradient of every tensor it sees as `zeros_like` and adds
+//! each contribution into it: for VGG-16 at batch 2, about 135 MB of activation gradients
+//! zero-filled, added and freed per step, on one thread while the other core waits
+//! (BENCHMARKS.md). [`conv_pool_chain_nhwc`] is one Candle op per convolution, as
+//! [`super::conv2d_nhwc_oihw`] (each takes its kernel and bias, so each kernel's gradient goes
+//! to its variable directly), but the activations between the ops travel through a tape the
+//! ops share, not through Candle: every op but the last hands Candle a one-element token
+//! instead of its output (the token orders the ops; its gradient is a zero), keeps the output
+//! on the tape for the next op, and in the backward pass takes its output's gradient from the
+//! tape and leaves its input's gradient there for the op before it. Candle runs the backward
+//! passes in reverse order of the forward ones (each op's backward pass needs its token's
+//! gradient, which the next op's backward pass produces), and the max-pool after a convolution
+//! runs inside that convolution's op.
+//!
+//! The forward numbers are those of the chain of [`super::conv2d_nhwc`] and
+//! [`super::max_pool2x2_nhwc`] (the same functions compute them), the gradients those of
+//! their backward passes.
+
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor, bail};
+
+use super::oihw::{pack_oihw, unpack_to_oihw};
+use super::{
+    ConvBwd, ConvSpec, Geom, View, contiguous, conv_forward, conv2d_nhwc_oihw, device_is_cpu,
+    ensure_f32, f32_slice, geom, max_pool2x2, max_pool2x2_grad, max_pool2x2_nhwc,
+};
+
+/// One convolution of [`conv_pool_chain_nhwc`], optionally followed by a 2x2 max-pool.
+#[derive(Debug, Clone, Copy)]
+pub struct ChainConv<'a> {
+    /// Kernel, `[Cout, Cin, K, K]` (PyTorch's layout).
+    pub w: &'a Tensor,
+    /// Bias, `[Cout]`.
+    pub b: &'a Tensor,
+    /// Stride (both axes).
+    pub stride: usize,
+    /// Zero padding (both axes, both sides).
+    pub pad: usize,
+    /// A 2x2 max-pool with stride 2 (floor) on the convolution's output.
+    pub pool: bool,
+}
+
+/// `x -> conv_0 -> [pool] -> ReLU -> conv_1 -> [pool] -> ReLU -> ... -> conv_n -> [pool]` on
+/// NHWC activations: every convolution but the first gets its input through a ReLU (which
+/// commutes with the max-pool), the last output does not.
+///
+/// `x` is `[B, H, W, Cin]` (any strides). Returns the last output, `[B, Ho, Wo, Cout]`,
+/// contiguous. The numbers of the chain of [`super::conv2d_nhwc_oihw`] and
+/// [`super::max_pool2x2_nhwc`] (tested bit for bit), differentiable in `x` and every kernel
+/// and bias. On a non-CPU device it is that chain. The ops keep every layer's output (and each
+/// pooled layer's map before the pool) until their backward pass or until the graph is
+/// dropped, about what Candle would keep for the chain.
+pub fn conv_pool_chain_nhwc(x: &Tensor, layers: &[ChainConv]) -> candle_core::Result<Tensor> {
+    if !device_is_cpu(x) || layers.is_empty() {
+        let mut y = x.clone();
+        for (i, l) in layers.iter().enumerate() {
+            let spec = ConvSpec {
+                stride: l.stride,
+                pad: l.pad,
+                relu_input: i > 0,
+            };
+            y = conv2d_nhwc_oihw(&y, l.w, l.b, spec)?;
+            if l.pool {
+                y = max_pool2x2_nhwc(&y)?;
+            }
+        }
+        return Ok(y);
+    }
+    ensure_f32(x)?;
+    let (b, mut h, mut w, mut cin) = x.dims4()?;
+    let mut stages = Vec::with_capacity(layers.len());
+    for (i, l) in layers.iter().enumerate() {
+        let (cout, wcin, k, k2) = l.w.dims4()?;
+        if k != k2 || wcin != cin || l.b.dims1()? != cout {
+            bail!(
+                "conv_pool_chain_nhwc: layer {i}: input with {cin} channels, w {:?}, b {:?} do not fit",
+                l.w.dims(),
+                l.b.dims()
+            );
+        }
+        ensure_f32(l.w)?;
+        ensure_f32(l.b)?;
+        let g = geom(&[b, h, w, cin], k, l.stride, l.pad);
+        if !g.kernel_fits() {
+            bail!("conv_pool_chain_nhwc: layer {i}: input {h}x{w} is smaller than the kernel {k}");
+        }
+        stages.push(Stage {
+            g,
+            cout,
+            pool: l.pool,
+            index: i,
+            last: i + 1 == layers.len(),
+        });
+        (h, w, cin) = if l.pool {
+            (g.ho / 2, g.wo / 2, cout)
+        } else {
+            (g.ho, g.wo, cout)
+        };
+    }
+    let tape = Arc::new(Mutex::new(Tape {
+        outs: vec![None; layers.len()],
+        pre_pool: vec![None; layers.len()],
+        grads: vec![None; layers.len()],
+    }));
+    let mut y = x.clone();
+    for (s, l) in stages.into_iter().zip(layers) {
+        y = y.apply_op3(
+            &l.w.contiguous()?,
+            &l.b.contiguous()?,
+            StageOp {
+                stage: s,
+                tape: tape.clone(),
+                packed: Mutex::new(None),
+            },
+        )?;
+    }
+    Ok(y)
+}
+
+/// What the ops of one chain share.
+struct Tape {
+    /// Output of each layer (pooled where it pools) but the last: the next layer's input,
+    /// contiguous NHWC.
+    outs: Vec<Option<Arc<Vec<f32>>>>,
+    /// Each pooling layer's convolution output, for the pool's backward pass.
+    pre_pool: Vec<Option<Arc<Vec<f32>>>>,
+    /// Gradient of the loss with respect to `outs[i]`, left by layer `i + 1`'s backward pass.
+    grads: Vec<Option<Vec<f32>>>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Stage {
+    /// The convolution (its input is the previous layer's output).
+    g: Geom,
+    cout: usize,
+    pool: bool,
+    index: usize,
+    last: bool,
+}
+
+impl Stage {
+    /// Dimensions of the convolution's output.
+    fn conv_dims(&self) -> [usize; 4] {
+        [self.g.b, self.g.ho, self.g.wo, self.cout]
+    }
+
+    /// Dimensions of the layer's output.
+    fn out_dims(&self) -> [usize; 4] {
+        let [b, h, w, c] = self.conv_dims();
+        if self.pool {
+            [b, h / 2, w / 2, c]
+        } else {
+            [b, h, w, c]
+        }
+    }
+
+    /// The contiguous NHWC view of the layer's input.
+    fn dense_view(&self) -> View {
+        let g = &self.g;
+        View {
+            off: 0,
+            sb: g.h * g.w * g.cin,
+            sh: g.w * g.cin,
+            sw: g.cin,
+            sc: 1,
+        }
+    }
+
+    fn conv_bwd(&self, need_gx: bool) -> ConvBwd {
+        ConvBwd {
+            k: self.g.k,
+            stride: self.g.stride,
+            pad: self.g.pad,
+            relu_input: self.index > 0,
+            need_gx,
+        }
+    }
+}
+
+fn lock(tape: &Mutex<Tape>) -> MutexGuard<'_, Tape> {
+    tape.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// One layer: (input, or the previous layer's token; w `[Cout,Cin,K,K]`; b) -> the output
+/// (last layer) or a token.
+struct StageOp {
+    stage: Stage,
+    tape: Arc<Mutex<Tape>>,
+    /// The kernel as `[K, K, Cin, Cout]`, packed by the forward pass for the backward pass.
+    packed: Mutex<Option<Arc<Vec<f32>>>>,
+}
+
+/// The one-element stand-in that the ops hand Candle for an output kept on the tape.
+fn token() -> (CpuStorage, Shape) {
+    (CpuStorage::F32(vec![0.0]), Shape::from(1))
+}
+
+impl CustomOp3 for StageOp {
+    fn name(&self) -> &'static str {
+        "blimp-conv-pool-chain"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let st = &self.stage;
+        let w = contiguous(s2, l2, "conv chain w")?;
+        let bias = contiguous(s3, l3, "conv chain b")?;
+        let packed = pack_oihw(w, st.cout, st.g.cin, st.g.k * st.g.k);
+        let y = if st.index == 0 {
+            conv_forward(
+                f32_slice(s1, "conv chain x")?,
+                View::of(l1)?,
+                &st.g,
+                false,
+                &packed,
+                bias,
+            )
+        } else {
+            let Some(input) = lock(&self.tape).outs[st.index - 1].clone() else {
+                bail!("conv chain: layer {} ran before its input", st.index);
+            };
+            conv_forward(&input, st.dense_view(), &st.g, true, &packed, bias)
+        };
+        *self.packed.lock().unwrap_or_else(|e| e.into_inner()) = Some(Arc::new(packed));
+        let out = if st.pool {
+            let p = max_pool2x2(&y, st.conv_dims());
+            lock(&self.tape).pre_pool[st.index] = Some(Arc::new(y));
+            p
+        } else {
+            y
+        };
+        if st.last {
+            return Ok((CpuStorage::F32(out), Shape::from(&st.out_dims())));
+        }
+        lock(&self.tape).outs[st.index] = Some(Arc::new(out));
+        Ok(token())
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let st = &self.stage;
+        let Some(packed) = self
+            .packed
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+        else {
+            bail!("conv chain: backward pass without a forward pass");
+        };
+        // The first layer's input is the chain's input (a gradient only if it is tracked);
+        // every other layer's input gradient goes onto the tape.
+        let need_gx = st.index > 0 || x.track_op();
+        let flat = x.apply_op3_no_bwd(
+            w,
+            &grad.contiguous()?,
+            &StageBwd {
+                stage: *st,
+                tape: self.tape.clone(),
+                packed,
+                need_gx,
+            },
+        )?;
+        let (k, cin, cout) = (st.g.k, st.g.cin, st.cout);
+        let nw = k * k * cin * cout;
+        let (gx, off) = if st.index == 0 && need_gx {
+            let nx = x.elem_count();
+            (Some(flat.narrow(0, 0, nx)?.reshape(x.shape())?), nx)
+        } else if st.index > 0 {
+            (Some(x.zeros_like()?), 0) // the token's gradient
+        } else {
+            (None, 0)
+        };
+        let gw = flat.narrow(0, off, nw)?.reshape((cout, cin, k, k))?;
+        let gb = flat.narrow(0, off + nw, cout)?;
+        Ok((gx, Some(gw), Some(gb)))
+    }
+}
+
+/// Backward pass of one layer: (input or token, w, output gradient or the token's) ->
+/// `[gx (first layer, if wanted) | gw ([Cout,Cin,K,K]) | gb]`; a later layer's input gradient
+/// goes onto the tape.
+struct StageBwd {
+    stage: Stage,
+    tape: Arc<Mutex<Tape>>,
+    packed: Arc<Vec<f32>>,
+    need_gx: bool,
+}
+
+impl CustomOp3 for StageBwd {
+    fn name(&self) -> &'static str {
+        "blimp-conv-pool-chain-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        _s2: &CpuStorage,
+        _l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let st = &self.stage;
+        let (g_out, pre_pool, input) = {
+            let mut t = lock(&self.tape);
+            let g_out = if st.last {
+                None
+            } else {
+                match t.grads[st.index].take() {
+                    Some(g) => Some(g),
+                    None => bail!("conv chain: layer {} has no output gradient", st.index),
+                }
+            };
+            // What only this backward pass needs is dropped from the tape with it.
+            let pre_pool = t.pre_pool[st.index].take();
+            let input = if st.index > 0 {
+                t.outs[st.index - 1].take()
+            } else {
+                None
+            };
+            (g_out, pre_pool, input)
+        };
+        let g_out = match &g_out {
+            Some(g) => g.as_slice(),
+            None => {
+                if l3.dims() != st.out_dims() {
+                    bail!("conv chain backward: grad {:?} does not fit", l3.dims());
+                }
+                contiguous(s3, l3, "conv chain grad")?
+            }
+        };
+        let pooled;
+        let gy = match (st.pool, &pre_pool) {
+            (false, _) => g_out,
+            (true, Some(y)) => {
+                pooled = max_pool2x2_grad(y, st.conv_dims(), g_out);
+                &pooled
+            }
+            (true, None) => bail!(
+                "conv chain: layer {} lost its map before the pool",
+                st.index
+            ),
+        };
+        let bwd = st.conv_bwd(self.need_gx);
+        let mut out = match &input {
+            None => {
+                let x = f32_slice(s1, "conv chain x")?;
+                bwd.run(x, View::of(l1)?, &self.packed, gy, &st.g, st.cout)
+            }
+            Some(input) => bwd.run(input, st.dense_view(), &self.packed, gy, &st.g, st.cout),
+        };
+        let g = &st.g;
+        let nx = if self.need_gx {
+            g.b * g.h * g.w * g.cin
+        } else {
+            0
+        };
+        let tail = out.split_off(nx);
+        let nw = g.kkc() * st.cout;
+        let mut params = vec![0f32; tail.len()];
+        unpack_to_oihw(&tail[..nw], st.cout, g.cin, g.k * g.k, &mut params[..nw]);
+        params[nw..].copy_from_slice(&tail[nw..]);
+        let res = if st.index > 0 {
+            lock(&self.tape).grads[st.index - 1] = Some(out);
+            params
+        } else if self.need_gx {
+            out.extend_from_slice(&params);
+            out
+        } else {
+            params
+        };
+        let n = res.len();
+        Ok((CpuStorage::F32(res), Shape::from(n)))
+    }
+}
