@@ -23,7 +23,11 @@
 //!
 //! For training, [`conv_stack_nhwc`] runs a whole chain `conv -> ReLU -> ... -> conv` as one
 //! op, so that Candle's gradient store never sees the activations between the layers (it would
-//! zero-fill and add every one of them; see the `stack` module).
+//! zero-fill and add every one of them; see the `stack` module). [`conv_pool_chain_nhwc`]
+//! (VGG-16's feature stack) does the same for convolutions and max-pools with one op per
+//! convolution, each taking its kernel in PyTorch's layout ([`conv2d_nhwc_oihw`]), so that
+//! the kernels need neither a permuted copy nor a concatenation per step (see the `chain`
+//! module).
 //!
 //! The input of [`conv2d_nhwc`] may be any strided view (for example an NCHW tensor viewed as
 //! NHWC with `permute((0, 2, 3, 1))`); im2col reads it through its strides, so the first layer
@@ -585,6 +589,7 @@ fn conv_forward(x: &[f32], v: View, g: &Geom, relu: bool, wm: &[f32], bias: &[f3
 
 /// The whole backward pass of one convolution: (x, w `[K,K,Cin,Cout]`, g `[B,Ho,Wo,Cout]`) ->
 /// flat `[gx (B*H*W*Cin, only if need_gx) | gw (K*K*Cin*Cout) | gb (Cout)]`.
+#[derive(Debug, Clone, Copy)]
 struct ConvBwd {
     k: usize,
     stride: usize,

@@ -615,11 +615,13 @@ fn conv_stack_matches_the_chain_of_single_convolutions() {
 }
 
 /// A four-layer conv / max-pool chain (pools after layers 0 and 2, a stride 2, odd sizes) as
-/// `conv_pool_chain_nhwc` and as the per-layer ops: the same output and the same gradients
-/// for every kernel, bias and the (NCHW, strided) input, bit for bit; with an untracked input,
-/// no input gradient and the same parameter gradients.
+/// `conv_pool_chain_nhwc` and as the per-layer ops: the same output bit for bit, and the same
+/// gradients for every kernel, bias and the (NCHW, strided) input within 1e-5 of each
+/// gradient's largest magnitude (the chain computes a stride-1 layer's input gradient as a
+/// convolution of its output gradient, which sums in another order); with an untracked input,
+/// no input gradient.
 #[test]
-fn conv_pool_chain_is_the_per_layer_ops_bit_for_bit() {
+fn conv_pool_chain_matches_the_per_layer_ops() {
     let mut rng = ChaCha8Rng::seed_from_u64(21);
     let (b, h, w) = (2, 23, 18);
     // (cin, cout, stride, pool after)
@@ -694,16 +696,29 @@ fn conv_pool_chain_is_the_per_layer_ops_bit_for_bit() {
         .unwrap();
         let g_want = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
         let g_got = (got * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let close = |a: &Tensor, b: &Tensor, what: &str| {
+            let scale = b
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let d = max_abs_diff(a, b) / scale;
+            assert!(scale > 0.0 && d < 1e-5, "{what}: differs by {d} (relative)");
+        };
         for (i, (w, bias)) in params.iter().enumerate() {
             for (name, v) in [("kernel", w), ("bias", bias)] {
                 let (a, b) = (g_got.get(v).unwrap(), g_want.get(v).unwrap());
-                assert_eq!(flat(a), flat(b), "layer {i}: {name} gradient");
+                close(a, b, &format!("layer {i}: {name} gradient"));
             }
         }
         match (g_got.get(&x_nchw), g_want.get(&x_nchw)) {
             (Some(a), Some(b)) => {
                 assert!(tracked_input);
-                assert_eq!(flat(a), flat(b), "input gradient");
+                close(a, b, "input gradient");
             }
             (None, None) => assert!(!tracked_input),
             _ => panic!("input gradient in one and not the other"),

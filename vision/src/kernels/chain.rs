@@ -16,17 +16,23 @@
 //! runs inside that convolution's op.
 //!
 //! The forward numbers are those of the chain of [`super::conv2d_nhwc`] and
-//! [`super::max_pool2x2_nhwc`] (the same functions compute them), the gradients those of
-//! their backward passes.
+//! [`super::max_pool2x2_nhwc`] (the same functions compute them). So are the kernel and bias
+//! gradients, with one exception that changes their rounding: the input gradient of a stride-1
+//! layer with at most [`DX_AS_CONV_MAX_COUT`] output channels is the convolution of its output
+//! gradient with the flipped kernel ([`backward_stride1`]), one long product per tile instead
+//! of a short one and a col2im scatter.
 
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor, bail};
 
 use super::oihw::{pack_oihw, unpack_to_oihw};
+use rayon::prelude::*;
+
 use super::{
     ConvBwd, ConvSpec, Geom, View, contiguous, conv_forward, conv2d_nhwc_oihw, device_is_cpu,
-    ensure_f32, f32_slice, geom, max_pool2x2, max_pool2x2_grad, max_pool2x2_nhwc,
+    ensure_f32, f32_slice, geom, im2col, mask_relu_grad, matmul, max_pool2x2, max_pool2x2_grad,
+    max_pool2x2_nhwc, with_scratch,
 };
 
 /// One convolution of [`conv_pool_chain_nhwc`], optionally followed by a 2x2 max-pool.
@@ -49,9 +55,10 @@ pub struct ChainConv<'a> {
 /// commutes with the max-pool), the last output does not.
 ///
 /// `x` is `[B, H, W, Cin]` (any strides). Returns the last output, `[B, Ho, Wo, Cout]`,
-/// contiguous. The numbers of the chain of [`super::conv2d_nhwc_oihw`] and
-/// [`super::max_pool2x2_nhwc`] (tested bit for bit), differentiable in `x` and every kernel
-/// and bias. On a non-CPU device it is that chain. The ops keep every layer's output (and each
+/// contiguous: the numbers of the chain of [`super::conv2d_nhwc_oihw`] and
+/// [`super::max_pool2x2_nhwc`] (tested bit for bit). Differentiable in `x` and every kernel
+/// and bias, the gradients those of that chain up to rounding (see the module docs; tested
+/// within 1e-5 relative). On a non-CPU device it is that chain. The ops keep every layer's output (and each
 /// pooled layer's map before the pool) until their backward pass or until the graph is
 /// dropped, about what Candle would keep for the chain.
 pub fn conv_pool_chain_nhwc(x: &Tensor, layers: &[ChainConv]) -> candle_core::Result<Tensor> {
@@ -121,6 +128,13 @@ pub fn conv_pool_chain_nhwc(x: &Tensor, layers: &[ChainConv]) -> candle_core::Re
     Ok(y)
 }
 
+/// Most output channels of a layer whose input gradient [`backward_stride1`] computes. The
+/// products of the usual way (`gy * W^T`, then col2im) are `Cout` long: for VGG-16's 64 and
+/// 128 channels the convolution was faster (batch 2, 224x224 64 -> 64: 262 -> 222 ms per
+/// backward pass, 112x112 128 -> 128: 211 -> 201 ms), for 256 and 512 it was slower (190 ->
+/// 194, 205 -> 218 ms; BENCHMARKS.md).
+const DX_AS_CONV_MAX_COUT: usize = 128;
+
 /// What the ops of one chain share.
 struct Tape {
     /// Output of each layer (pooled where it pools) but the last: the next layer's input,
@@ -168,6 +182,12 @@ impl Stage {
             sw: g.cin,
             sc: 1,
         }
+    }
+
+    /// Whether [`backward_stride1`] computes the input gradient: stride 1, padding below the
+    /// kernel, and at most [`DX_AS_CONV_MAX_COUT`] output channels.
+    fn dx_as_convolution(&self) -> bool {
+        self.g.stride == 1 && self.g.pad < self.g.k && self.cout <= DX_AS_CONV_MAX_COUT
     }
 
     fn conv_bwd(&self, need_gx: bool) -> ConvBwd {
@@ -218,14 +238,8 @@ impl CustomOp3 for StageOp {
         let bias = contiguous(s3, l3, "conv chain b")?;
         let packed = pack_oihw(w, st.cout, st.g.cin, st.g.k * st.g.k);
         let y = if st.index == 0 {
-            conv_forward(
-                f32_slice(s1, "conv chain x")?,
-                View::of(l1)?,
-                &st.g,
-                false,
-                &packed,
-                bias,
-            )
+            let x = f32_slice(s1, "conv chain x")?;
+            conv_forward(x, View::of(l1)?, &st.g, false, &packed, bias)
         } else {
             let Some(input) = lock(&self.tape).outs[st.index - 1].clone() else {
                 bail!("conv chain: layer {} ran before its input", st.index);
@@ -312,8 +326,8 @@ impl CustomOp3 for StageBwd {
         &self,
         s1: &CpuStorage,
         l1: &Layout,
-        _s2: &CpuStorage,
-        _l2: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
@@ -358,13 +372,17 @@ impl CustomOp3 for StageBwd {
                 st.index
             ),
         };
-        let bwd = st.conv_bwd(self.need_gx);
-        let mut out = match &input {
-            None => {
-                let x = f32_slice(s1, "conv chain x")?;
-                bwd.run(x, View::of(l1)?, &self.packed, gy, &st.g, st.cout)
-            }
-            Some(input) => bwd.run(input, st.dense_view(), &self.packed, gy, &st.g, st.cout),
+        let (x, v) = match &input {
+            None => (f32_slice(s1, "conv chain x")?, View::of(l1)?),
+            Some(input) => (input.as_slice(), st.dense_view()),
+        };
+        let mut out = if self.need_gx && st.dx_as_convolution() {
+            let w = contiguous(s2, l2, "conv chain w")?;
+            let flipped = flip_oihw(w, st.cout, st.g.cin, st.g.k);
+            backward_stride1(st, x, v, &self.packed, &flipped, gy)
+        } else {
+            st.conv_bwd(self.need_gx)
+                .run(x, v, &self.packed, gy, &st.g, st.cout)
         };
         let g = &st.g;
         let nx = if self.need_gx {
@@ -389,4 +407,95 @@ impl CustomOp3 for StageBwd {
         let n = res.len();
         Ok((CpuStorage::F32(res), Shape::from(n)))
     }
+}
+
+/// `[Cout, Cin, K, K]` -> `[K, K, Cout, Cin]` with the taps reversed (`(ky, kx)` to
+/// `(K-1-ky, K-1-kx)`): the kernel of the input gradient as a convolution of the output
+/// gradient ([`backward_stride1`]).
+fn flip_oihw(w: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
+    let kk = k * k;
+    let mut out = vec![0f32; w.len()];
+    if out.is_empty() {
+        return out;
+    }
+    const BLOCK: usize = 16;
+    // Task j writes rows (tap, co) for co in block j and every tap: one slice per tap.
+    let mut tasks: Vec<Vec<&mut [f32]>> = (0..cout.div_ceil(BLOCK)).map(|_| Vec::new()).collect();
+    for tap in out.chunks_exact_mut(cout * cin) {
+        for (j, s) in tap.chunks_mut(BLOCK * cin).enumerate() {
+            tasks[j].push(s);
+        }
+    }
+    tasks.into_par_iter().enumerate().for_each(|(j, mut taps)| {
+        let nco = taps[0].len() / cin;
+        for c in 0..nco {
+            let src = &w[(j * BLOCK + c) * cin * kk..][..cin * kk];
+            for (ci, s) in src.chunks_exact(kk).enumerate() {
+                for (t, &v) in s.iter().enumerate() {
+                    taps[kk - 1 - t][c * cin + ci] = v;
+                }
+            }
+        }
+    });
+    out
+}
+
+/// The backward pass of a stride-1 convolution (padding below `K`), whose input gradient is
+/// itself a convolution: `gx = conv(gy, flipped)` with padding `K - 1 - pad`, one product
+/// per tile of input pixels (`K*K*Cout` long) straight into `gx`, instead of `gy * W^T` into a
+/// `K*K*Cin`-wide buffer that col2im then scatters and adds. `wp` is the kernel as
+/// `[K, K, Cin, Cout]`, `flipped` from [`flip_oihw`]. The weight and bias gradients are
+/// [`ConvBwd::run`]'s. Returns `[gx | gw (packed) | gb]` as `ConvBwd::run` does.
+fn backward_stride1(
+    st: &Stage,
+    x: &[f32],
+    v: View,
+    wp: &[f32],
+    flipped: &[f32],
+    gy: &[f32],
+) -> Vec<f32> {
+    let (g, cout) = (&st.g, st.cout);
+    let params = st.conv_bwd(false).run(x, v, wp, gy, g, cout);
+    // The transposed geometry: input gy `[B, Ho, Wo, Cout]`, output `[B, H, W, Cin]`.
+    let gt = Geom {
+        b: g.b,
+        h: g.ho,
+        w: g.wo,
+        cin: cout,
+        ho: g.h,
+        wo: g.w,
+        k: g.k,
+        stride: 1,
+        pad: g.k - 1 - g.pad,
+    };
+    let vt = View {
+        off: 0,
+        sb: g.ho * g.wo * cout,
+        sh: g.wo * cout,
+        sw: cout,
+        sc: 1,
+    };
+    let (hwc, kkc, tile) = (g.h * g.w * g.cin, gt.kkc(), gt.tile());
+    let mut out = vec![0f32; g.b * hwc + params.len()];
+    let (gx, rest) = out.split_at_mut(g.b * hwc);
+    rest.copy_from_slice(&params);
+    gx.par_chunks_mut(hwc.max(1))
+        .enumerate()
+        .for_each(|(bi, gxb)| {
+            gxb.par_chunks_mut(tile * g.cin)
+                .enumerate()
+                .for_each(|(t, ot)| {
+                    let np = ot.len() / g.cin;
+                    with_scratch(np * kkc, |col| {
+                        im2col(gy, vt, &gt, bi, t * tile, np, false, col);
+                        matmul(
+                            np, g.cin, kkc, ot, g.cin, false, col, kkc, 1, flipped, g.cin, 1,
+                        );
+                    });
+                });
+            if st.index > 0 {
+                mask_relu_grad(x, v, g, bi, gxb);
+            }
+        });
+    out
 }
