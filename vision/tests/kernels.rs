@@ -5,7 +5,10 @@
 use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use vision::kernels::{ConvSpec, StackConv, conv_stack_nhwc, conv2d_nhwc, max_pool2x2_nhwc};
+use vision::kernels::{
+    ChainConv, ConvSpec, StackConv, conv_pool_chain_nhwc, conv_stack_nhwc, conv2d_nhwc,
+    conv2d_nhwc_oihw, max_pool2x2_nhwc,
+};
 
 fn rand_vec(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
@@ -219,6 +222,43 @@ fn forward_matches_candle_conv2d_for_contiguous_and_strided_inputs() {
         );
         let d = max_abs_diff(&got, &want);
         assert!(d < 1e-4, "case {i}: strided input differs by {d}");
+    }
+}
+
+#[test]
+fn kernel_in_pytorch_layout_gives_the_permuted_kernels_numbers_bit_for_bit() {
+    for (i, c) in CASES.iter().enumerate() {
+        let inp = inputs(c, 200 + i as u64);
+        let run = |oihw: bool| {
+            // A fresh graph each time: the same variables, the same random output weights.
+            let y = if oihw {
+                conv2d_nhwc_oihw(&inp.x_var, &inp.w_oikk, &inp.b, c.spec).unwrap()
+            } else {
+                ours(&inp.x_var, &inp.w_oikk, &inp.b, c.spec)
+            };
+            let r = Tensor::from_vec(
+                rand_vec(&mut ChaCha8Rng::seed_from_u64(12), y.elem_count()),
+                y.dims(),
+                &Device::Cpu,
+            )
+            .unwrap();
+            let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let grads: Vec<Vec<f32>> = [inp.x_var.as_tensor(), &inp.w_oikk, &inp.b]
+                .iter()
+                .map(|v| flat(g.get(v).unwrap()))
+                .collect();
+            (flat(&y), grads)
+        };
+        let (y_perm, g_perm) = run(false);
+        let (y_oihw, g_oihw) = run(true);
+        assert_eq!(y_perm, y_oihw, "case {i}: output");
+        for (n, (a, b)) in ["input", "weight", "bias"]
+            .iter()
+            .zip(g_perm.iter().zip(&g_oihw))
+        {
+            assert_eq!(a, b, "case {i}: {n} gradient");
+        }
     }
 }
 
@@ -571,5 +611,123 @@ fn conv_stack_matches_the_chain_of_single_convolutions() {
     assert!(plain.is_ok());
     let bad = [convs[0], convs[2]];
     let err = conv_stack_nhwc(&x, &bad).unwrap_err().to_string();
+    assert!(err.contains("layer 1"), "{err}");
+}
+
+/// A four-layer conv / max-pool chain (pools after layers 0 and 2, a stride 2, odd sizes) as
+/// `conv_pool_chain_nhwc` and as the per-layer ops: the same output bit for bit, and the same
+/// gradients for every kernel, bias and the (NCHW, strided) input within 1e-5 of each
+/// gradient's largest magnitude (the chain computes a stride-1 layer's input gradient as a
+/// convolution of its output gradient, which sums in another order); with an untracked input,
+/// no input gradient.
+#[test]
+fn conv_pool_chain_matches_the_per_layer_ops() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let (b, h, w) = (2, 23, 18);
+    // (cin, cout, stride, pool after)
+    let layers = [
+        (3usize, 6usize, 1usize, true),
+        (6, 8, 1, false),
+        (8, 8, 2, true),
+        (8, 5, 1, false),
+    ];
+    let x_nchw = Var::from_vec(
+        rand_vec(&mut rng, b * 3 * h * w),
+        (b, 3, h, w),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let params: Vec<(Var, Var)> = layers
+        .iter()
+        .map(|&(cin, cout, _, _)| {
+            (
+                Var::from_vec(
+                    rand_vec(&mut rng, 9 * cin * cout),
+                    (cout, cin, 3, 3),
+                    &Device::Cpu,
+                )
+                .unwrap(),
+                Var::from_vec(rand_vec(&mut rng, cout), cout, &Device::Cpu).unwrap(),
+            )
+        })
+        .collect();
+    let chain: Vec<ChainConv> = params
+        .iter()
+        .zip(&layers)
+        .map(|((w, bias), l)| ChainConv {
+            w,
+            b: bias,
+            stride: l.2,
+            pad: 1,
+            pool: l.3,
+        })
+        .collect();
+    let per_layer = |x: &Tensor| {
+        let mut y = x.clone();
+        for (i, ((w, bias), l)) in params.iter().zip(&layers).enumerate() {
+            let spec = ConvSpec {
+                stride: l.2,
+                pad: 1,
+                relu_input: i > 0,
+            };
+            y = conv2d_nhwc_oihw(&y, w, bias, spec).unwrap();
+            if l.3 {
+                y = max_pool2x2_nhwc(&y).unwrap();
+            }
+        }
+        y
+    };
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for tracked_input in [true, false] {
+        let x = if tracked_input {
+            x_nchw.permute((0, 2, 3, 1)).unwrap()
+        } else {
+            x_nchw.as_tensor().detach().permute((0, 2, 3, 1)).unwrap()
+        };
+        let want = per_layer(&x);
+        let got = conv_pool_chain_nhwc(&x, &chain).unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert_eq!(flat(&got), flat(&want), "output");
+        let r = Tensor::from_vec(
+            rand_vec(&mut ChaCha8Rng::seed_from_u64(22), want.elem_count()),
+            want.dims(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let g_want = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_got = (got * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let close = |a: &Tensor, b: &Tensor, what: &str| {
+            let scale = b
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let d = max_abs_diff(a, b) / scale;
+            assert!(scale > 0.0 && d < 1e-5, "{what}: differs by {d} (relative)");
+        };
+        for (i, (w, bias)) in params.iter().enumerate() {
+            for (name, v) in [("kernel", w), ("bias", bias)] {
+                let (a, b) = (g_got.get(v).unwrap(), g_want.get(v).unwrap());
+                close(a, b, &format!("layer {i}: {name} gradient"));
+            }
+        }
+        match (g_got.get(&x_nchw), g_want.get(&x_nchw)) {
+            (Some(a), Some(b)) => {
+                assert!(tracked_input);
+                close(a, b, "input gradient");
+            }
+            (None, None) => assert!(!tracked_input),
+            _ => panic!("input gradient in one and not the other"),
+        }
+    }
+    // A kernel that does not fit its input is refused, naming the layer.
+    let bad = [chain[0], chain[2]];
+    let err = conv_pool_chain_nhwc(&x_nchw.permute((0, 2, 3, 1)).unwrap(), &bad)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("layer 1"), "{err}");
 }

@@ -24,7 +24,9 @@ use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::conv::{Conv, ConvBackend};
-use crate::kernels::{InferLayer, View, conv_chain_relu, max_pool2x2_nhwc, with_cpu_f32};
+use crate::kernels::{
+    ChainConv, InferLayer, View, conv_chain_relu, conv_pool_chain_nhwc, with_cpu_f32,
+};
 
 /// torchvision cfg "D": channel counts, 0 = max-pool.
 const CFG_D: [usize; 18] = [
@@ -144,28 +146,30 @@ impl Vgg16 {
     pub fn forward_t(&self, xs: &Tensor, train: bool) -> Result<Tensor> {
         let feats = match self.config.backend {
             ConvBackend::Fast => {
-                // ReLU is fused into the next convolution's input (it commutes with max-pool:
-                // relu(pool(y)) = pool(relu(y))); the last one runs on the final map.
-                let mut x = xs.permute((0, 2, 3, 1))?;
-                let mut pending_relu = false;
+                // One chain op per convolution, the max-pools inside them, the activations
+                // outside Candle's gradient store (`conv_pool_chain_nhwc`). ReLU is fused into
+                // the next convolution's input (it commutes with max-pool: relu(pool(y)) =
+                // pool(relu(y))); the last one runs on the final map.
+                let mut chain: Vec<ChainConv> = Vec::with_capacity(self.features.len());
                 for l in &self.features {
-                    x = match l {
-                        Layer::Conv(c) => {
-                            let y = c.forward_nhwc(&x, pending_relu)?;
-                            pending_relu = true;
-                            y
+                    match (l, chain.last_mut()) {
+                        (Layer::Conv(c), _) => chain.push(c.chain_conv(false)),
+                        (Layer::Pool, Some(prev)) if !prev.pool => prev.pool = true,
+                        (Layer::Pool, _) => {
+                            candle_core::bail!("vgg16: a max-pool that follows no convolution")
                         }
-                        Layer::Pool => max_pool2x2_nhwc(&x)?,
-                    };
+                    }
                 }
-                x.relu()?.permute((0, 3, 1, 2))?
+                conv_pool_chain_nhwc(&xs.permute((0, 2, 3, 1))?, &chain)?
+                    .relu()?
+                    .permute((0, 3, 1, 2))?
             }
             ConvBackend::Candle => {
                 let mut x = xs.clone();
                 for l in &self.features {
                     x = match l {
                         Layer::Conv(c) => c.forward_nchw(&x, true)?,
-                        Layer::Pool => x.max_pool2d(2)?,
+                        Layer::Pool => max_pool2x2_nchw(&x)?,
                     };
                 }
                 x
@@ -310,6 +314,22 @@ impl Vgg16 {
             .map(|l| l.weight().elem_count() + l.bias().map_or(0, Tensor::elem_count))
             .sum::<usize>()
     }
+}
+
+/// 2x2 max-pool with stride 2 on NCHW (floor) from Candle's reshape and `max`, whose
+/// backward pass is right: Candle 0.11's own `max_pool2d` scales its gradient by 1/4 (it
+/// divides by the window's size where it means the number of maxima), so VGG-16's five pools
+/// would shrink the gradient of the first layers 1024-fold. An exact tie of maxima gives each
+/// of them the whole gradient (PyTorch: the first one only); with the ReLU before the pool
+/// only ties at zero are likely, and those get no gradient through the ReLU either way.
+fn max_pool2x2_nchw(x: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let (ho, wo) = (h / 2, w / 2);
+    x.narrow(2, 0, 2 * ho)?
+        .narrow(3, 0, 2 * wo)?
+        .reshape((b, c, ho, 2, wo, 2))?
+        .max(5)?
+        .max(3)
 }
 
 /// PyTorch's `AdaptiveAvgPool2d((oh, ow))` on NCHW: output cell `i` averages input rows
