@@ -380,24 +380,36 @@ fn square(
     r
 }
 
+/// Flies the square on seeds 1-3 with the default configuration; checks each lap (within
+/// `max_lap_s`, never more than 0.5 m off) and returns the mean cross-track over the three, m.
+fn squares_mean_cross_track_m(localization: LocalizationMode, max_lap_s: f64) -> f64 {
+    let mut sum = 0.0;
+    for seed in [1, 2, 3] {
+        let r = square(seed, localization, Config::default());
+        let x = r.cross_track.expect("cross-track");
+        eprintln!(
+            "square seed {seed} ({}): lap {:?}, cross-track {x:?}",
+            localization.name(),
+            r.lap_times_s
+        );
+        assert!(x.max_m < 0.5, "seed {seed}: {x:?}");
+        assert!(
+            r.lap_times_s[0] <= max_lap_s,
+            "seed {seed}: {:?}",
+            r.lap_times_s
+        );
+        sum += x.mean_m;
+    }
+    sum / 3.0
+}
+
 #[test]
 fn the_square_is_flown_along_its_edges() {
     // GIVEN the paper's square with line following (the default), WHEN flown, THEN the true
     // path keeps to the edges: mean cross-track <= 0.08 m over seeds 1-3 (the old navigator:
     // 0.15 m on seed 1), each lap within 48 s (the old one: 47.6 s on seed 1).
-    let mut sum = 0.0;
-    for seed in [1, 2, 3] {
-        let r = square(seed, LocalizationMode::Truth, Config::default());
-        let x = r.cross_track.expect("cross-track");
-        eprintln!(
-            "square seed {seed}: lap {:?}, cross-track {x:?}",
-            r.lap_times_s
-        );
-        assert!(x.max_m < 0.5, "seed {seed}: {x:?}");
-        assert!(r.lap_times_s[0] <= 48.0, "seed {seed}: {:?}", r.lap_times_s);
-        sum += x.mean_m;
-    }
-    assert!(sum / 3.0 <= 0.08, "mean cross-track {:.3} m", sum / 3.0);
+    let mean = squares_mean_cross_track_m(LocalizationMode::Truth, 48.0);
+    assert!(mean <= 0.08, "mean cross-track {mean:.3} m");
 }
 
 #[test]
@@ -406,19 +418,8 @@ fn a_cnn_localized_blimp_flies_the_square_along_its_edges() {
     // true path keeps to the edges: mean cross-track <= 0.09 m over seeds 1-3 (measured 0.069,
     // 0.080, 0.064 m; issue 17 asks 0.08 m on average, BENCHMARKS.md has 15 seeds; the bound
     // leaves room for CNN flights, which differ between CPUs), each lap within 50 s.
-    let mut sum = 0.0;
-    for seed in [1, 2, 3] {
-        let r = square(seed, LocalizationMode::Cnn, Config::default());
-        let x = r.cross_track.expect("cross-track");
-        eprintln!(
-            "CNN square seed {seed}: lap {:?}, cross-track {x:?}",
-            r.lap_times_s
-        );
-        assert!(x.max_m < 0.5, "seed {seed}: {x:?}");
-        assert!(r.lap_times_s[0] <= 50.0, "seed {seed}: {:?}", r.lap_times_s);
-        sum += x.mean_m;
-    }
-    assert!(sum / 3.0 <= 0.09, "mean cross-track {:.3} m", sum / 3.0);
+    let mean = squares_mean_cross_track_m(LocalizationMode::Cnn, 50.0);
+    assert!(mean <= 0.09, "mean cross-track {mean:.3} m");
 }
 
 #[test]

@@ -327,4 +327,29 @@ mod tests {
         };
         assert_eq!(&m.controls[..4], &[1.0, -1.0, 0.0, 0.5]);
     }
+
+    #[test]
+    fn the_heading_rate_comes_from_a_fresh_imu_sample() {
+        let imu = |zgyro: i16, yacc: i16, zacc: i16| {
+            MavMessage::SCALED_IMU(mavlink::dialects::common::SCALED_IMU_DATA {
+                zgyro,
+                yacc,
+                zacc,
+                ..Default::default()
+            })
+        };
+        let mut g = GondolaClient::new(GondolaLinkConfig::default());
+        assert_eq!(g.heading_rate_radps(Duration::ZERO), None);
+        // Level (1 g down): the body z rate is the heading rate.
+        g.handle_message(Duration::from_secs(1), &hdr(), &imu(500, 0, -1000));
+        let r = g
+            .heading_rate_radps(Duration::from_millis(1100))
+            .expect("fresh");
+        assert!((r - 0.5).abs() < 1e-9, "{r}");
+        assert_eq!(g.heading_rate_radps(Duration::from_secs(2)), None, "stale");
+        // Rolled 30 degrees: r cos(roll) (q is 0).
+        g.handle_message(Duration::from_secs(3), &hdr(), &imu(500, 500, -866));
+        let r = g.heading_rate_radps(Duration::from_secs(3)).expect("fresh");
+        assert!((r - 0.5 * 30f64.to_radians().cos()).abs() < 1e-3, "{r}");
+    }
 }
