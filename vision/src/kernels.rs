@@ -445,19 +445,7 @@ pub fn conv2d_nhwc(
     b: &Tensor,
     spec: ConvSpec,
 ) -> candle_core::Result<Tensor> {
-    let (_, _, _, cin) = x.dims4()?;
-    let (k, k2, wcin, cout) = w.dims4()?;
-    if k != k2 || wcin != cin || b.dims1()? != cout {
-        bail!(
-            "conv2d_nhwc: x {:?}, w {:?}, b {:?} do not fit ([B,H,W,Cin], [K,K,Cin,Cout], [Cout])",
-            x.dims(),
-            w.dims(),
-            b.dims()
-        );
-    }
-    for t in [x, w, b] {
-        ensure_f32(t)?;
-    }
+    let (k, cout) = conv_args("conv2d_nhwc", x, w, b, KernelLayout::Kkio)?;
     if !device_is_cpu(x) {
         // Device fallback: Candle's own (cuDNN where enabled) convolution.
         let xn = x.permute((0, 3, 1, 2))?;
@@ -469,6 +457,43 @@ pub fn conv2d_nhwc(
         return y.permute((0, 2, 3, 1))?.contiguous();
     }
     x.apply_op3(&w.contiguous()?, &b.contiguous()?, ConvFwd { spec, k })
+}
+
+/// How a convolution kernel's four dimensions are ordered.
+#[derive(Clone, Copy)]
+pub(crate) enum KernelLayout {
+    /// `[K, K, Cin, Cout]` (ours).
+    Kkio,
+    /// `[Cout, Cin, K, K]` (PyTorch's).
+    Oihw,
+}
+
+/// Checks the arguments of the convolution op `op`: `x` `[B, H, W, Cin]`, `w` a square kernel
+/// in `layout` that fits `x`, `b` `[Cout]`, all f32. Returns `(K, Cout)`.
+pub(crate) fn conv_args(
+    op: &str,
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    layout: KernelLayout,
+) -> candle_core::Result<(usize, usize)> {
+    let (_, _, _, cin) = x.dims4()?;
+    let (k, k2, wcin, cout, names) = match (layout, w.dims4()?) {
+        (KernelLayout::Kkio, (k, k2, wcin, cout)) => (k, k2, wcin, cout, "[K,K,Cin,Cout]"),
+        (KernelLayout::Oihw, (cout, wcin, k, k2)) => (k, k2, wcin, cout, "[Cout,Cin,K,K]"),
+    };
+    if k != k2 || wcin != cin || b.dims1()? != cout {
+        bail!(
+            "{op}: x {:?}, w {:?}, b {:?} do not fit ([B,H,W,Cin], {names}, [Cout])",
+            x.dims(),
+            w.dims(),
+            b.dims()
+        );
+    }
+    for t in [x, w, b] {
+        ensure_f32(t)?;
+    }
+    Ok((k, cout))
 }
 
 /// The forward convolution op: (x, w, b) -> y.

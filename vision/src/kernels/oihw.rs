@@ -17,8 +17,8 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor, bail};
 use rayon::prelude::*;
 
 use super::{
-    ConvBwd, ConvSpec, View, contiguous, conv_forward, conv2d_nhwc, device_is_cpu, ensure_f32,
-    f32_slice, geom,
+    ConvBwd, ConvSpec, KernelLayout, View, contiguous, conv_args, conv_forward, conv2d_nhwc,
+    device_is_cpu, f32_slice, geom,
 };
 
 /// Kernel rows (`ci`) per task of [`pack_oihw`] and output channels per task of
@@ -40,19 +40,7 @@ pub fn conv2d_nhwc_oihw(
     b: &Tensor,
     spec: ConvSpec,
 ) -> candle_core::Result<Tensor> {
-    let (_, _, _, cin) = x.dims4()?;
-    let (cout, wcin, k, k2) = w.dims4()?;
-    if k != k2 || wcin != cin || b.dims1()? != cout {
-        bail!(
-            "conv2d_nhwc_oihw: x {:?}, w {:?}, b {:?} do not fit ([B,H,W,Cin], [Cout,Cin,K,K], [Cout])",
-            x.dims(),
-            w.dims(),
-            b.dims()
-        );
-    }
-    for t in [x, w, b] {
-        ensure_f32(t)?;
-    }
+    let (k, _) = conv_args("conv2d_nhwc_oihw", x, w, b, KernelLayout::Oihw)?;
     if !device_is_cpu(x) {
         return conv2d_nhwc(x, &w.permute((2, 3, 1, 0))?, b, spec);
     }
