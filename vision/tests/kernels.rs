@@ -14,6 +14,27 @@ fn rand_vec(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
 }
 
+/// Random 3x3 kernels `[Cout, Cin, 3, 3]` and biases `[Cout]`, one pair per `(Cin, Cout)`,
+/// drawn in that order (kernel, then bias).
+fn random_3x3_params(
+    rng: &mut ChaCha8Rng,
+    layers: impl Iterator<Item = (usize, usize)>,
+) -> Vec<(Var, Var)> {
+    layers
+        .map(|(cin, cout)| {
+            (
+                Var::from_vec(
+                    rand_vec(rng, 9 * cin * cout),
+                    (cout, cin, 3, 3),
+                    &Device::Cpu,
+                )
+                .unwrap(),
+                Var::from_vec(rand_vec(rng, cout), cout, &Device::Cpu).unwrap(),
+            )
+        })
+        .collect()
+}
+
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     (a - b)
         .unwrap()
@@ -529,20 +550,7 @@ fn conv_stack_matches_the_chain_of_single_convolutions() {
         &Device::Cpu,
     )
     .unwrap();
-    let params: Vec<(Var, Var)> = layers
-        .iter()
-        .map(|&(cin, cout, _)| {
-            (
-                Var::from_vec(
-                    rand_vec(&mut rng, 9 * cin * cout),
-                    (cout, cin, 3, 3),
-                    &Device::Cpu,
-                )
-                .unwrap(),
-                Var::from_vec(rand_vec(&mut rng, cout), cout, &Device::Cpu).unwrap(),
-            )
-        })
-        .collect();
+    let params = random_3x3_params(&mut rng, layers.iter().map(|l| (l.0, l.1)));
     let ws: Vec<Tensor> = params
         .iter()
         .map(|(w, _)| w.permute((2, 3, 1, 0)).unwrap().contiguous().unwrap())
@@ -637,20 +645,7 @@ fn conv_pool_chain_matches_the_per_layer_ops() {
         &Device::Cpu,
     )
     .unwrap();
-    let params: Vec<(Var, Var)> = layers
-        .iter()
-        .map(|&(cin, cout, _, _)| {
-            (
-                Var::from_vec(
-                    rand_vec(&mut rng, 9 * cin * cout),
-                    (cout, cin, 3, 3),
-                    &Device::Cpu,
-                )
-                .unwrap(),
-                Var::from_vec(rand_vec(&mut rng, cout), cout, &Device::Cpu).unwrap(),
-            )
-        })
-        .collect();
+    let params = random_3x3_params(&mut rng, layers.iter().map(|l| (l.0, l.1)));
     let chain: Vec<ChainConv> = params
         .iter()
         .zip(&layers)
