@@ -29,6 +29,11 @@
 //! the kernels need neither a permuted copy nor a concatenation per step (see the `chain`
 //! module).
 //!
+//! VGG-16's 3x3, stride-1 layers (in [`conv_pool_chain_nhwc`] and VGG-16's inference chain,
+//! not in the shipped or compact networks, whose numbers stay those of the direct path) are
+//! computed by Winograd F(2x2, 3x3): 2.25x fewer multiplies, within 1e-5 of the direct path's
+//! numbers (see the `winograd` module).
+//!
 //! The input of [`conv2d_nhwc`] may be any strided view (for example an NCHW tensor viewed as
 //! NHWC with `permute((0, 2, 3, 1))`); im2col reads it through its strides, so the first layer
 //! needs no layout copy. Outputs are contiguous NHWC.
@@ -51,10 +56,12 @@ mod chain;
 mod infer;
 mod oihw;
 mod stack;
+mod winograd;
 pub use chain::{ChainConv, conv_pool_chain_nhwc};
 pub(crate) use infer::{InferConv, InferLayer, conv_chain_relu, linear};
 pub use oihw::conv2d_nhwc_oihw;
 pub use stack::{StackConv, conv_stack_nhwc};
+pub(crate) use winograd::{fits_layer as winograd_fits, transform_kernel as winograd_kernel};
 
 /// Target size (in f32s) of one im2col tile buffer: about 1 MB, so a tile and its slice of the
 /// kernel stay in L2.
