@@ -622,6 +622,92 @@ fn conv_stack_matches_the_chain_of_single_convolutions() {
     assert!(err.contains("layer 1"), "{err}");
 }
 
+/// A chain whose layers are wide enough for Winograd F(2x2, 3x3) (16 or more input channels:
+/// the forward pass and input gradient; 128 or more in and out: the kernel gradient too), on
+/// odd maps (15x13, pooled to 7x6 and 3x3) and channel counts that are not multiples of 8, as
+/// `conv_pool_chain_nhwc` and as the per-layer ops (the direct path): output and every
+/// gradient within 1e-4 of the tensor's largest magnitude (measured: about 1e-6).
+#[test]
+fn conv_pool_chain_with_winograd_layers_matches_the_per_layer_ops() {
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let (b, h, w) = (2, 15, 13);
+    // (cin, cout, pool after)
+    let layers = [
+        (3usize, 16usize, true),
+        (16, 20, false),
+        (20, 129, false),
+        (129, 130, true),
+        (130, 9, false),
+    ];
+    let x_nchw = Var::from_vec(
+        rand_vec(&mut rng, b * 3 * h * w),
+        (b, 3, h, w),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let params = random_3x3_params(&mut rng, layers.iter().map(|l| (l.0, l.1)));
+    let chain: Vec<ChainConv> = params
+        .iter()
+        .zip(&layers)
+        .map(|((w, bias), l)| ChainConv {
+            w,
+            b: bias,
+            stride: 1,
+            pad: 1,
+            pool: l.2,
+        })
+        .collect();
+    let x = x_nchw.permute((0, 2, 3, 1)).unwrap();
+    let mut want = x.clone();
+    for (i, ((w, bias), l)) in params.iter().zip(&layers).enumerate() {
+        let spec = ConvSpec {
+            stride: 1,
+            pad: 1,
+            relu_input: i > 0,
+        };
+        want = conv2d_nhwc_oihw(&want, w, bias, spec).unwrap();
+        if l.2 {
+            want = max_pool2x2_nhwc(&want).unwrap();
+        }
+    }
+    let got = conv_pool_chain_nhwc(&x, &chain).unwrap();
+    assert_eq!(got.dims(), want.dims());
+    let relative = |a: &Tensor, b: &Tensor| {
+        let scale = b
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(scale > 0.0);
+        max_abs_diff(a, b) / scale
+    };
+    let d = relative(&got, &want);
+    assert!(d < 1e-4, "output differs by {d} (relative)");
+    let r = Tensor::from_vec(
+        rand_vec(&mut ChaCha8Rng::seed_from_u64(32), want.elem_count()),
+        want.dims(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let g_want = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let g_got = (got * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    for (i, (w, bias)) in params.iter().enumerate() {
+        for (name, v) in [("kernel", w), ("bias", bias)] {
+            let d = relative(g_got.get(v).unwrap(), g_want.get(v).unwrap());
+            assert!(
+                d < 1e-4,
+                "layer {i}: {name} gradient differs by {d} (relative)"
+            );
+        }
+    }
+    let d = relative(g_got.get(&x_nchw).unwrap(), g_want.get(&x_nchw).unwrap());
+    assert!(d < 1e-4, "input gradient differs by {d} (relative)");
+}
+
 /// A four-layer conv / max-pool chain (pools after layers 0 and 2, a stride 2, odd sizes) as
 /// `conv_pool_chain_nhwc` and as the per-layer ops: the same output bit for bit, and the same
 /// gradients for every kernel, bias and the (NCHW, strided) input within 1e-5 of each

@@ -15,12 +15,17 @@
 //! gradient, which the next op's backward pass produces), and the max-pool after a convolution
 //! runs inside that convolution's op.
 //!
-//! The forward numbers are those of the chain of [`super::conv2d_nhwc`] and
-//! [`super::max_pool2x2_nhwc`] (the same functions compute them). So are the kernel and bias
-//! gradients, with one exception that changes their rounding: the input gradient of a stride-1
-//! layer with at most [`DX_AS_CONV_MAX_COUT`] output channels is the convolution of its output
-//! gradient with the flipped kernel ([`backward_stride1`]), one long product per tile instead
-//! of a short one and a col2im scatter.
+//! A 3x3, stride-1, padding-1 layer with at least `winograd::MIN_CHANNELS` input channels
+//! (all of VGG-16's but the first) is computed by Winograd F(2x2, 3x3) (the `winograd`
+//! module): its forward pass, its input gradient (the convolution of its output gradient with
+//! the flipped kernel) and, from `winograd::WEIGHT_GRAD_MIN_CHANNELS` channels on, its kernel
+//! gradient; 2.25x fewer multiplies, numbers within 1e-5 of the direct path's scale (tested).
+//! Every other layer's forward numbers are those of the chain of [`super::conv2d_nhwc`] and
+//! [`super::max_pool2x2_nhwc`] (the same functions compute them), and so are its kernel and
+//! bias gradients, with one exception that changes their rounding: the input gradient of a
+//! stride-1 layer with at most [`DX_AS_CONV_MAX_COUT`] output channels is the convolution of
+//! its output gradient with the flipped kernel ([`backward_stride1`]), one long product per
+//! tile instead of a short one and a col2im scatter.
 
 use std::sync::{Arc, Mutex, MutexGuard};
 
@@ -32,7 +37,7 @@ use rayon::prelude::*;
 use super::{
     ConvBwd, ConvSpec, Geom, View, contiguous, conv_forward, conv2d_nhwc_oihw, device_is_cpu,
     ensure_f32, f32_slice, geom, im2col, mask_relu_grad, matmul, max_pool2x2, max_pool2x2_grad,
-    max_pool2x2_nhwc, with_scratch,
+    max_pool2x2_nhwc, winograd, with_scratch,
 };
 
 /// One convolution of [`conv_pool_chain_nhwc`], optionally followed by a 2x2 max-pool.
@@ -56,11 +61,13 @@ pub struct ChainConv<'a> {
 ///
 /// `x` is `[B, H, W, Cin]` (any strides). Returns the last output, `[B, Ho, Wo, Cout]`,
 /// contiguous: the numbers of the chain of [`super::conv2d_nhwc_oihw`] and
-/// [`super::max_pool2x2_nhwc`] (tested bit for bit). Differentiable in `x` and every kernel
-/// and bias, the gradients those of that chain up to rounding (see the module docs; tested
-/// within 1e-5 relative). On a non-CPU device it is that chain. The ops keep every layer's output (and each
-/// pooled layer's map before the pool) until their backward pass or until the graph is
-/// dropped, about what Candle would keep for the chain.
+/// [`super::max_pool2x2_nhwc`], bit for bit where no layer is computed by Winograd and within
+/// 1e-5 of the output's scale where some are (see the module docs; both tested).
+/// Differentiable in `x` and every kernel and bias, the gradients those of that chain up to
+/// rounding (tested within 1e-5 relative, 1e-4 with Winograd layers). On a non-CPU device it
+/// is that chain. The ops keep every layer's output (and each pooled layer's map before the
+/// pool) until their backward pass or until the graph is dropped, about what Candle would keep
+/// for the chain.
 pub fn conv_pool_chain_nhwc(x: &Tensor, layers: &[ChainConv]) -> candle_core::Result<Tensor> {
     if !device_is_cpu(x) || layers.is_empty() {
         let mut y = x.clone();
@@ -185,9 +192,29 @@ impl Stage {
     }
 
     /// Whether [`backward_stride1`] computes the input gradient: stride 1, padding below the
-    /// kernel, and at most [`DX_AS_CONV_MAX_COUT`] output channels.
+    /// kernel, and at most [`DX_AS_CONV_MAX_COUT`] output channels or a transposed
+    /// convolution that Winograd computes (`winograd::fits`: 3x3, padding 1, enough channels).
     fn dx_as_convolution(&self) -> bool {
-        self.g.stride == 1 && self.g.pad < self.g.k && self.cout <= DX_AS_CONV_MAX_COUT
+        self.g.stride == 1
+            && self.g.pad < self.g.k
+            && (self.cout <= DX_AS_CONV_MAX_COUT || winograd::fits(&self.transposed()))
+    }
+
+    /// The geometry of the input gradient as a convolution of the output gradient (stride 1):
+    /// input `[B, Ho, Wo, Cout]`, output `[B, H, W, Cin]`, padding `K - 1 - pad`.
+    fn transposed(&self) -> Geom {
+        let g = &self.g;
+        Geom {
+            b: g.b,
+            h: g.ho,
+            w: g.wo,
+            cin: self.cout,
+            ho: g.h,
+            wo: g.w,
+            k: g.k,
+            stride: 1,
+            pad: (g.k - 1).saturating_sub(g.pad),
+        }
     }
 
     fn conv_bwd(&self, need_gx: bool) -> ConvBwd {
@@ -237,14 +264,17 @@ impl CustomOp3 for StageOp {
         let w = contiguous(s2, l2, "conv chain w")?;
         let bias = contiguous(s3, l3, "conv chain b")?;
         let packed = pack_oihw(w, st.cout, st.g.cin, st.g.k * st.g.k);
+        let forward = |x: &[f32], v: View, relu: bool| {
+            winograd::try_forward(x, v, &st.g, relu, &packed, bias)
+                .unwrap_or_else(|| conv_forward(x, v, &st.g, relu, &packed, bias))
+        };
         let y = if st.index == 0 {
-            let x = f32_slice(s1, "conv chain x")?;
-            conv_forward(x, View::of(l1)?, &st.g, false, &packed, bias)
+            forward(f32_slice(s1, "conv chain x")?, View::of(l1)?, false)
         } else {
             let Some(input) = lock(&self.tape).outs[st.index - 1].clone() else {
                 bail!("conv chain: layer {} ran before its input", st.index);
             };
-            conv_forward(&input, st.dense_view(), &st.g, true, &packed, bias)
+            forward(&input, st.dense_view(), true)
         };
         *self.packed.lock().unwrap_or_else(|e| e.into_inner()) = Some(Arc::new(packed));
         let out = if st.pool {
@@ -441,11 +471,12 @@ fn flip_oihw(w: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
 }
 
 /// The backward pass of a stride-1 convolution (padding below `K`), whose input gradient is
-/// itself a convolution: `gx = conv(gy, flipped)` with padding `K - 1 - pad`, one product
-/// per tile of input pixels (`K*K*Cout` long) straight into `gx`, instead of `gy * W^T` into a
-/// `K*K*Cin`-wide buffer that col2im then scatters and adds. `wp` is the kernel as
-/// `[K, K, Cin, Cout]`, `flipped` from [`flip_oihw`]. The weight and bias gradients are
-/// [`ConvBwd::run`]'s. Returns `[gx | gw (packed) | gb]` as `ConvBwd::run` does.
+/// itself a convolution: `gx = conv(gy, flipped)` with padding `K - 1 - pad`, straight into
+/// `gx`, instead of `gy * W^T` into a `K*K*Cin`-wide buffer that col2im then scatters and adds:
+/// by Winograd where the transposed convolution fits it, else one product per tile of input
+/// pixels (`K*K*Cout` long). `wp` is the kernel as `[K, K, Cin, Cout]`, `flipped` from
+/// [`flip_oihw`]. The weight and bias gradients are `winograd::weight_grad`'s where that fits,
+/// else [`ConvBwd::run`]'s. Returns `[gx | gw (packed) | gb]` as `ConvBwd::run` does.
 fn backward_stride1(
     st: &Stage,
     x: &[f32],
@@ -455,19 +486,18 @@ fn backward_stride1(
     gy: &[f32],
 ) -> Vec<f32> {
     let (g, cout) = (&st.g, st.cout);
-    let params = st.conv_bwd(false).run(x, v, wp, gy, g, cout);
-    // The transposed geometry: input gy `[B, Ho, Wo, Cout]`, output `[B, H, W, Cin]`.
-    let gt = Geom {
-        b: g.b,
-        h: g.ho,
-        w: g.wo,
-        cin: cout,
-        ho: g.h,
-        wo: g.w,
-        k: g.k,
-        stride: 1,
-        pad: g.k - 1 - g.pad,
+    let params = if winograd::weight_grad_fits(g, cout) && v.is_dense(g) {
+        winograd::weight_grad(
+            &x[v.off..][..g.b * g.h * g.w * g.cin],
+            g,
+            st.index > 0,
+            gy,
+            cout,
+        )
+    } else {
+        st.conv_bwd(false).run(x, v, wp, gy, g, cout)
     };
+    let gt = st.transposed();
     let vt = View {
         off: 0,
         sb: g.ho * g.wo * cout,
@@ -479,6 +509,16 @@ fn backward_stride1(
     let mut out = vec![0f32; g.b * hwc + params.len()];
     let (gx, rest) = out.split_at_mut(g.b * hwc);
     rest.copy_from_slice(&params);
+    if winograd::fits(&gt) {
+        let u = winograd::transform_kernel(flipped, cout, g.cin);
+        winograd::conv3x3(gy, &gt, false, &u, None, g.cin, gx);
+        if st.index > 0 {
+            gx.par_chunks_mut(hwc.max(1))
+                .enumerate()
+                .for_each(|(bi, gxb)| mask_relu_grad(x, v, g, bi, gxb));
+        }
+        return out;
+    }
     gx.par_chunks_mut(hwc.max(1))
         .enumerate()
         .for_each(|(bi, gxb)| {
