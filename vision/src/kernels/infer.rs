@@ -21,7 +21,7 @@
 use rayon::prelude::*;
 use std::cell::RefCell;
 
-use super::{Geom, View, gather_nhwc, geom, im2col, matmul_with};
+use super::{Geom, View, gather_nhwc, geom, im2col, matmul_with, winograd};
 
 /// One layer of [`conv_chain_relu`].
 #[derive(Debug, Clone, Copy)]
@@ -35,7 +35,8 @@ pub(crate) enum InferLayer<'a> {
 /// A convolution of [`conv_chain_relu`].
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct InferConv<'a> {
-    /// Kernel, `[K, K, Cin, Cout]` row-major.
+    /// Kernel, `[K, K, Cin, Cout]` row-major; with `winograd`, its transform
+    /// `[16, Cin, Cout]` ([`super::winograd_kernel`]).
     pub w: &'a [f32],
     /// Bias, `[Cout]`.
     pub b: &'a [f32],
@@ -45,6 +46,10 @@ pub(crate) struct InferConv<'a> {
     pub stride: usize,
     /// Zero padding (both axes, both sides).
     pub pad: usize,
+    /// Computed by Winograd F(2x2, 3x3) (the `winograd` module; VGG-16 only): a layer that
+    /// fits it (kernel 3, stride 1, padding 1, enough input channels) and is not the chain's
+    /// first. The shipped and compact networks leave it `false`.
+    pub winograd: bool,
 }
 
 #[derive(Default)]
@@ -130,7 +135,14 @@ pub(crate) fn conv_chain_relu<R>(
             // The ReLU of each layer's output is applied as the next layer reads it (im2col;
             // as `conv2d_nhwc` does) and, for the last layer, in one pass before `f`.
             match cur {
+                None if l.winograd => {
+                    let x = &x[v.off..][..input_len(&g)]; // dense: gathered above
+                    winograd::conv3x3(x, &g, false, l.w, Some(l.b), cout, out)
+                }
                 None => conv_layer(x, v, &g, false, l, out, col),
+                Some(_) if l.winograd => {
+                    winograd::conv3x3(&src[..input_len(&g)], &g, true, l.w, Some(l.b), cout, out)
+                }
                 Some(_) => conv_layer(src, contiguous_view(&g), &g, true, l, out, col),
             }
             cur = Some(dst);
@@ -178,6 +190,11 @@ fn max_pool2(x: &[f32], dims: [usize; 4], out: &mut [f32]) {
             }
         }
     });
+}
+
+/// Floats of `g`'s input (contiguous NHWC).
+fn input_len(g: &Geom) -> usize {
+    g.b * g.h * g.w * g.cin
 }
 
 fn contiguous_view(g: &Geom) -> View {

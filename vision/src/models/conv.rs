@@ -87,6 +87,25 @@ impl Conv {
         &self.bias
     }
 
+    /// Whether the inference chain may compute this layer by Winograd (`InferConv::winograd`,
+    /// with the kernel from [`crate::kernels::winograd_kernel`]): kernel 3, stride 1,
+    /// padding 1, enough input channels.
+    pub(crate) fn winograd_fits(&self) -> bool {
+        let (_, cin, k, _) = self.weight.dims4().unwrap_or((0, 0, 0, 0));
+        crate::kernels::winograd_fits(k, self.stride, self.pad, cin)
+    }
+
+    /// The kernel in Winograd's form, `[16, Cin, Cout]` ([`crate::kernels::winograd_kernel`]
+    /// of [`Conv::packed_nhwc`]); for a layer that [`Conv::winograd_fits`].
+    pub(crate) fn packed_winograd(&self) -> Result<Vec<f32>> {
+        let (cout, cin, _, _) = self.weight.dims4()?;
+        Ok(crate::kernels::winograd_kernel(
+            &self.packed_nhwc()?,
+            cin,
+            cout,
+        ))
+    }
+
     /// This layer in the inference chain, with kernel `w` from [`Conv::packed_nhwc`] and
     /// bias `b` (this layer's, as a slice).
     pub(crate) fn infer_conv<'a>(&self, w: &'a [f32], b: &'a [f32]) -> InferConv<'a> {
@@ -96,6 +115,7 @@ impl Conv {
             k: self.weight.dim(3).unwrap_or(1),
             stride: self.stride,
             pad: self.pad,
+            winograd: false,
         }
     }
 

@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use super::conv::{Conv, ConvBackend};
 use crate::kernels::{
-    ChainConv, InferLayer, View, conv_chain_relu, conv_pool_chain_nhwc, with_cpu_f32,
+    ChainConv, InferConv, InferLayer, View, conv_chain_relu, conv_pool_chain_nhwc, with_cpu_f32,
 };
 
 /// torchvision cfg "D": channel counts, 0 = max-pool.
@@ -178,15 +178,34 @@ impl Vgg16 {
         self.head(&feats, train)
     }
 
-    /// The convolution kernels packed for [`Vgg16::infer_packed`] (CPU tensors).
+    /// The convolution kernels packed for [`Vgg16::infer_packed`] (CPU tensors): every layer
+    /// but the first in Winograd's form ([`Vgg16::winograd_layer`]), the first as
+    /// `[K, K, Cin, Cout]`.
     pub(crate) fn pack_weights(&self) -> Result<Vec<Vec<f32>>> {
-        self.features
-            .iter()
-            .filter_map(|l| match l {
-                Layer::Conv(c) => Some(c.packed_nhwc()),
-                Layer::Pool => None,
+        self.convs()
+            .enumerate()
+            .map(|(i, c)| {
+                if Self::winograd_layer(i, c) {
+                    c.packed_winograd()
+                } else {
+                    c.packed_nhwc()
+                }
             })
             .collect()
+    }
+
+    /// Whether convolution `i` (from 0) runs by Winograd in [`Vgg16::infer_packed`]: as in the
+    /// training chain ([`conv_pool_chain_nhwc`]), every 3x3 layer with enough input channels,
+    /// so that both give the same numbers; the first layer's 3 channels never do.
+    fn winograd_layer(i: usize, c: &Conv) -> bool {
+        i > 0 && c.winograd_fits()
+    }
+
+    fn convs(&self) -> impl Iterator<Item = &Conv> {
+        self.features.iter().filter_map(|l| match l {
+            Layer::Conv(c) => Some(c),
+            Layer::Pool => None,
+        })
     }
 
     /// `[B, 3, H, W]` -> `[B, 4]` for inference only: the numbers of [`Vgg16::forward`]
@@ -228,7 +247,10 @@ impl Vgg16 {
                 .map(|l| match l {
                     Layer::Conv(c) => {
                         i += 1;
-                        InferLayer::Conv(c.infer_conv(&packed[i - 1], s[i]))
+                        InferLayer::Conv(InferConv {
+                            winograd: Self::winograd_layer(i - 1, c),
+                            ..c.infer_conv(&packed[i - 1], s[i])
+                        })
                     }
                     Layer::Pool => InferLayer::Pool,
                 })
