@@ -14,8 +14,8 @@
 //! with the flipped kernel (see the `chain` module), so the training path uses this for it too.
 //!
 //! Numerics: not the direct path's rounding. The transforms add and subtract up to 16 inputs
-//! (exact coefficients 1, 1/2), so the error grows with the spread of the values: measured
-//! below 1e-6 of the output's largest magnitude on random inputs (tests: 1e-5). Work split: a
+//! (exact coefficients 1, 1/2), so the error grows with the spread of the values: within 1e-5
+//! of the output's largest magnitude on random inputs (tested). Work split: a
 //! block of whole tile rows per task when the layer has enough of them for every thread;
 //! otherwise the blocks one after the other, each with its transforms split across the
 //! threads by tile rows and its 16 products by `ξ`. Either way the same products with the same
@@ -265,7 +265,7 @@ fn conv3x3_split(
 /// computing: VGG-16's 64-channel layers at 224x224 and 112x112 were slower than the direct
 /// path (batch 2, loaded machine: 201 -> 206 ms for the backward pass of 64 -> 64 at 224x224),
 /// the 128-channel and deeper ones faster (128 -> 128 at 112x112: 192 -> 141 ms; 512 -> 512 at
-/// 28x28: 191 -> 125 ms; notes/wino.md).
+/// 28x28: 191 -> 125 ms).
 pub(crate) const WEIGHT_GRAD_MIN_CHANNELS: usize = 128;
 
 /// Whether [`weight_grad`] computes this layer's weight gradient: it [`fits`], with at least
