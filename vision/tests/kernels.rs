@@ -626,7 +626,7 @@ fn conv_stack_matches_the_chain_of_single_convolutions() {
 /// the forward pass and input gradient; 128 or more in and out: the kernel gradient too), on
 /// odd maps (15x13, pooled to 7x6 and 3x3) and channel counts that are not multiples of 8, as
 /// `conv_pool_chain_nhwc` and as the per-layer ops (the direct path): output and every
-/// gradient within 1e-4 of the tensor's largest magnitude (measured: about 1e-6).
+/// gradient within 1e-4 of the tensor's largest magnitude.
 #[test]
 fn conv_pool_chain_with_winograd_layers_matches_the_per_layer_ops() {
     let mut rng = ChaCha8Rng::seed_from_u64(31);
