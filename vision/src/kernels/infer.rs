@@ -6,9 +6,12 @@
 //! `conv(relu(x)) + b` with the bias as the product's initial value and the ReLU applied while
 //! im2col copies (as [`super::conv2d_nhwc`] does), and the work split suits the batch:
 //!
-//! * at least as many images as threads: one task per (image, tile of output pixels), each a
-//!   single-threaded `gemm` (as [`super::conv2d_nhwc`]);
-//! * or a map large enough for several tiles per thread (VGG's layers at batch 1): the same,
+//! * at least as many images as threads: depth first, one task per image that takes it through
+//!   the whole chain on one thread, tile by tile with single-threaded `gemm`s (as
+//!   [`super::conv2d_nhwc`]), its activations in that thread's arena, where they stay in cache
+//!   (layer by layer over a batch of 16, every layer's maps went through memory: the shipped
+//!   network's batch of 16 took about 12 % longer, the 224x224 compact one about 17 %);
+//! * a map large enough for several tiles per thread (VGG's layers at batch 1): the same,
 //!   tile by tile;
 //! * otherwise (batch 1 on the shipped network, the flying case, where every layer is one
 //!   tile): the im2col of a tile is split across the threads by rows, then one `gemm` call
@@ -83,6 +86,57 @@ pub(crate) fn conv_chain_relu<R>(
     layers: &[InferLayer],
     f: impl FnOnce(&[f32], (usize, usize, usize)) -> R,
 ) -> R {
+    let threads = rayon::current_num_threads().max(1);
+    let [b, h, w, c] = dims;
+    if threads > 1 && b >= threads && !layers.is_empty() {
+        // Depth first: each image goes through the whole chain on one thread, its activations
+        // in that thread's arena (they stay in its cache), rather than every layer over the
+        // whole batch. The same tiles and single-threaded products as the layer-by-layer
+        // split over images, so the same numbers.
+        let (ho, wo, co) = chain_out(dims, layers);
+        let per = ho * wo * co;
+        let mut all = vec![0f32; b * per];
+        all.par_chunks_mut(per.max(1))
+            .enumerate()
+            .for_each(|(i, o)| {
+                let vi = View {
+                    off: v.off + i * v.sb,
+                    ..v
+                };
+                run_chain(x, vi, [1, h, w, c], layers, true, |last, _| {
+                    o.copy_from_slice(last)
+                });
+            });
+        return f(&all, (ho, wo, co));
+    }
+    run_chain(x, v, dims, layers, false, f)
+}
+
+/// `(Ho, Wo, Cout)` of the last layer of `layers` on an input of `dims`.
+fn chain_out(dims: [usize; 4], layers: &[InferLayer]) -> (usize, usize, usize) {
+    let [b, mut h, mut w, mut c] = dims;
+    for layer in layers {
+        match layer {
+            InferLayer::Pool => (h, w) = (h / 2, w / 2),
+            InferLayer::Conv(l) => {
+                let g = geom(&[b, h, w, c], l.k, l.stride, l.pad);
+                (h, w, c) = (g.ho, g.wo, l.b.len());
+            }
+        }
+    }
+    (h, w, c)
+}
+
+/// [`conv_chain_relu`] layer by layer; `serial`: all of it on this thread (one image of a
+/// depth-first batch).
+fn run_chain<R>(
+    x: &[f32],
+    v: View,
+    dims: [usize; 4],
+    layers: &[InferLayer],
+    serial: bool,
+    f: impl FnOnce(&[f32], (usize, usize, usize)) -> R,
+) -> R {
     ARENA.with(|cell| {
         let mut arena = cell.borrow_mut();
         let Arena { act, col, input } = &mut *arena;
@@ -114,8 +168,8 @@ pub(crate) fn conv_chain_relu<R>(
                         (&a0[0][..], &mut a1[0][..n])
                     };
                     match cur {
-                        None => max_pool2(x, [b, h, w, cin], out),
-                        Some(_) => max_pool2(src, [b, h, w, cin], out),
+                        None => max_pool2(x, [b, h, w, cin], out, serial),
+                        Some(_) => max_pool2(src, [b, h, w, cin], out, serial),
                     }
                     cur = Some(dst);
                     (h, w) = (ho, wo);
@@ -139,11 +193,22 @@ pub(crate) fn conv_chain_relu<R>(
                     let x = &x[v.off..][..input_len(&g)]; // dense: gathered above
                     winograd::conv3x3(x, &g, false, l.w, Some(l.b), cout, out)
                 }
-                None => conv_layer(x, v, &g, false, l, out, col),
+                None => {
+                    let input = LayerInput { x, v, relu: false };
+                    conv_layer(input, &g, l, out, col, serial)
+                }
                 Some(_) if l.winograd => {
                     winograd::conv3x3(&src[..input_len(&g)], &g, true, l.w, Some(l.b), cout, out)
                 }
-                Some(_) => conv_layer(src, contiguous_view(&g), &g, true, l, out, col),
+                Some(_) => {
+                    let v = contiguous_view(&g);
+                    let input = LayerInput {
+                        x: src,
+                        v,
+                        relu: true,
+                    };
+                    conv_layer(input, &g, l, out, col, serial)
+                }
             }
             cur = Some(dst);
             (h, w, cin) = (g.ho, g.wo, cout);
@@ -151,7 +216,7 @@ pub(crate) fn conv_chain_relu<R>(
         match cur {
             Some(c) => {
                 let last = &mut act[c][..b * h * w * cin];
-                if last.len() >= PAR_MIN_FLOATS {
+                if last.len() >= PAR_MIN_FLOATS && !serial {
                     last.par_chunks_mut(PAR_MIN_FLOATS).for_each(relu_in_place);
                 } else {
                     relu_in_place(last);
@@ -172,13 +237,13 @@ pub(crate) fn conv_chain_relu<R>(
 
 /// 2x2 max-pool, stride 2, of contiguous NHWC `x` (`dims`) into `out` `[B, H/2, W/2, C]`: the
 /// values of [`super::max_pool2x2_nhwc`].
-fn max_pool2(x: &[f32], dims: [usize; 4], out: &mut [f32]) {
+fn max_pool2(x: &[f32], dims: [usize; 4], out: &mut [f32], serial: bool) {
     let [_, h, w, c] = dims;
     let (ho, wo) = (h / 2, w / 2);
     if out.is_empty() {
         return;
     }
-    out.par_chunks_mut(wo * c).enumerate().for_each(|(row, o)| {
+    let pool_row = |(row, o): (usize, &mut [f32])| {
         let (bi, oy) = (row / ho, row % ho);
         let r0 = ((bi * h + 2 * oy) * w) * c;
         let r1 = r0 + w * c;
@@ -189,7 +254,12 @@ fn max_pool2(x: &[f32], dims: [usize; 4], out: &mut [f32]) {
                 o[ox * c + ch] = q[super::argmax4(q)];
             }
         }
-    });
+    };
+    if serial {
+        out.chunks_mut(wo * c).enumerate().for_each(pool_row);
+    } else {
+        out.par_chunks_mut(wo * c).enumerate().for_each(pool_row);
+    }
 }
 
 /// Floats of `g`'s input (contiguous NHWC).
@@ -231,17 +301,45 @@ fn relu_in_place(v: &mut [f32]) {
     }
 }
 
-fn conv_layer(
-    x: &[f32],
+/// A layer's input: the map `x` seen through `v`, and whether a ReLU applies as it is read.
+#[derive(Clone, Copy)]
+struct LayerInput<'a> {
+    x: &'a [f32],
     v: View,
+    relu: bool,
+}
+
+/// One convolution of the chain into `out`; `serial`: all of it on this thread.
+fn conv_layer(
+    input: LayerInput,
     g: &Geom,
-    relu_in: bool,
     l: &InferConv,
     out: &mut [f32],
     col_buf: &mut Vec<f32>,
+    serial: bool,
 ) {
+    let LayerInput {
+        x,
+        v,
+        relu: relu_in,
+    } = input;
     let cout = l.b.len();
     let (pp, kkc, tile) = (g.pixels(), g.kkc(), g.tile());
+    let tile_task = |(bi, t, ot): (usize, usize, &mut [f32])| {
+        let np = ot.len() / cout;
+        super::with_scratch(np * kkc, |col| {
+            im2col(x, v, g, bi, t * tile, np, relu_in, col);
+            tile_product(np, kkc, col, l, ot, false);
+        });
+    };
+    if serial {
+        for (bi, ob) in out.chunks_exact_mut(pp * cout).enumerate() {
+            for (t, ot) in ob.chunks_mut(tile * cout).enumerate() {
+                tile_task((bi, t, ot));
+            }
+        }
+        return;
+    }
     let threads = rayon::current_num_threads().max(1);
     // Enough (image, tile) tasks to keep every thread busy on its own single-threaded product
     // (VGG's large maps even at batch 1): split by task; otherwise split each product.
@@ -251,13 +349,7 @@ fn conv_layer(
             .for_each(|(bi, ob)| {
                 ob.par_chunks_mut(tile * cout)
                     .enumerate()
-                    .for_each(|(t, ot)| {
-                        let np = ot.len() / cout;
-                        super::with_scratch(np * kkc, |col| {
-                            im2col(x, v, g, bi, t * tile, np, relu_in, col);
-                            tile_product(np, kkc, col, l, ot, false);
-                        });
-                    });
+                    .for_each(|(t, ot)| tile_task((bi, t, ot)));
             });
         return;
     }
