@@ -489,6 +489,24 @@ impl Ctx<'_> {
     /// `V = B^T d B` of every tile of tile row `ty` of image `bi` into `vr` (`[tw, 16, Cin]`),
     /// with `B^T = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]`.
     fn input_row(&self, bi: usize, ty: usize, vr: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { self.input_row_avx2(bi, ty, vr) };
+        }
+        self.input_row_lanes(bi, ty, vr)
+    }
+
+    /// [`Self::input_row`] compiled for AVX2 (the same operations in 8-wide registers: the same
+    /// numbers).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn input_row_avx2(&self, bi: usize, ty: usize, vr: &mut [f32]) {
+        self.input_row_lanes(bi, ty, vr)
+    }
+
+    #[inline(always)]
+    fn input_row_lanes(&self, bi: usize, ty: usize, vr: &mut [f32]) {
         let (g, cin) = (self.g, self.g.cin);
         let zeros = [0f32; LANES];
         let image = &self.x[bi * g.h * g.w * cin..][..g.h * g.w * cin];
@@ -532,6 +550,24 @@ impl Ctx<'_> {
     /// (`gy` `[B, Ho, Wo, Cout]`; zero past the map's edge) into `yr` (`[tw, 16, Cout]`), with
     /// `A = [[1, 0], [1, 1], [1, -1], [0, -1]]`.
     fn grad_row(&self, gy: &[f32], bi: usize, ty: usize, yr: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { self.grad_row_avx2(gy, bi, ty, yr) };
+        }
+        self.grad_row_lanes(gy, bi, ty, yr)
+    }
+
+    /// [`Self::grad_row`] compiled for AVX2 (the same operations in 8-wide registers: the same
+    /// numbers).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn grad_row_avx2(&self, gy: &[f32], bi: usize, ty: usize, yr: &mut [f32]) {
+        self.grad_row_lanes(gy, bi, ty, yr)
+    }
+
+    #[inline(always)]
+    fn grad_row_lanes(&self, gy: &[f32], bi: usize, ty: usize, yr: &mut [f32]) {
         let (g, cout) = (self.g, self.cout);
         let zeros = [0f32; LANES];
         let image = &gy[bi * g.pixels() * cout..][..g.pixels() * cout];
@@ -566,6 +602,24 @@ impl Ctx<'_> {
     /// (`nt` tiles) into `or`, the row's one or two output rows, with
     /// `A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]`; a tile's pixels past the map's edge are dropped.
     fn output_row(&self, m: &[f32], nt: usize, t0: usize, or: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { self.output_row_avx2(m, nt, t0, or) };
+        }
+        self.output_row_lanes(m, nt, t0, or)
+    }
+
+    /// [`Self::output_row`] compiled for AVX2 (the same operations in 8-wide registers: the same
+    /// numbers).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn output_row_avx2(&self, m: &[f32], nt: usize, t0: usize, or: &mut [f32]) {
+        self.output_row_lanes(m, nt, t0, or)
+    }
+
+    #[inline(always)]
+    fn output_row_lanes(&self, m: &[f32], nt: usize, t0: usize, or: &mut [f32]) {
         let (wo, cout) = (self.g.wo, self.cout);
         let rows = or.len() / (wo * cout);
         for tx in 0..self.plan.tw {
@@ -620,7 +674,7 @@ fn store(dst: &mut [f32], src: &[f32; LANES], n: usize) {
 }
 
 /// `B^T d B` of one patch, lane by lane (`d[4r + c]` = row `r`, column `c`).
-#[inline]
+#[inline(always)]
 fn input_transform(d: &[[f32; LANES]; XI]) -> [[f32; LANES]; XI] {
     let mut e = [[0f32; LANES]; XI];
     for c in 0..4 {
@@ -647,7 +701,7 @@ fn input_transform(d: &[[f32; LANES]; XI]) -> [[f32; LANES]; XI] {
 }
 
 /// `A gy A^T` of one 2x2 tile `[g00, g01, g10, g11]`, lane by lane (`[4a + b]`).
-#[inline]
+#[inline(always)]
 fn grad_transform(q: &[[f32; LANES]; 4]) -> [[f32; LANES]; XI] {
     // Rows: A applied to the two rows of the tile, for each of its two columns.
     let mut r = [[0f32; LANES]; 8];
@@ -674,7 +728,7 @@ fn grad_transform(q: &[[f32; LANES]; 4]) -> [[f32; LANES]; XI] {
 }
 
 /// `A^T m A` of one tile's products, lane by lane: `[y00, y01, y10, y11]`.
-#[inline]
+#[inline(always)]
 fn output_transform(m: &[[f32; LANES]; XI]) -> [[f32; LANES]; 4] {
     let mut s = [[0f32; LANES]; 8];
     for c in 0..4 {
@@ -715,6 +769,55 @@ mod tests {
             .zip(want)
             .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
         d / scale.max(f32::MIN_POSITIVE)
+    }
+
+    /// GIVEN random maps (a channel count that is not a multiple of 8, a ReLU on the input),
+    /// WHEN the transforms run as this CPU dispatches them (AVX2 where it has it) and as the
+    /// portable lanes, THEN they agree bit for bit.
+    #[test]
+    fn the_dispatched_transforms_are_the_portable_ones_bit_for_bit() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (b, h, w, cin, cout) = (2, 9, 7, 21, 19);
+        let g = geom(&[b, h, w, cin], 3, 1, 1);
+        let x = rand_vec(&mut rng, b * h * w * cin);
+        let bias = rand_vec(&mut rng, cout);
+        let ctx = Ctx {
+            x: &x,
+            g: &g,
+            relu: true,
+            u: &[],
+            bias: Some(&bias),
+            cout,
+            plan: Plan::new(&g, cout),
+        };
+        let (th, tw) = (ctx.plan.th, ctx.plan.tw);
+        for bi in 0..b {
+            for ty in 0..th {
+                let (mut a, mut p) = (vec![0f32; tw * XI * cin], vec![1f32; tw * XI * cin]);
+                ctx.input_row(bi, ty, &mut a);
+                ctx.input_row_lanes(bi, ty, &mut p);
+                assert_eq!(a, p, "input row {ty} of image {bi}");
+            }
+        }
+        let gy = rand_vec(&mut rng, b * g.pixels() * cout);
+        for ty in 0..th {
+            let (mut a, mut p) = (vec![0f32; tw * XI * cout], vec![1f32; tw * XI * cout]);
+            ctx.grad_row(&gy, 1, ty, &mut a);
+            ctx.grad_row_lanes(&gy, 1, ty, &mut p);
+            assert_eq!(a, p, "gradient row {ty}");
+        }
+        let nt = th * tw;
+        let m = rand_vec(&mut rng, XI * nt * cout);
+        for ty in 0..th {
+            let rows = (g.ho - 2 * ty).min(2);
+            let (mut a, mut p) = (
+                vec![0f32; rows * g.wo * cout],
+                vec![1f32; rows * g.wo * cout],
+            );
+            ctx.output_row(&m, nt, ty * tw, &mut a);
+            ctx.output_row_lanes(&m, nt, ty * tw, &mut p);
+            assert_eq!(a, p, "output row {ty}");
+        }
     }
 
     /// GIVEN random inputs (odd and even maps, channel counts that are not multiples of 8),
