@@ -416,6 +416,29 @@ fn bias_grad(gy: &[f32], cout: usize) -> Vec<f32> {
 }
 
 /// One layer's arguments, shared by its blocks.
+/// `fn $name(&self, args)` runs `$lanes` compiled for AVX2 (`$avx2`) where the CPU has it,
+/// else as it is: the same operations in 8-wide registers, so the same numbers (tested). Our
+/// code builds for baseline x86-64; only these hot loops are worth a second copy.
+macro_rules! dispatch_avx2 {
+    ($(#[$doc:meta])* fn $name:ident / $avx2:ident => $lanes:ident($($arg:ident: $ty:ty),*)) => {
+        $(#[$doc])*
+        fn $name(&self, $($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2 (checked just above).
+                return unsafe { self.$avx2($($arg),*) };
+            }
+            self.$lanes($($arg),*)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2")]
+        unsafe fn $avx2(&self, $($arg: $ty),*) {
+            self.$lanes($($arg),*)
+        }
+    };
+}
+
 struct Ctx<'a> {
     x: &'a [f32],
     g: &'a Geom,
@@ -486,23 +509,11 @@ impl Ctx<'_> {
         }
     }
 
-    /// `V = B^T d B` of every tile of tile row `ty` of image `bi` into `vr` (`[tw, 16, Cin]`),
-    /// with `B^T = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]`.
-    fn input_row(&self, bi: usize, ty: usize, vr: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { self.input_row_avx2(bi, ty, vr) };
-        }
-        self.input_row_lanes(bi, ty, vr)
-    }
-
-    /// [`Self::input_row`] compiled for AVX2 (the same operations in 8-wide registers: the same
-    /// numbers).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn input_row_avx2(&self, bi: usize, ty: usize, vr: &mut [f32]) {
-        self.input_row_lanes(bi, ty, vr)
+    dispatch_avx2! {
+        /// `V = B^T d B` of every tile of tile row `ty` of image `bi` into `vr`
+        /// (`[tw, 16, Cin]`), with `B^T = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0],
+        /// [0, 1, 0, -1]]`.
+        fn input_row / input_row_avx2 => input_row_lanes(bi: usize, ty: usize, vr: &mut [f32])
     }
 
     #[inline(always)]
@@ -546,24 +557,13 @@ impl Ctx<'_> {
         }
     }
 
-    /// `Y = A gy A^T` of every 2x2 tile of tile row `ty` of image `bi`'s output gradient
-    /// (`gy` `[B, Ho, Wo, Cout]`; zero past the map's edge) into `yr` (`[tw, 16, Cout]`), with
-    /// `A = [[1, 0], [1, 1], [1, -1], [0, -1]]`.
-    fn grad_row(&self, gy: &[f32], bi: usize, ty: usize, yr: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { self.grad_row_avx2(gy, bi, ty, yr) };
-        }
-        self.grad_row_lanes(gy, bi, ty, yr)
-    }
-
-    /// [`Self::grad_row`] compiled for AVX2 (the same operations in 8-wide registers: the same
-    /// numbers).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn grad_row_avx2(&self, gy: &[f32], bi: usize, ty: usize, yr: &mut [f32]) {
-        self.grad_row_lanes(gy, bi, ty, yr)
+    dispatch_avx2! {
+        /// `Y = A gy A^T` of every 2x2 tile of tile row `ty` of image `bi`'s output
+        /// gradient (`gy` `[B, Ho, Wo, Cout]`; zero past the map's edge) into `yr`
+        /// (`[tw, 16, Cout]`), with `A = [[1, 0], [1, 1], [1, -1], [0, -1]]`.
+        fn grad_row / grad_row_avx2 => grad_row_lanes(
+            gy: &[f32], bi: usize, ty: usize, yr: &mut [f32]
+        )
     }
 
     #[inline(always)]
@@ -598,24 +598,14 @@ impl Ctx<'_> {
         }
     }
 
-    /// `Y = A^T M A + bias` of the tiles `t0 ..` (one tile row) of the block's products `m`
-    /// (`nt` tiles) into `or`, the row's one or two output rows, with
-    /// `A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]`; a tile's pixels past the map's edge are dropped.
-    fn output_row(&self, m: &[f32], nt: usize, t0: usize, or: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { self.output_row_avx2(m, nt, t0, or) };
-        }
-        self.output_row_lanes(m, nt, t0, or)
-    }
-
-    /// [`Self::output_row`] compiled for AVX2 (the same operations in 8-wide registers: the same
-    /// numbers).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn output_row_avx2(&self, m: &[f32], nt: usize, t0: usize, or: &mut [f32]) {
-        self.output_row_lanes(m, nt, t0, or)
+    dispatch_avx2! {
+        /// `Y = A^T M A + bias` of the tiles `t0 ..` (one tile row) of the block's products
+        /// `m` (`nt` tiles) into `or`, the row's one or two output rows, with
+        /// `A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]`; a tile's pixels past the map's edge are
+        /// dropped.
+        fn output_row / output_row_avx2 => output_row_lanes(
+            m: &[f32], nt: usize, t0: usize, or: &mut [f32]
+        )
     }
 
     #[inline(always)]
