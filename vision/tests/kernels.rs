@@ -48,6 +48,59 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
 }
 
+/// Largest `|a - b|` relative to the largest magnitude of `b` (which must not be all zero).
+fn relative_diff(a: &Tensor, b: &Tensor) -> f32 {
+    let scale = b
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(scale > 0.0, "nothing to compare against: all zero");
+    max_abs_diff(a, b) / scale
+}
+
+/// A `[B, 3, H, W]` input of random values for a conv / max-pool chain.
+fn random_nchw_input(rng: &mut ChaCha8Rng, b: usize, h: usize, w: usize) -> Var {
+    Var::from_vec(rand_vec(rng, b * 3 * h * w), (b, 3, h, w), &Device::Cpu).unwrap()
+}
+
+/// The chain of `params` with `(stride, pool after)` per layer, padding 1.
+fn chain_of<'a>(params: &'a [(Var, Var)], layers: &[(usize, bool)]) -> Vec<ChainConv<'a>> {
+    params
+        .iter()
+        .zip(layers)
+        .map(|((w, bias), &(stride, pool))| ChainConv {
+            w,
+            b: bias,
+            stride,
+            pad: 1,
+            pool,
+        })
+        .collect()
+}
+
+/// The same chain as per-layer ops: `conv2d_nhwc_oihw` (ReLU on every input but the first)
+/// and `max_pool2x2_nhwc`.
+fn per_layer_ops(x: &Tensor, params: &[(Var, Var)], layers: &[(usize, bool)]) -> Tensor {
+    let mut y = x.clone();
+    for (i, ((w, bias), &(stride, pool))) in params.iter().zip(layers).enumerate() {
+        let spec = ConvSpec {
+            stride,
+            pad: 1,
+            relu_input: i > 0,
+        };
+        y = conv2d_nhwc_oihw(&y, w, bias, spec).unwrap();
+        if pool {
+            y = max_pool2x2_nhwc(&y).unwrap();
+        }
+    }
+    y
+}
+
 /// Candle reference: (ReLU +) NCHW conv2d + bias, returned as NHWC.
 fn reference(x_nchw: &Tensor, w_oikk: &Tensor, b: &Tensor, spec: ConvSpec) -> Tensor {
     let cout = b.dim(0).unwrap();
@@ -639,53 +692,15 @@ fn conv_pool_chain_with_winograd_layers_matches_the_per_layer_ops() {
         (129, 130, true),
         (130, 9, false),
     ];
-    let x_nchw = Var::from_vec(
-        rand_vec(&mut rng, b * 3 * h * w),
-        (b, 3, h, w),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let x_nchw = random_nchw_input(&mut rng, b, h, w);
     let params = random_3x3_params(&mut rng, layers.iter().map(|l| (l.0, l.1)));
-    let chain: Vec<ChainConv> = params
-        .iter()
-        .zip(&layers)
-        .map(|((w, bias), l)| ChainConv {
-            w,
-            b: bias,
-            stride: 1,
-            pad: 1,
-            pool: l.2,
-        })
-        .collect();
+    let shape: Vec<(usize, bool)> = layers.iter().map(|l| (1, l.2)).collect();
+    let chain = chain_of(&params, &shape);
     let x = x_nchw.permute((0, 2, 3, 1)).unwrap();
-    let mut want = x.clone();
-    for (i, ((w, bias), l)) in params.iter().zip(&layers).enumerate() {
-        let spec = ConvSpec {
-            stride: 1,
-            pad: 1,
-            relu_input: i > 0,
-        };
-        want = conv2d_nhwc_oihw(&want, w, bias, spec).unwrap();
-        if l.2 {
-            want = max_pool2x2_nhwc(&want).unwrap();
-        }
-    }
+    let want = per_layer_ops(&x, &params, &shape);
     let got = conv_pool_chain_nhwc(&x, &chain).unwrap();
     assert_eq!(got.dims(), want.dims());
-    let relative = |a: &Tensor, b: &Tensor| {
-        let scale = b
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(scale > 0.0);
-        max_abs_diff(a, b) / scale
-    };
-    let d = relative(&got, &want);
+    let d = relative_diff(&got, &want);
     assert!(d < 1e-4, "output differs by {d} (relative)");
     let r = Tensor::from_vec(
         rand_vec(&mut ChaCha8Rng::seed_from_u64(32), want.elem_count()),
@@ -697,14 +712,14 @@ fn conv_pool_chain_with_winograd_layers_matches_the_per_layer_ops() {
     let g_got = (got * &r).unwrap().sum_all().unwrap().backward().unwrap();
     for (i, (w, bias)) in params.iter().enumerate() {
         for (name, v) in [("kernel", w), ("bias", bias)] {
-            let d = relative(g_got.get(v).unwrap(), g_want.get(v).unwrap());
+            let d = relative_diff(g_got.get(v).unwrap(), g_want.get(v).unwrap());
             assert!(
                 d < 1e-4,
                 "layer {i}: {name} gradient differs by {d} (relative)"
             );
         }
     }
-    let d = relative(g_got.get(&x_nchw).unwrap(), g_want.get(&x_nchw).unwrap());
+    let d = relative_diff(g_got.get(&x_nchw).unwrap(), g_want.get(&x_nchw).unwrap());
     assert!(d < 1e-4, "input gradient differs by {d} (relative)");
 }
 
@@ -725,39 +740,11 @@ fn conv_pool_chain_matches_the_per_layer_ops() {
         (8, 8, 2, true),
         (8, 5, 1, false),
     ];
-    let x_nchw = Var::from_vec(
-        rand_vec(&mut rng, b * 3 * h * w),
-        (b, 3, h, w),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let x_nchw = random_nchw_input(&mut rng, b, h, w);
     let params = random_3x3_params(&mut rng, layers.iter().map(|l| (l.0, l.1)));
-    let chain: Vec<ChainConv> = params
-        .iter()
-        .zip(&layers)
-        .map(|((w, bias), l)| ChainConv {
-            w,
-            b: bias,
-            stride: l.2,
-            pad: 1,
-            pool: l.3,
-        })
-        .collect();
-    let per_layer = |x: &Tensor| {
-        let mut y = x.clone();
-        for (i, ((w, bias), l)) in params.iter().zip(&layers).enumerate() {
-            let spec = ConvSpec {
-                stride: l.2,
-                pad: 1,
-                relu_input: i > 0,
-            };
-            y = conv2d_nhwc_oihw(&y, w, bias, spec).unwrap();
-            if l.3 {
-                y = max_pool2x2_nhwc(&y).unwrap();
-            }
-        }
-        y
-    };
+    let shape: Vec<(usize, bool)> = layers.iter().map(|l| (l.2, l.3)).collect();
+    let chain = chain_of(&params, &shape);
+    let per_layer = |x: &Tensor| per_layer_ops(x, &params, &shape);
     let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     for tracked_input in [true, false] {
         let x = if tracked_input {
@@ -778,17 +765,8 @@ fn conv_pool_chain_matches_the_per_layer_ops() {
         let g_want = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
         let g_got = (got * &r).unwrap().sum_all().unwrap().backward().unwrap();
         let close = |a: &Tensor, b: &Tensor, what: &str| {
-            let scale = b
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            let d = max_abs_diff(a, b) / scale;
-            assert!(scale > 0.0 && d < 1e-5, "{what}: differs by {d} (relative)");
+            let d = relative_diff(a, b);
+            assert!(d < 1e-5, "{what}: differs by {d} (relative)");
         };
         for (i, (w, bias)) in params.iter().enumerate() {
             for (name, v) in [("kernel", w), ("bias", bias)] {
