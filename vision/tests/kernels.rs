@@ -63,6 +63,26 @@ fn relative_diff(a: &Tensor, b: &Tensor) -> f32 {
     max_abs_diff(a, b) / scale
 }
 
+/// The gradients of `sum(got * r)` and `sum(want * r)` for one random `r` (seeded): every
+/// output element weighted differently, so a misplaced gradient shows.
+fn backward_weighted(
+    got: &Tensor,
+    want: &Tensor,
+    seed: u64,
+) -> (
+    candle_core::backprop::GradStore,
+    candle_core::backprop::GradStore,
+) {
+    let r = Tensor::from_vec(
+        rand_vec(&mut ChaCha8Rng::seed_from_u64(seed), want.elem_count()),
+        want.dims(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let grads = |t: &Tensor| (t * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    (grads(got), grads(want))
+}
+
 /// A `[B, 3, H, W]` input of random values for a conv / max-pool chain.
 fn random_nchw_input(rng: &mut ChaCha8Rng, b: usize, h: usize, w: usize) -> Var {
     Var::from_vec(rand_vec(rng, b * 3 * h * w), (b, 3, h, w), &Device::Cpu).unwrap()
@@ -702,14 +722,7 @@ fn conv_pool_chain_with_winograd_layers_matches_the_per_layer_ops() {
     assert_eq!(got.dims(), want.dims());
     let d = relative_diff(&got, &want);
     assert!(d < 1e-4, "output differs by {d} (relative)");
-    let r = Tensor::from_vec(
-        rand_vec(&mut ChaCha8Rng::seed_from_u64(32), want.elem_count()),
-        want.dims(),
-        &Device::Cpu,
-    )
-    .unwrap();
-    let g_want = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
-    let g_got = (got * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let (g_got, g_want) = backward_weighted(&got, &want, 32);
     for (i, (w, bias)) in params.iter().enumerate() {
         for (name, v) in [("kernel", w), ("bias", bias)] {
             let d = relative_diff(g_got.get(v).unwrap(), g_want.get(v).unwrap());
@@ -756,14 +769,7 @@ fn conv_pool_chain_matches_the_per_layer_ops() {
         let got = conv_pool_chain_nhwc(&x, &chain).unwrap();
         assert_eq!(got.dims(), want.dims());
         assert_eq!(flat(&got), flat(&want), "output");
-        let r = Tensor::from_vec(
-            rand_vec(&mut ChaCha8Rng::seed_from_u64(22), want.elem_count()),
-            want.dims(),
-            &Device::Cpu,
-        )
-        .unwrap();
-        let g_want = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        let g_got = (got * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let (g_got, g_want) = backward_weighted(&got, &want, 22);
         let close = |a: &Tensor, b: &Tensor, what: &str| {
             let d = relative_diff(a, b);
             assert!(d < 1e-5, "{what}: differs by {d} (relative)");
