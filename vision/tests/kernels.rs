@@ -35,10 +35,9 @@ fn random_3x3_params(
         .collect()
 }
 
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
+/// Largest `|t|` over all of `t`.
+fn largest_magnitude(t: &Tensor) -> f32 {
+    t.abs()
         .unwrap()
         .flatten_all()
         .unwrap()
@@ -48,17 +47,13 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
 }
 
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    largest_magnitude(&(a - b).unwrap())
+}
+
 /// Largest `|a - b|` relative to the largest magnitude of `b` (which must not be all zero).
 fn relative_diff(a: &Tensor, b: &Tensor) -> f32 {
-    let scale = b
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let scale = largest_magnitude(b);
     assert!(scale > 0.0, "nothing to compare against: all zero");
     max_abs_diff(a, b) / scale
 }
