@@ -1,7 +1,8 @@
 """pymavlink flies a guided setpoint stream (SET_POSITION_TARGET_LOCAL_NED, as offboard tools
 send it) against `blimp serve --localization truth` in still air: once there, the
 LOCAL_POSITION_NED the vehicle reports stays on the point (issue 17: the old controller
-circled it at 0.2-0.7 m)."""
+circled it at 0.2-0.7 m); and from a point away from home, RETURN_TO_LAUNCH lands the blimp
+on home (the old one ended 0.3-1.0 m from it)."""
 
 import math
 import time
@@ -13,7 +14,7 @@ SETPOINT = (0.8, -0.5, -1.5)
 TYPE_MASK = 0b0000_1101_1111_1000
 
 
-def stream(g, seconds, on_message=None):
+def stream(g, seconds, on_message=None, setpoint=SETPOINT):
     """Sends the setpoint and a heartbeat at 10 Hz (wall clock; 2 Hz simulated at --speed 5,
     inside the 3 s setpoint and 5 s GCS timeouts) for `seconds`, reading everything."""
     deadline = time.time() + seconds
@@ -23,7 +24,7 @@ def stream(g, seconds, on_message=None):
         if now >= next_send:
             next_send = now + 0.1
             g.heartbeat(force=True)
-            x, y, z = SETPOINT
+            x, y, z = setpoint
             g.m.mav.set_position_target_local_ned_send(
                 0, 1, 1, mav.MAV_FRAME_LOCAL_NED, TYPE_MASK, x, y, z, 0, 0, 0, 0, 0, 0, 0, 0
             )
@@ -32,7 +33,8 @@ def stream(g, seconds, on_message=None):
             on_message(msg)
 
 
-def test_a_streamed_setpoint_is_held(serve, tmp_path):
+def take_off_in_still_air(serve, tmp_path):
+    """A bridge in still air, armed and 20 s (simulated) after a takeoff to 1.5 m."""
     config = tmp_path / "still.toml"
     config.write_text("[sim.wind]\nenabled = false\n")
     _, g = serve("--config", str(config))
@@ -49,6 +51,11 @@ def test_a_streamed_setpoint_is_held(serve, tmp_path):
     while time.time() < stream_start:
         g.heartbeat(force=True)
         g.recv(0.1)
+    return g
+
+
+def test_a_streamed_setpoint_is_held(serve, tmp_path):
+    g = take_off_in_still_air(serve, tmp_path)
     # 40 s simulated to get there and settle, then 10 s measured.
     stream(g, 40 / 5)
     positions, modes = [], set()
@@ -66,3 +73,27 @@ def test_a_streamed_setpoint_is_held(serve, tmp_path):
     assert span_s >= 9.0, f"positions cover {span_s:.1f} s"
     off = [math.hypot(x - SETPOINT[0], y - SETPOINT[1]) for _, x, y in positions]
     assert max(off) <= 0.15, f"up to {max(off):.3f} m from the setpoint (mean {sum(off) / len(off):.3f} m)"
+
+
+def test_return_to_launch_lands_on_home(serve, tmp_path):
+    g = take_off_in_still_air(serve, tmp_path)
+    away = (1.2, 0.8, -1.5)
+    stream(g, 30 / 5, setpoint=away)  # 30 s simulated to get there
+    ack, _ = g.command_long(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+    assert ack.result == mav.MAV_RESULT_ACCEPTED, (ack, g.statustexts())
+    last = None
+    deadline = time.time() + 120 / 5
+    while True:
+        assert time.time() < deadline, f"not landed 120 s after RTL; last position {last}: {g.statustexts()}"
+        msg = g.recv(0.2)
+        if msg is None:
+            continue
+        if msg.get_type() == "LOCAL_POSITION_NED":
+            last = (msg.x, msg.y, msg.z)
+        elif msg.get_type() == "EXTENDED_SYS_STATE" and msg.landed_state == mav.MAV_LANDED_STATE_ON_GROUND:
+            if last is not None and -last[2] < 0.2:
+                break
+    off = math.hypot(last[0], last[1])
+    print(f"landed {off:.3f} m from home")
+    # Home is where it armed: the origin.
+    assert off <= 0.25, f"landed {off:.3f} m from home at ({last[0]:.3f}, {last[1]:.3f})"
