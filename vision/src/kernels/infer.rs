@@ -67,6 +67,9 @@ struct Arena {
 
 thread_local! {
     static ARENA: RefCell<Arena> = RefCell::new(Arena::default());
+    /// The last layer's output of a depth-first batch (the images' passes use their threads'
+    /// arenas).
+    static BATCH_OUT: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
 fn grow(v: &mut Vec<f32>, n: usize) {
@@ -95,19 +98,23 @@ pub(crate) fn conv_chain_relu<R>(
         // split over images, so the same numbers.
         let (ho, wo, co) = chain_out(dims, layers);
         let per = ho * wo * co;
-        let mut all = vec![0f32; b * per];
-        all.par_chunks_mut(per.max(1))
-            .enumerate()
-            .for_each(|(i, o)| {
-                let vi = View {
-                    off: v.off + i * v.sb,
-                    ..v
-                };
-                run_chain(x, vi, [1, h, w, c], layers, true, |last, _| {
-                    o.copy_from_slice(last)
+        return BATCH_OUT.with(|cell| {
+            let mut buf = cell.borrow_mut();
+            grow(&mut buf, b * per);
+            let all = &mut buf[..b * per];
+            all.par_chunks_mut(per.max(1))
+                .enumerate()
+                .for_each(|(i, o)| {
+                    let vi = View {
+                        off: v.off + i * v.sb,
+                        ..v
+                    };
+                    run_chain(x, vi, [1, h, w, c], layers, true, |last, _| {
+                        o.copy_from_slice(last)
+                    });
                 });
-            });
-        return f(&all, (ho, wo, co));
+            f(all, (ho, wo, co))
+        });
     }
     run_chain(x, v, dims, layers, false, f)
 }
