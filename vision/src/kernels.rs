@@ -154,6 +154,17 @@ pub(crate) struct View {
 }
 
 impl View {
+    /// The contiguous NHWC layout of `g`'s input.
+    fn dense(g: &Geom) -> Self {
+        Self {
+            off: 0,
+            sb: g.h * g.w * g.cin,
+            sh: g.w * g.cin,
+            sw: g.cin,
+            sc: 1,
+        }
+    }
+
     /// Whether this is the contiguous NHWC layout of `g`'s input.
     fn is_dense(&self, g: &Geom) -> bool {
         self.sc == 1 && self.sw == g.cin && self.sh == g.w * g.cin && self.sb == g.h * g.w * g.cin
@@ -524,6 +535,21 @@ fn geom(x_dims: &[usize], k: usize, stride: usize, pad: usize) -> Geom {
     }
 }
 
+/// The geometry of a single convolution's forward op on an input of `dims`; an error where the
+/// padded input is smaller than the kernel.
+fn conv2d_geom(dims: &[usize], k: usize, spec: ConvSpec) -> candle_core::Result<Geom> {
+    let g = geom(dims, k, spec.stride, spec.pad);
+    if !g.kernel_fits() {
+        bail!(
+            "conv2d: input {}x{} is smaller than the kernel {}",
+            g.h,
+            g.w,
+            g.k
+        );
+    }
+    Ok(g)
+}
+
 impl CustomOp3 for ConvFwd {
     fn name(&self) -> &'static str {
         "blimp-conv2d-nhwc"
@@ -543,15 +569,7 @@ impl CustomOp3 for ConvFwd {
         let wm = contiguous(s2, l2, "conv2d w")?;
         let bias = contiguous(s3, l3, "conv2d b")?;
         let cout = l2.dims()[3];
-        let g = geom(l1.dims(), self.k, self.spec.stride, self.spec.pad);
-        if !g.kernel_fits() {
-            bail!(
-                "conv2d: input {}x{} is smaller than the kernel {}",
-                g.h,
-                g.w,
-                g.k
-            );
-        }
+        let g = conv2d_geom(l1.dims(), self.k, self.spec)?;
         let out = conv_forward(x, v, &g, self.spec.relu_input, wm, bias);
         Ok((CpuStorage::F32(out), Shape::from((g.b, g.ho, g.wo, cout))))
     }
@@ -896,12 +914,20 @@ impl CustomOp2 for MaxPool2Grad {
 /// `[B, H/2, W/2, C]` (floor; ties to the first maximum in row-major window order).
 pub(crate) fn max_pool2x2(x: &[f32], dims: [usize; 4]) -> Vec<f32> {
     let [b, h, w, c] = dims;
+    let mut out = vec![0f32; b * (h / 2) * (w / 2) * c];
+    max_pool2x2_into(x, dims, &mut out, false);
+    out
+}
+
+/// [`max_pool2x2`] into `out` (`[B, H/2, W/2, C]`, overwritten); `serial`: on this thread only,
+/// else split by output rows across the threads.
+pub(crate) fn max_pool2x2_into(x: &[f32], dims: [usize; 4], out: &mut [f32], serial: bool) {
+    let [_, h, w, c] = dims;
     let (ho, wo) = (h / 2, w / 2);
-    let mut out = vec![0f32; b * ho * wo * c];
     if out.is_empty() {
-        return out;
+        return;
     }
-    out.par_chunks_mut(wo * c).enumerate().for_each(|(row, o)| {
+    let pool_row = |(row, o): (usize, &mut [f32])| {
         let (bi, oy) = (row / ho, row % ho);
         let r0 = ((bi * h + 2 * oy) * w) * c;
         let r1 = r0 + w * c;
@@ -912,8 +938,12 @@ pub(crate) fn max_pool2x2(x: &[f32], dims: [usize; 4]) -> Vec<f32> {
                 o[ox * c + ch] = v[argmax4(v)];
             }
         }
-    });
-    out
+    };
+    if serial {
+        out.chunks_mut(wo * c).enumerate().for_each(pool_row);
+    } else {
+        out.par_chunks_mut(wo * c).enumerate().for_each(pool_row);
+    }
 }
 
 /// The gradient of [`max_pool2x2`] with respect to its input `x` (`dims` `[B, H, W, C]`),

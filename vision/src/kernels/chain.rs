@@ -181,14 +181,7 @@ impl Stage {
 
     /// The contiguous NHWC view of the layer's input.
     fn dense_view(&self) -> View {
-        let g = &self.g;
-        View {
-            off: 0,
-            sb: g.h * g.w * g.cin,
-            sh: g.w * g.cin,
-            sw: g.cin,
-            sc: 1,
-        }
+        View::dense(&self.g)
     }
 
     /// Whether [`backward_stride1`] computes the input gradient: stride 1, padding below the
@@ -498,13 +491,7 @@ fn backward_stride1(
         st.conv_bwd(false).run(x, v, wp, gy, g, cout)
     };
     let gt = st.transposed();
-    let vt = View {
-        off: 0,
-        sb: g.ho * g.wo * cout,
-        sh: g.wo * cout,
-        sw: cout,
-        sc: 1,
-    };
+    let vt = View::dense(&gt);
     let (hwc, kkc, tile) = (g.h * g.w * g.cin, gt.kkc(), gt.tile());
     let mut out = vec![0f32; g.b * hwc + params.len()];
     let (gx, rest) = out.split_at_mut(g.b * hwc);

@@ -24,7 +24,7 @@
 use rayon::prelude::*;
 use std::cell::RefCell;
 
-use super::{Geom, View, gather_nhwc, geom, im2col, matmul_with, winograd};
+use super::{Geom, View, gather_nhwc, geom, im2col, matmul_with, max_pool2x2_into, winograd};
 
 /// One layer of [`conv_chain_relu`].
 #[derive(Debug, Clone, Copy)]
@@ -155,7 +155,7 @@ fn run_chain<R>(
             grow(input, n);
             gather_nhwc(x, v, dims, &mut input[..n]);
             let g = geom(&dims, 1, 1, 0);
-            (&input[..n], contiguous_view(&g))
+            (&input[..n], View::dense(&g))
         } else {
             (x, v)
         };
@@ -175,8 +175,8 @@ fn run_chain<R>(
                         (&a0[0][..], &mut a1[0][..n])
                     };
                     match cur {
-                        None => max_pool2(x, [b, h, w, cin], out, serial),
-                        Some(_) => max_pool2(src, [b, h, w, cin], out, serial),
+                        None => max_pool2x2_into(x, [b, h, w, cin], out, serial),
+                        Some(_) => max_pool2x2_into(src, [b, h, w, cin], out, serial),
                     }
                     cur = Some(dst);
                     (h, w) = (ho, wo);
@@ -208,7 +208,7 @@ fn run_chain<R>(
                     winograd::conv3x3(&src[..input_len(&g)], &g, true, l.w, Some(l.b), cout, out)
                 }
                 Some(_) => {
-                    let v = contiguous_view(&g);
+                    let v = View::dense(&g);
                     let input = LayerInput {
                         x: src,
                         v,
@@ -242,46 +242,9 @@ fn run_chain<R>(
     })
 }
 
-/// 2x2 max-pool, stride 2, of contiguous NHWC `x` (`dims`) into `out` `[B, H/2, W/2, C]`: the
-/// values of [`super::max_pool2x2_nhwc`].
-fn max_pool2(x: &[f32], dims: [usize; 4], out: &mut [f32], serial: bool) {
-    let [_, h, w, c] = dims;
-    let (ho, wo) = (h / 2, w / 2);
-    if out.is_empty() {
-        return;
-    }
-    let pool_row = |(row, o): (usize, &mut [f32])| {
-        let (bi, oy) = (row / ho, row % ho);
-        let r0 = ((bi * h + 2 * oy) * w) * c;
-        let r1 = r0 + w * c;
-        for ox in 0..wo {
-            for ch in 0..c {
-                let i = 2 * ox * c + ch;
-                let q = [x[r0 + i], x[r0 + i + c], x[r1 + i], x[r1 + i + c]];
-                o[ox * c + ch] = q[super::argmax4(q)];
-            }
-        }
-    };
-    if serial {
-        out.chunks_mut(wo * c).enumerate().for_each(pool_row);
-    } else {
-        out.par_chunks_mut(wo * c).enumerate().for_each(pool_row);
-    }
-}
-
 /// Floats of `g`'s input (contiguous NHWC).
 fn input_len(g: &Geom) -> usize {
     g.b * g.h * g.w * g.cin
-}
-
-fn contiguous_view(g: &Geom) -> View {
-    View {
-        off: 0,
-        sb: g.h * g.w * g.cin,
-        sh: g.w * g.cin,
-        sw: g.cin,
-        sc: 1,
-    }
 }
 
 /// (image, tile) tasks per thread from which a layer is split by task rather than inside each

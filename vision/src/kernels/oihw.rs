@@ -17,8 +17,8 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor, bail};
 use rayon::prelude::*;
 
 use super::{
-    ConvBwd, ConvSpec, KernelLayout, View, contiguous, conv_args, conv_forward, conv2d_nhwc,
-    device_is_cpu, f32_slice, geom,
+    ConvBwd, ConvSpec, KernelLayout, View, contiguous, conv_args, conv_forward, conv2d_geom,
+    conv2d_nhwc, device_is_cpu, f32_slice, geom,
 };
 
 /// Kernel rows (`ci`) per task of [`pack_oihw`] and output channels per task of
@@ -131,15 +131,7 @@ impl CustomOp3 for ConvFwdOihw {
         let w = contiguous(s2, l2, "conv2d w")?;
         let bias = contiguous(s3, l3, "conv2d b")?;
         let (cout, cin) = (l2.dims()[0], l2.dims()[1]);
-        let g = geom(l1.dims(), self.k, self.spec.stride, self.spec.pad);
-        if !g.kernel_fits() {
-            bail!(
-                "conv2d: input {}x{} is smaller than the kernel {}",
-                g.h,
-                g.w,
-                g.k
-            );
-        }
+        let g = conv2d_geom(l1.dims(), self.k, self.spec)?;
         let packed = pack_oihw(w, cout, cin, self.k * self.k);
         let out = conv_forward(x, v, &g, self.spec.relu_input, &packed, bias);
         *self.packed.lock().unwrap_or_else(|e| e.into_inner()) = Some(Arc::new(packed));

@@ -107,13 +107,7 @@ impl StackLayer {
     }
 
     fn view(&self) -> View {
-        View {
-            off: 0,
-            sb: self.g.h * self.g.w * self.g.cin,
-            sh: self.g.w * self.g.cin,
-            sw: self.g.cin,
-            sc: 1,
-        }
+        View::dense(&self.g)
     }
 }
 

@@ -828,13 +828,7 @@ mod tests {
             let x = rand_vec(&mut rng, b * h * w * cin);
             let packed = rand_vec(&mut rng, 9 * cin * cout);
             let bias = rand_vec(&mut rng, cout);
-            let v = View {
-                off: 0,
-                sb: h * w * cin,
-                sh: w * cin,
-                sw: cin,
-                sc: 1,
-            };
+            let v = View::dense(&g);
             let want = conv_forward(&x, v, &g, relu, &packed, &bias);
             let u = transform_kernel(&packed, cin, cout);
             for by_block in [false, true] {
@@ -872,13 +866,7 @@ mod tests {
             let x = rand_vec(&mut rng, b * h * w * cin);
             let gy = rand_vec(&mut rng, b * h * w * cout);
             let packed = rand_vec(&mut rng, 9 * cin * cout);
-            let v = View {
-                off: 0,
-                sb: h * w * cin,
-                sh: w * cin,
-                sw: cin,
-                sc: 1,
-            };
+            let v = View::dense(&g);
             let bwd = ConvBwd {
                 k: 3,
                 stride: 1,
