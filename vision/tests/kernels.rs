@@ -10,6 +10,9 @@ use vision::kernels::{
     conv2d_nhwc_oihw, max_pool2x2_nhwc,
 };
 
+mod common;
+use common::{largest_magnitude, max_abs_diff};
+
 fn rand_vec(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
 }
@@ -33,22 +36,6 @@ fn random_3x3_params(
             )
         })
         .collect()
-}
-
-/// Largest `|t|` over all of `t`.
-fn largest_magnitude(t: &Tensor) -> f32 {
-    t.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    largest_magnitude(&(a - b).unwrap())
 }
 
 /// Largest `|a - b|` relative to the largest magnitude of `b` (which must not be all zero).

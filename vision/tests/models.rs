@@ -8,6 +8,9 @@ use vision::{
     VisionError,
 };
 
+mod common;
+use common::{largest_magnitude, max_abs_diff};
+
 fn compact(hw: [usize; 2], widths: Vec<usize>, hidden: usize) -> LocNet {
     let arch = Architecture::Compact(CompactConfig {
         widths,
@@ -50,19 +53,6 @@ fn input(b: usize, h: usize, w: usize, seed: u64) -> Tensor {
         .map(|i| (((i as u64 * 2654435761 + seed) % 1000) as f32 / 500.0) - 1.0)
         .collect();
     Tensor::from_vec(v, (b, 3, h, w), &Device::Cpu).unwrap()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 #[test]
@@ -186,17 +176,6 @@ fn output_and_gradients(net: &LocNet, xs: &Tensor, ys: &Tensor) -> (Tensor, Vec<
     (out, g)
 }
 
-fn max_abs(t: &Tensor) -> f32 {
-    t.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
 #[test]
 fn vgg16_fast_and_candle_backends_agree_on_gradients() {
     // The training path of the `Fast` backend (custom ops, kernels in PyTorch's layout)
@@ -222,7 +201,7 @@ fn vgg16_fast_and_candle_backends_agree_on_gradients() {
         assert_eq!(g_fast.len(), g_ref.len());
         for ((n, a), (_, b)) in g_fast.iter().zip(&g_ref) {
             assert_eq!(a.dims(), b.dims(), "{head:?}: {n}");
-            let scale = max_abs(b);
+            let scale = largest_magnitude(b);
             assert!(scale > 0.0, "{head:?}: {n} has a zero gradient");
             let d = max_abs_diff(a, b) / scale;
             assert!(

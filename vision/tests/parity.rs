@@ -8,6 +8,9 @@ use std::path::PathBuf;
 use candle_core::{Device, Tensor};
 use vision::{Architecture, CompactConfig, ConvBackend, ModelSpec, Normalisation, VggHead};
 
+mod common;
+use common::max_abs_diff;
+
 fn data(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("tests/data")
@@ -19,19 +22,6 @@ fn io(name: &str) -> Tensor {
     t.get(name)
         .unwrap_or_else(|| panic!("{name} not in parity_io"))
         .clone()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 #[test]
