@@ -60,6 +60,11 @@ pub struct AdaptArgs {
     /// Where to train: `cpu` or `cuda[:N]` (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Camera model of `--data`'s frames (TOML, as `blimp dataset --camera`: hfov_deg, k1,
+    /// offset_body_m, tilt_deg), for the synthetic views when its `dataset.toml` does not give
+    /// the field of view (`blimp record` does not know the lens); without either, no views.
+    #[arg(long, value_name = "FILE")]
+    pub camera: Option<PathBuf>,
 }
 
 /// The starting point when `--init` is not given: the room-agnostic model if it ships, else
@@ -195,6 +200,9 @@ pub struct Plan {
     pub epochs: usize,
     /// Initial learning rate (cosine annealing to a hundredth).
     pub lr: f64,
+    /// Adam (every layer trained) rather than SGD with momentum (the fully connected layers
+    /// of a small dataset).
+    pub adam: bool,
     /// Layers trained (empty: all).
     pub train_only: Vec<String>,
     /// Measured training throughput, images/s.
@@ -236,7 +244,8 @@ pub fn plan(
     let head_only = n_train < HEAD_ONLY_BELOW;
     Ok(Plan {
         epochs,
-        lr: if head_only { 0.005 } else { 0.002 },
+        lr: if head_only { 0.005 } else { 5e-4 },
+        adam: !head_only,
         train_only: if head_only { fc } else { Vec::new() },
         images_per_s: ips,
         eval_s,
@@ -284,6 +293,8 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     let mut tests: Vec<(String, SplitSamples)> = Vec::new();
     let mut rooms = Vec::new();
     let mut sources = Vec::new();
+    // The camera of each source, for the synthetic views.
+    let mut cameras: Vec<Option<vision::ViewCamera>> = Vec::new();
     if let Some(room) = &args.room {
         anyhow::ensure!(
             args.renders >= MIN_TRAIN_IMAGES,
@@ -301,6 +312,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         eprintln!("rendered in {:.0} s", t0.elapsed().as_secs_f64());
         let (tr, test) = load_checked(&dir)?;
         rooms.push(tr.room().to_string());
+        cameras.push(tr.camera());
         sources.push(format!("{} renders of {}", tr.len(), room.display()));
         train.extend(tr.into_samples());
         // Renders only: the renders' own unseen sessions validate.
@@ -311,6 +323,10 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     if let Some(data) = &args.data {
         let (tr, test) = load_checked(data)?;
         rooms.push(tr.room().to_string());
+        cameras.push(match &args.camera {
+            Some(file) => Some(camera_file(file)?),
+            None => tr.camera(),
+        });
         sources.push(format!("{} images of {}", tr.len(), data.display()));
         let (t, v) = hold_out(tr.into_samples());
         train.extend(t);
@@ -320,6 +336,19 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         }
     }
     anyhow::ensure!(!val.is_empty(), "no validation images could be held out");
+    let views = views_for(&cameras);
+    match &views {
+        Some(v) => eprintln!(
+            "synthetic views: {:.0}% of the images turned by up to {} deg (rolled and pitched by up to {} deg), the {} deg camera",
+            100.0 * v.probability,
+            v.max_yaw_deg,
+            v.max_roll_deg,
+            v.camera.hfov_deg
+        ),
+        None => eprintln!(
+            "no synthetic views: the dataset does not give its camera's field of view (pass --camera FILE)"
+        ),
+    }
 
     let remaining = deadline.saturating_duration_since(Instant::now());
     // The final evaluations: a forward pass over the validation and test sets.
@@ -327,11 +356,12 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     // The starting point's weights are read again by training (`init`): this copy is the probe.
     let plan = plan(&start, train.len(), val.len(), n_eval, remaining)?;
     eprintln!(
-        "plan: {} epochs of {} images ({} validation, a held-out session), {:.0} images/s measured, cosine lr from {} , training {}, colour jitter and 3% glitches",
+        "plan: {} epochs of {} images ({} validation, a held-out session), {:.0} images/s measured, {} cosine from lr {}, training {}, colour jitter and 3% glitches",
         plan.epochs,
         train.len(),
         val.len(),
         plan.images_per_s,
+        if plan.adam { "Adam" } else { "SGD" },
         plan.lr,
         if plan.train_only.is_empty() {
             "every layer".to_string()
@@ -355,9 +385,16 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         room: rooms.join(" + "),
         schedule: vision::LrSchedule::Cosine,
         train_only: plan.train_only.clone(),
+        view_augment: views,
         ..TrainConfig::default()
     };
     config.sgd.lr = plan.lr;
+    if plan.adam {
+        config.adam = Some(vision::AdamParams {
+            lr: plan.lr,
+            ..vision::AdamParams::default()
+        });
+    }
     if let Some(parent) = args.out.parent() {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("creating {}", parent.display()))?;
@@ -389,12 +426,13 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     table.push("| the paper (Table I) | 14,000 | 4.47 | 4.56 | 7.32 (6.49) | 1.53 (3.72) |".into());
     let best = &report.epochs[report.best_epoch.min(report.epochs.len() - 1)];
     let summary = format!(
-        "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), lr {} cosine, {}, {:.0} images/s\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
+        "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), {} lr {} cosine, {}, {:.0} images/s\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
         init.display(),
         sources.join(" + "),
         plan.epochs,
         report.epochs.len(),
         best.epoch + 1,
+        if plan.adam { "Adam" } else { "SGD" },
         plan.lr,
         if plan.train_only.is_empty() {
             "every layer trained".to_string()
@@ -412,6 +450,35 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     std::fs::write(&md, &summary).with_context(|| format!("writing {}", md.display()))?;
     println!("{summary}report: {}", md.display());
     Ok(())
+}
+
+/// A camera model file (`blimp dataset --camera`'s TOML) as the synthetic views' camera.
+fn camera_file(path: &Path) -> anyhow::Result<vision::ViewCamera> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let c: sim::render::CameraModel =
+        toml::from_str(&text).with_context(|| format!("camera file {}", path.display()))?;
+    c.validate()
+        .with_context(|| format!("camera file {}", path.display()))?;
+    Ok(vision::ViewCamera {
+        hfov_deg: c.hfov_deg,
+        k1: c.k1,
+        tilt_deg: c.tilt_deg,
+        offset_body_m: c.offset_body_m,
+    })
+}
+
+/// The synthetic views `blimp adapt` trains with: the default turns with the sources' camera,
+/// when every source gives one and they agree; else none (a turn needs the lens).
+pub fn views_for(cameras: &[Option<vision::ViewCamera>]) -> Option<vision::ViewAugment> {
+    let first = (*cameras.first()?)?;
+    cameras
+        .iter()
+        .all(|c| *c == Some(first))
+        .then_some(vision::ViewAugment {
+            camera: first,
+            ..vision::ViewAugment::default()
+        })
 }
 
 /// The `blimp dataset` arguments that render `--room` at the model's input size: ten
@@ -540,5 +607,33 @@ mod tests {
                 .expect("one heading")
                 .contains("heading")
         );
+    }
+
+    #[test]
+    fn views_need_one_known_camera_for_every_source() {
+        let lens = |hfov_deg: f64| {
+            Some(vision::ViewCamera {
+                hfov_deg,
+                ..vision::ViewCamera::default()
+            })
+        };
+        let v = views_for(&[lens(90.0), lens(90.0)]).expect("one camera");
+        assert_eq!(v.camera.hfov_deg, 90.0);
+        assert_eq!(v.max_yaw_deg, vision::ViewAugment::default().max_yaw_deg);
+        assert_eq!(views_for(&[lens(90.0), lens(100.0)]), None, "two lenses");
+        assert_eq!(views_for(&[lens(90.0), None]), None, "an unknown lens");
+        assert_eq!(views_for(&[]), None);
+    }
+
+    #[test]
+    fn a_camera_file_gives_the_views_their_lens() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let file = dir.path().join("camera.toml");
+        std::fs::write(&file, "hfov_deg = 84.0\nk1 = 0.1\ntilt_deg = 5.0\n").expect("write");
+        let c = camera_file(&file).expect("a good file");
+        assert_eq!((c.hfov_deg, c.k1, c.tilt_deg), (84.0, 0.1, 5.0));
+        std::fs::write(&file, "hfov_deg = 200.0\n").expect("write");
+        let e = format!("{:#}", camera_file(&file).expect_err("out of range"));
+        assert!(e.contains("hfov_deg") && e.contains("camera.toml"), "{e}");
     }
 }

@@ -11,6 +11,7 @@ use vision::{Architecture, CompactConfig, LabelledImage, Pose2, Samples, TrainCo
 pub struct SplitSamples {
     samples: Vec<LabelledImage>,
     room: String,
+    camera: Option<vision::ViewCamera>,
 }
 
 impl SplitSamples {
@@ -44,6 +45,7 @@ impl SplitSamples {
         Ok(Self {
             samples,
             room: room_description(&ds.info),
+            camera: view_camera(&ds.info.camera),
         })
     }
 
@@ -61,6 +63,38 @@ impl SplitSamples {
     pub fn room(&self) -> &str {
         &self.room
     }
+
+    /// The camera the frames were taken with, if the dataset says (its field of view at least).
+    pub fn camera(&self) -> Option<vision::ViewCamera> {
+        self.camera
+    }
+}
+
+/// The camera of a `dataset.toml` `[camera]` table (the renderer's camera model's fields):
+/// `None` without `hfov_deg`; the other fields default to the renderer's.
+pub fn view_camera(table: &toml::Table) -> Option<vision::ViewCamera> {
+    let num = |k: &str| {
+        table
+            .get(k)
+            .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
+    };
+    let d = vision::ViewCamera::default();
+    let offset = table
+        .get("offset_body_m")
+        .and_then(|v| v.as_array())
+        .and_then(|a| {
+            let v: Vec<f64> = a
+                .iter()
+                .filter_map(|x| x.as_float().or_else(|| x.as_integer().map(|i| i as f64)))
+                .collect();
+            <[f64; 3]>::try_from(v).ok()
+        });
+    Some(vision::ViewCamera {
+        hfov_deg: num("hfov_deg")?,
+        k1: num("k1").unwrap_or(d.k1),
+        tilt_deg: num("tilt_deg").unwrap_or(d.tilt_deg),
+        offset_body_m: offset.unwrap_or(d.offset_body_m),
+    })
 }
 
 /// `name (source)` from `dataset.toml`'s room table, e.g. `default office (rendered)`.
@@ -104,6 +138,9 @@ pub struct TrainArgs {
     /// Initial learning rate.
     #[arg(long, default_value_t = 0.01)]
     pub lr: f64,
+    /// Optimiser: `sgd` (momentum 0.9, the paper's) or `adam` (PyTorch's defaults).
+    #[arg(long, value_enum, default_value = "sgd")]
+    pub optimiser: OptimiserArg,
     /// Learning-rate factor applied every epoch.
     #[arg(long, default_value_t = 0.9)]
     pub gamma: f64,
@@ -143,6 +180,11 @@ pub struct TrainArgs {
     /// label stays the true pose, so the network learns to see through them.
     #[arg(long, default_value_t = 0.0)]
     pub glitches: f64,
+    /// Synthetic views: turn three training images in four by up to 10 deg about the vertical
+    /// (and roll and pitch them by up to 3 deg), the heading label turned with them; needs the
+    /// camera's field of view in the dataset's `dataset.toml` (rendered datasets have it).
+    #[arg(long)]
+    pub views: bool,
     /// Continue from the checkpoint an earlier run wrote next to `--out`.
     #[arg(long)]
     pub resume: bool,
@@ -173,6 +215,15 @@ pub struct TrainArgs {
     /// for `blimp adapt` to train on the new room. No validation: the model is the last epoch.
     #[arg(long, conflicts_with = "resume")]
     pub per_session_heads: bool,
+}
+
+/// `--optimiser`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum OptimiserArg {
+    /// SGD with momentum 0.9.
+    Sgd,
+    /// Adam (betas 0.9, 0.999; eps 1e-8).
+    Adam,
 }
 
 /// `--schedule`.
@@ -260,9 +311,26 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         },
         train_only: args.train_only.clone(),
         per_session_heads: args.per_session_heads,
+        view_augment: match (args.views, train.camera()) {
+            (false, _) => None,
+            (true, Some(camera)) => Some(vision::ViewAugment {
+                camera,
+                ..vision::ViewAugment::default()
+            }),
+            (true, None) => anyhow::bail!(
+                "--views: {} does not give its camera's field of view (dataset.toml [camera] hfov_deg)",
+                args.data.display()
+            ),
+        },
         ..TrainConfig::default()
     };
     config.sgd.lr = args.lr;
+    if args.optimiser == OptimiserArg::Adam {
+        config.adam = Some(vision::AdamParams {
+            lr: args.lr,
+            ..vision::AdamParams::default()
+        });
+    }
     if let Some(parent) = args.out.parent() {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("creating {}", parent.display()))?;
@@ -419,5 +487,19 @@ mod tests {
         assert_eq!(count(1.0), 400, "every frame glitched (no frozen frames)");
         let some = count(0.25);
         assert!((60..140).contains(&some), "{some} of 400 at rate 0.25");
+    }
+
+    #[test]
+    fn a_datasets_camera_table_gives_the_views_their_lens() {
+        let table: toml::Table = toml::from_str(
+            "hfov_deg = 100.0\nk1 = 0.0\ntilt_deg = 4\noffset_body_m = [0.1, 0, -0.05]\nwidth_px = 128",
+        )
+        .expect("toml");
+        let c = super::view_camera(&table).expect("a lens");
+        assert_eq!((c.hfov_deg, c.k1, c.tilt_deg), (100.0, 0.0, 4.0));
+        assert_eq!(c.offset_body_m, [0.1, 0.0, -0.05]);
+        // A recording's table names its source, not its lens: no views.
+        let recorded: toml::Table = toml::from_str("source = \"v4l2:/dev/video0\"").expect("toml");
+        assert_eq!(super::view_camera(&recorded), None);
     }
 }

@@ -42,6 +42,7 @@ mod optim;
 mod plot;
 mod results;
 mod train;
+mod views;
 
 pub use ablation::{AblationConfig, AblationMap, ablate, write_ablation};
 pub use bench::{InferenceTiming, TrainStepTiming, bench_inference, bench_train_step};
@@ -54,7 +55,8 @@ pub use models::{
     Provenance, Vgg16, Vgg16Config, VggHead, adaptive_avg_pool2d, images_to_tensor,
     outputs_to_poses,
 };
-pub use optim::{SgdMomentum, SgdParams, StepLr};
+pub use optim::{Adam, AdamParams, SgdMomentum, SgdParams, StepLr};
 pub use train::{
     EpochStats, LrSchedule, TrainConfig, TrainHooks, TrainReport, checkpoint_path, l1_loss, train,
 };
+pub use views::{ViewAugment, ViewCamera};

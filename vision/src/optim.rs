@@ -1,4 +1,5 @@
-//! SGD with momentum (PyTorch's `torch.optim.SGD` semantics) and a step learning-rate schedule.
+//! SGD with momentum (PyTorch's `torch.optim.SGD` semantics), Adam (`torch.optim.AdamW`'s) and
+//! a step learning-rate schedule.
 //!
 //! Candle's own `SGD` has no momentum. This one follows PyTorch exactly:
 //!
@@ -144,6 +145,186 @@ impl SgdMomentum {
         }
         // A copy: the steps update the buffer in place, and `t` is the caller's.
         self.bufs[i] = Some(t.to_device(self.vars[i].1.device())?.copy()?);
+        Ok(())
+    }
+}
+
+/// Hyper-parameters of [`Adam`]; defaults are PyTorch's (`betas = (0.9, 0.999)`,
+/// `eps = 1e-8`), without weight decay.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdamParams {
+    /// Learning rate.
+    pub lr: f64,
+    /// Decay of the mean of the gradients, in [0, 1).
+    pub beta1: f64,
+    /// Decay of the mean of their squares, in [0, 1).
+    pub beta2: f64,
+    /// Added to the root of the second moment, > 0.
+    pub eps: f64,
+    /// Decoupled weight decay (AdamW): `p -= lr * weight_decay * p` each step.
+    pub weight_decay: f64,
+}
+
+impl Default for AdamParams {
+    fn default() -> Self {
+        Self {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.0,
+        }
+    }
+}
+
+/// Adam over named variables, as PyTorch's `AdamW` (Adam itself with `weight_decay = 0`):
+///
+/// ```text
+/// t = t + 1
+/// p = p - lr * weight_decay * p
+/// m = beta1 * m + (1 - beta1) * g
+/// v = beta2 * v + (1 - beta2) * g^2
+/// p = p - lr * (m / (1 - beta1^t)) / (sqrt(v / (1 - beta2^t)) + eps)
+/// ```
+pub struct Adam {
+    vars: Vec<(String, Var)>,
+    /// First and second moments, per variable, once it has had a gradient.
+    moments: Vec<Option<(Tensor, Tensor)>>,
+    /// Steps taken per variable (PyTorch counts them per parameter).
+    steps: Vec<u64>,
+    params: AdamParams,
+}
+
+impl Adam {
+    /// Optimises `vars` (names are used to save and restore the moments).
+    pub fn new(vars: Vec<(String, Var)>, params: AdamParams) -> Result<Self> {
+        let p = params;
+        if !(p.lr >= 0.0
+            && (0.0..1.0).contains(&p.beta1)
+            && (0.0..1.0).contains(&p.beta2)
+            && p.eps > 0.0
+            && p.weight_decay >= 0.0)
+        {
+            return Err(VisionError::Config(format!(
+                "invalid Adam parameters {params:?}"
+            )));
+        }
+        let n = vars.len();
+        Ok(Self {
+            vars,
+            moments: vec![None; n],
+            steps: vec![0; n],
+            params,
+        })
+    }
+
+    /// Sets the learning rate (for schedules).
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.params.lr = lr;
+    }
+
+    /// One update from the gradients in `grads`; variables without a gradient are skipped.
+    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        let p = self.params;
+        for (((_, var), moments), t) in self
+            .vars
+            .iter()
+            .zip(self.moments.iter_mut())
+            .zip(self.steps.iter_mut())
+        {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            *t += 1;
+            let (m, v) = match moments.take() {
+                None => (g.zeros_like()?, g.zeros_like()?),
+                Some(mv) => mv,
+            };
+            let m = ((m * p.beta1)? + (g * (1.0 - p.beta1))?)?;
+            let v = ((v * p.beta2)? + (g.sqr()? * (1.0 - p.beta2))?)?;
+            let c1 = 1.0 - p.beta1.powf(*t as f64);
+            let c2 = 1.0 - p.beta2.powf(*t as f64);
+            let update = ((&m * (1.0 / c1))? / ((&v * (1.0 / c2))?.sqrt()? + p.eps)?)?;
+            let mut x = var.as_tensor().clone();
+            if p.weight_decay != 0.0 {
+                x = (&x * (1.0 - p.lr * p.weight_decay))?;
+            }
+            var.set(&(x - (update * p.lr)?)?)?;
+            *moments = Some((m, v));
+        }
+        Ok(())
+    }
+
+    /// `loss.backward()` then [`step`](Self::step).
+    pub fn backward_step(&mut self, loss: &Tensor) -> Result<()> {
+        let grads = loss.backward()?;
+        self.step(&grads)
+    }
+
+    /// The state for a checkpoint: `m.NAME`, `v.NAME` and `step.NAME` (a one-element f64
+    /// tensor) for every variable that has had a gradient.
+    pub fn buffers(&self) -> Result<Vec<(String, Tensor)>> {
+        let mut out = Vec::new();
+        for (((n, var), mv), &t) in self.vars.iter().zip(&self.moments).zip(&self.steps) {
+            if let Some((m, v)) = mv {
+                out.push((format!("m.{n}"), m.clone()));
+                out.push((format!("v.{n}"), v.clone()));
+                out.push((format!("step.{n}"), Tensor::new(&[t as f64], var.device())?));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Restores one tensor saved by [`buffers`](Self::buffers) (`m.NAME`, `v.NAME`,
+    /// `step.NAME`); a variable's state counts once all three are in.
+    pub fn set_buffer(&mut self, name: &str, t: Tensor) -> Result<()> {
+        let (kind, var_name) = name.split_once('.').ok_or_else(|| {
+            VisionError::Config(format!("Adam state `{name}` is not m.*, v.* or step.*"))
+        })?;
+        let Some(i) = self.vars.iter().position(|(n, _)| n == var_name) else {
+            return Err(VisionError::Config(format!(
+                "Adam state for unknown variable `{var_name}`"
+            )));
+        };
+        let var = &self.vars[i].1;
+        let shape_ok = |t: &Tensor| t.dims() == var.dims();
+        match kind {
+            "step" => {
+                let v = t
+                    .flatten_all()?
+                    .to_dtype(candle_core::DType::F64)?
+                    .to_vec1::<f64>()?;
+                match v.as_slice() {
+                    [s] if *s >= 0.0 && s.fract() == 0.0 => self.steps[i] = *s as u64,
+                    _ => {
+                        return Err(VisionError::Config(format!(
+                            "Adam state `{name}` is not a step count"
+                        )));
+                    }
+                }
+            }
+            "m" | "v" if shape_ok(&t) => {
+                let t = t.to_device(var.device())?.copy()?;
+                let (m, v) = match self.moments[i].take() {
+                    Some(mv) => mv,
+                    None => (var.as_tensor().zeros_like()?, var.as_tensor().zeros_like()?),
+                };
+                self.moments[i] = Some(if kind == "m" { (t, v) } else { (m, t) });
+            }
+            "m" | "v" => {
+                return Err(VisionError::Config(format!(
+                    "Adam state `{name}` has shape {:?}, the variable {:?}",
+                    t.dims(),
+                    var.dims()
+                )));
+            }
+            _ => {
+                return Err(VisionError::Config(format!(
+                    "Adam state `{name}` is not m.*, v.* or step.*"
+                )));
+            }
+        }
         Ok(())
     }
 }

@@ -20,8 +20,9 @@ use crate::error::{Result, VisionError};
 use crate::eval::{predict_all, summarise_errors};
 use crate::modelfile::{self, OPTIM_PREFIX};
 use crate::models::{Architecture, LocNet, ModelSpec, Normalisation, Provenance, images_to_tensor};
-use crate::optim::{SgdMomentum, SgdParams, StepLr};
+use crate::optim::{Adam, AdamParams, SgdMomentum, SgdParams, StepLr};
 use crate::plot;
+use crate::views::ViewAugment;
 
 /// Training settings. Defaults are the paper's recipe where it gives one; the learning rate and
 /// `lr_gamma` (which the paper does not state) are chosen for training `compact` from scratch.
@@ -38,6 +39,9 @@ pub struct TrainConfig {
     pub batch_size: usize,
     /// SGD settings (default lr 0.01, momentum 0.9, no weight decay, no Nesterov).
     pub sgd: SgdParams,
+    /// Adam instead of SGD (default: SGD, the paper's): its `lr` is the schedule's initial
+    /// rate and `sgd` is unused. Per-session heads always use SGD.
+    pub adam: Option<AdamParams>,
     /// Learning-rate multiplier per step (default 0.9).
     pub lr_gamma: f64,
     /// Epochs between learning-rate steps (default 1: every epoch, as in the paper).
@@ -49,6 +53,9 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Colour jitter on training images (default off).
     pub colour_jitter: Option<ColourJitter>,
+    /// Synthetic views of training images: the camera turned about its centre, the label
+    /// moved to match (default off; applied before colour jitter).
+    pub view_augment: Option<ViewAugment>,
     /// Continue from this checkpoint (written by an earlier run with the same settings).
     pub resume: Option<PathBuf>,
     /// Start from the weights of this model file or checkpoint instead of a fresh
@@ -97,11 +104,13 @@ impl Default for TrainConfig {
             epochs: 25,
             batch_size: 16,
             sgd: SgdParams::default(),
+            adam: None,
             lr_gamma: 0.9,
             lr_step_epochs: 1,
             lr_start_epoch: 0,
             seed: 0,
             colour_jitter: None,
+            view_augment: None,
             resume: None,
             init: None,
             dataset: String::new(),
@@ -164,6 +173,74 @@ pub struct TrainReport {
     pub curve_png: PathBuf,
     /// Epoch figures as JSON.
     pub history_json: PathBuf,
+}
+
+/// The network's optimiser: SGD with momentum (the paper's) or Adam.
+enum Optimiser {
+    Sgd(SgdMomentum),
+    Adam(Adam),
+}
+
+impl Optimiser {
+    fn new(vars: Vec<(String, candle_core::Var)>, config: &TrainConfig) -> Result<Self> {
+        Ok(match config.adam {
+            None => Self::Sgd(SgdMomentum::new(vars, config.sgd)?),
+            Some(a) => Self::Adam(Adam::new(vars, a)?),
+        })
+    }
+
+    fn set_learning_rate(&mut self, lr: f64) {
+        match self {
+            Self::Sgd(o) => o.set_learning_rate(lr),
+            Self::Adam(o) => o.set_learning_rate(lr),
+        }
+    }
+
+    fn step(&mut self, grads: &candle_core::backprop::GradStore) -> Result<()> {
+        match self {
+            Self::Sgd(o) => o.step(grads),
+            Self::Adam(o) => o.step(grads),
+        }
+    }
+
+    fn backward_step(&mut self, loss: &Tensor) -> Result<()> {
+        match self {
+            Self::Sgd(o) => o.backward_step(loss),
+            Self::Adam(o) => o.backward_step(loss),
+        }
+    }
+
+    /// The state for a checkpoint, named below [`OPTIM_PREFIX`]: `momentum.VAR` for SGD,
+    /// `adam.m.VAR`, `adam.v.VAR` and `adam.step.VAR` for Adam.
+    fn buffers(&self) -> Result<Vec<(String, Tensor)>> {
+        Ok(match self {
+            Self::Sgd(o) => o
+                .buffers()
+                .into_iter()
+                .map(|(n, t)| (format!("momentum.{n}"), t))
+                .collect(),
+            Self::Adam(o) => o
+                .buffers()?
+                .into_iter()
+                .map(|(n, t)| (format!("adam.{n}"), t))
+                .collect(),
+        })
+    }
+
+    /// Restores one tensor of [`buffers`](Self::buffers); a checkpoint of the other
+    /// optimiser is refused.
+    fn set_buffer(&mut self, name: &str, t: Tensor) -> Result<()> {
+        match (self, name.split_once('.')) {
+            (Self::Sgd(o), Some(("momentum", var))) => o.set_buffer(var, t),
+            (Self::Adam(o), Some(("adam", state))) => o.set_buffer(state, t),
+            (Self::Sgd(_), _) => Err(VisionError::Config(format!(
+                "the checkpoint holds optimiser state `{name}`, not SGD's momentum (resume with the optimiser it was trained with)"
+            ))),
+            (Self::Adam(_), _) => Err(VisionError::Config(format!(
+                "the checkpoint holds optimiser state `{name}`, not Adam's (resume with the optimiser it was trained with)"
+            ))),
+        }
+    }
 }
 
 /// An empty sample set (the validation set of a per-session-heads run).
@@ -298,6 +375,9 @@ pub fn train(
             "batch_size and epochs must be at least 1".into(),
         ));
     }
+    if let Some(v) = &config.view_augment {
+        v.validate().map_err(VisionError::Config)?;
+    }
     if config.resume.is_some() && config.init.is_some() {
         return Err(VisionError::Config(
             "resume continues a checkpoint and init starts from a model's weights: give one".into(),
@@ -317,8 +397,9 @@ pub fn train(
             training: settings,
         },
     };
+    let lr0 = config.adam.map_or(config.sgd.lr, |a| a.lr);
     let sched = StepLr {
-        lr0: config.sgd.lr,
+        lr0,
         gamma: config.lr_gamma,
         step_size: config.lr_step_epochs,
         start_epoch: config.lr_start_epoch,
@@ -332,7 +413,7 @@ pub fn train(
                 None => LocNet::new(spec, &device, config.seed)?,
                 Some(path) => init_from(path, spec, &device)?,
             };
-            let opt = SgdMomentum::new(trainable(&net, &config.train_only)?, config.sgd)?;
+            let opt = Optimiser::new(trainable(&net, &config.train_only)?, &config)?;
             (net, opt, Vec::new(), None)
         }
     };
@@ -358,8 +439,8 @@ pub fn train(
             LrSchedule::Step => sched.lr(epoch),
             LrSchedule::Cosine => {
                 let t = epoch as f64 / (total.max(2) - 1) as f64;
-                let min = config.sgd.lr / 100.0;
-                min + 0.5 * (config.sgd.lr - min) * (1.0 + (std::f64::consts::PI * t).cos())
+                let min = lr0 / 100.0;
+                min + 0.5 * (lr0 - min) * (1.0 + (std::f64::consts::PI * t).cos())
             }
         };
         opt.set_learning_rate(lr);
@@ -572,9 +653,13 @@ fn load_batch(
         .par_iter()
         .map(|&i| {
             let s = samples.get(i)?;
-            let mut img = s.image;
-            if config.colour_jitter.is_some() || augment.is_some() {
+            let (mut img, mut pose) = (s.image, s.pose);
+            if config.colour_jitter.is_some() || augment.is_some() || config.view_augment.is_some()
+            {
                 let mut rng = ChaCha8Rng::seed_from_u64(mix(config.seed, epoch as u64, i as u64));
+                if let Some(v) = &config.view_augment {
+                    v.apply(&mut img, &mut pose, &mut rng);
+                }
                 if let Some(j) = &config.colour_jitter {
                     j.apply(&mut img, &mut rng);
                 }
@@ -582,7 +667,7 @@ fn load_batch(
                     f(&mut img, &mut rng);
                 }
             }
-            Ok((img, s.pose.to_target()))
+            Ok((img, pose.to_target()))
         })
         .collect::<Result<_>>()?;
     let targets = loaded.iter().flat_map(|(_, t)| *t).collect();
@@ -591,7 +676,7 @@ fn load_batch(
 
 fn save_checkpoint(
     net: &LocNet,
-    opt: &SgdMomentum,
+    opt: &Optimiser,
     history: &[EpochStats],
     best: Option<(usize, f32)>,
     path: &Path,
@@ -603,9 +688,9 @@ fn save_checkpoint(
     );
     meta.insert("checkpoint.best".to_string(), serde_json::to_string(&best)?);
     let bufs = opt
-        .buffers()
+        .buffers()?
         .into_iter()
-        .map(|(n, t)| (format!("{OPTIM_PREFIX}momentum.{n}"), t))
+        .map(|(n, t)| (format!("{OPTIM_PREFIX}{n}"), t))
         .collect();
     modelfile::save_with(net, path, meta, bufs)
 }
@@ -642,7 +727,7 @@ fn init_from(path: &Path, spec: ModelSpec, device: &Device) -> Result<LocNet> {
     Ok(net)
 }
 
-type Resumed = (LocNet, SgdMomentum, Vec<EpochStats>, Option<(usize, f32)>);
+type Resumed = (LocNet, Optimiser, Vec<EpochStats>, Option<(usize, f32)>);
 
 fn resume(path: &Path, spec: ModelSpec, config: &TrainConfig, device: &Device) -> Result<Resumed> {
     let raw = modelfile::read(path)?;
@@ -662,11 +747,10 @@ fn resume(path: &Path, spec: ModelSpec, config: &TrainConfig, device: &Device) -
     };
     let mut net = modelfile::from_tensors(path, raw.spec, &raw.tensors, device, false)?;
     net.set_provenance(spec.provenance);
-    let mut opt = SgdMomentum::new(trainable(&net, &config.train_only)?, config.sgd)?;
-    let prefix = format!("{OPTIM_PREFIX}momentum.");
+    let mut opt = Optimiser::new(trainable(&net, &config.train_only)?, config)?;
     for (name, t) in &raw.tensors {
-        if let Some(var) = name.strip_prefix(&prefix) {
-            opt.set_buffer(var, t.clone())?;
+        if let Some(state) = name.strip_prefix(OPTIM_PREFIX) {
+            opt.set_buffer(state, t.clone())?;
         }
     }
     Ok((net, opt, history, best))

@@ -23,7 +23,7 @@
 #![allow(clippy::unwrap_used)] // tests: a panic is the failure report
 
 use candle_core::{Device, Tensor, Var};
-use vision::{SgdMomentum, SgdParams, StepLr};
+use vision::{Adam, AdamParams, SgdMomentum, SgdParams, StepLr};
 
 fn run(params: SgdParams) -> Vec<f32> {
     let dev = Device::Cpu;
@@ -225,4 +225,95 @@ fn the_update_is_the_candle_expression_bit_for_bit() {
             assert_eq!(ours.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
         }
     }
+}
+
+/// The same problem under Adam; torch 2.15.0, the script above with
+/// `torch.optim.Adam(lr=0.1)` -> [0.7012228, -1.7005538, 3.30033] and
+/// `torch.optim.AdamW(lr=0.1, betas=(0.8, 0.99), eps=1e-3, weight_decay=0.5)` ->
+/// [0.5760732, -1.4318538, 2.8563912].
+fn run_adam(params: AdamParams, split_after: Option<usize>) -> Vec<f32> {
+    let dev = Device::Cpu;
+    let w = Var::new(&[1.0f32, -2.0, 3.0], &dev).unwrap();
+    let a = Tensor::new(&[0.5f32, 1.5, -0.25], &dev).unwrap();
+    let b = Tensor::new(&[0.1f32, -0.3, 0.2], &dev).unwrap();
+    let mut opt = Adam::new(vec![("w".into(), w.clone())], params).unwrap();
+    for i in 0..3 {
+        if split_after == Some(i) {
+            // A checkpoint and a resume: a fresh optimiser given the saved state.
+            let saved = opt.buffers().unwrap();
+            assert_eq!(saved.len(), 3, "m, v and the step count");
+            opt = Adam::new(vec![("w".into(), w.clone())], params).unwrap();
+            for (name, t) in saved {
+                opt.set_buffer(&name, t).unwrap();
+            }
+        }
+        let loss = ((w.sqr().unwrap() * &a).unwrap() * 0.5)
+            .unwrap()
+            .add(&(w.as_tensor() * &b).unwrap())
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        opt.backward_step(&loss).unwrap();
+    }
+    w.to_vec1::<f32>().unwrap()
+}
+
+#[test]
+fn adam_matches_torch() {
+    let adam = AdamParams {
+        lr: 0.1,
+        ..AdamParams::default()
+    };
+    assert_close(&run_adam(adam, None), &[0.7012228, -1.7005538, 3.30033]);
+    let adamw = AdamParams {
+        lr: 0.1,
+        beta1: 0.8,
+        beta2: 0.99,
+        eps: 1e-3,
+        weight_decay: 0.5,
+    };
+    assert_close(&run_adam(adamw, None), &[0.5760732, -1.4318538, 2.8563912]);
+    // Saved after two steps and restored, the third step is the same.
+    assert_close(
+        &run_adam(adamw, Some(2)),
+        &[0.5760732, -1.4318538, 2.8563912],
+    );
+}
+
+#[test]
+fn adam_refuses_bad_parameters_and_foreign_state() {
+    let dev = Device::Cpu;
+    let w = Var::new(&[1.0f32, 2.0], &dev).unwrap();
+    for bad in [
+        AdamParams {
+            beta1: 1.0,
+            ..AdamParams::default()
+        },
+        AdamParams {
+            eps: 0.0,
+            ..AdamParams::default()
+        },
+        AdamParams {
+            lr: -1.0,
+            ..AdamParams::default()
+        },
+    ] {
+        assert!(
+            Adam::new(vec![("w".into(), w.clone())], bad).is_err(),
+            "{bad:?}"
+        );
+    }
+    let mut opt = Adam::new(vec![("w".into(), w.clone())], AdamParams::default()).unwrap();
+    let wrong_shape = Tensor::new(&[1.0f32, 2.0, 3.0], &dev).unwrap();
+    assert!(
+        opt.set_buffer("m.w", wrong_shape)
+            .unwrap_err()
+            .to_string()
+            .contains("shape")
+    );
+    let two = Tensor::new(&[1.0f32, 2.0], &dev).unwrap();
+    assert!(opt.set_buffer("m.other", two.clone()).is_err());
+    assert!(opt.set_buffer("momentum", two).is_err());
+    let half_step = Tensor::new(&[1.5f64], &dev).unwrap();
+    assert!(opt.set_buffer("step.w", half_step).is_err());
 }

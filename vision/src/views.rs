@@ -1,0 +1,252 @@
+//! Synthetic views: a labelled image turned into the image the same camera would have taken
+//! after rotating about its own centre, with the label moved to match.
+//!
+//! A rotation of a camera about its centre changes no parallax, so the new image is an exact
+//! warp of the old one (a homography for a pinhole; with radial distortion, the warp through the
+//! distortion model) except for a strip at the border that the old image never saw, which is
+//! filled with the nearest edge pixel. Turning about the vertical by `d` adds `d` to the
+//! heading; rolling about the optical axis or pitching about the camera's x axis leaves the
+//! position and the heading as they are (to first order in the body's roll and pitch, which the
+//! label does not carry). One recorded frame then teaches every heading within a few degrees
+//! of its own, which a dataset of 10,000 frames along a few walks otherwise sees once.
+//!
+//! The camera model is the renderer's (`sim::render::CameraModel`): pixel `i` covers
+//! `[i, i+1)`, normalised coordinates `d = ((u - w/2) / f, (v - h/2) / f)` with
+//! `f = (w/2) / tan(hfov/2)`, ray `(d (1 + k1 |d|^2), 1)` in the camera frame (x right, y down,
+//! z forward), mounted `tilt_deg` up from the body's forward axis at `offset_body_m`.
+
+use image::RgbImage;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::models::Pose2;
+
+/// The camera that took a dataset's frames (the `[camera]` table of its `dataset.toml`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ViewCamera {
+    /// Horizontal field of view before distortion, degrees, in (1, 170).
+    pub hfov_deg: f64,
+    /// Radial distortion coefficient (0: a pinhole), at least 0.
+    pub k1: f64,
+    /// Tilt of the optical axis above the body's forward axis, degrees, in (-80, 80).
+    pub tilt_deg: f64,
+    /// Camera position in the body frame (forward, right, down), m.
+    pub offset_body_m: [f64; 3],
+}
+
+impl Default for ViewCamera {
+    /// The renderer's default camera: 100 deg, no distortion, level, at the body origin.
+    fn default() -> Self {
+        Self {
+            hfov_deg: 100.0,
+            k1: 0.0,
+            tilt_deg: 0.0,
+            offset_body_m: [0.0; 3],
+        }
+    }
+}
+
+/// Random rotations of the camera about its centre, drawn per training sample.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ViewAugment {
+    /// Share of samples turned (0..=1); the others are left as recorded.
+    pub probability: f64,
+    /// Largest turn about the vertical, degrees (drawn uniformly in `[-max, max]`); in
+    /// [0, 45].
+    pub max_yaw_deg: f64,
+    /// Largest roll about the optical axis, degrees; in [0, 20].
+    pub max_roll_deg: f64,
+    /// Largest pitch about the camera's x axis, degrees; in [0, 20].
+    pub max_pitch_deg: f64,
+    /// The camera the frames were taken with.
+    pub camera: ViewCamera,
+}
+
+impl Default for ViewAugment {
+    /// Three samples in four turned by up to 10 deg, rolled and pitched by up to 3 deg, with the
+    /// renderer's default camera.
+    fn default() -> Self {
+        Self {
+            probability: 0.75,
+            max_yaw_deg: 10.0,
+            max_roll_deg: 3.0,
+            max_pitch_deg: 3.0,
+            camera: ViewCamera::default(),
+        }
+    }
+}
+
+/// A 3x3 rotation, row major.
+type Mat3 = [[f64; 3]; 3];
+
+fn mul(a: &Mat3, b: &Mat3) -> Mat3 {
+    std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum()))
+}
+
+/// Right-handed rotation by `angle_rad` about the unit vector `axis`.
+fn rotation(axis: [f64; 3], angle_rad: f64) -> Mat3 {
+    let (s, c) = angle_rad.sin_cos();
+    let [x, y, z] = axis;
+    let t = 1.0 - c;
+    [
+        [c + x * x * t, x * y * t - z * s, x * z * t + y * s],
+        [y * x * t + z * s, c + y * y * t, y * z * t - x * s],
+        [z * x * t - y * s, z * y * t + x * s, c + z * z * t],
+    ]
+}
+
+impl ViewAugment {
+    /// Checks the ranges the fields' docs give.
+    pub fn validate(&self) -> Result<(), String> {
+        let c = &self.camera;
+        let checks = [
+            (
+                "probability",
+                self.probability,
+                (0.0..=1.0).contains(&self.probability),
+            ),
+            (
+                "max_yaw_deg",
+                self.max_yaw_deg,
+                (0.0..=45.0).contains(&self.max_yaw_deg),
+            ),
+            (
+                "max_roll_deg",
+                self.max_roll_deg,
+                (0.0..=20.0).contains(&self.max_roll_deg),
+            ),
+            (
+                "max_pitch_deg",
+                self.max_pitch_deg,
+                (0.0..=20.0).contains(&self.max_pitch_deg),
+            ),
+            (
+                "camera.hfov_deg",
+                c.hfov_deg,
+                c.hfov_deg > 1.0 && c.hfov_deg < 170.0,
+            ),
+            ("camera.k1", c.k1, c.k1.is_finite() && c.k1 >= 0.0),
+            ("camera.tilt_deg", c.tilt_deg, c.tilt_deg.abs() < 80.0),
+        ];
+        for (name, v, ok) in checks {
+            if !ok {
+                return Err(format!("view augmentation: {name} = {v} is out of range"));
+            }
+        }
+        if c.offset_body_m.iter().any(|v| !v.is_finite()) {
+            return Err("view augmentation: camera.offset_body_m must be finite".into());
+        }
+        Ok(())
+    }
+
+    /// Draws a rotation and applies it: `img` becomes the turned camera's image and `pose` its
+    /// label. With probability `1 - probability` nothing changes (one draw from `rng` either
+    /// way, three more when turned).
+    pub fn apply(&self, img: &mut RgbImage, pose: &mut Pose2, rng: &mut ChaCha8Rng) {
+        if rng.gen_range(0.0..1.0) >= self.probability {
+            return;
+        }
+        let mut draw = |max_deg: f64| {
+            if max_deg > 0.0 {
+                rng.gen_range(-max_deg..=max_deg).to_radians()
+            } else {
+                0.0
+            }
+        };
+        let (yaw, roll, pitch) = (
+            draw(self.max_yaw_deg),
+            draw(self.max_roll_deg),
+            draw(self.max_pitch_deg),
+        );
+        self.turn(img, pose, yaw, roll, pitch);
+    }
+
+    /// The image and label after turning by `yaw_rad` about the vertical (positive clockwise
+    /// seen from above, as the heading), then `roll_rad` about the optical axis and
+    /// `pitch_rad` about the camera's x axis (right).
+    pub fn turn(
+        &self,
+        img: &mut RgbImage,
+        pose: &mut Pose2,
+        yaw_rad: f64,
+        roll_rad: f64,
+        pitch_rad: f64,
+    ) {
+        let cam = &self.camera;
+        let (st, ct) = cam.tilt_deg.to_radians().sin_cos();
+        // The body's down axis in the camera frame (x right, y down, z forward), the camera
+        // tilted up by `tilt` about the body's right axis.
+        let down = [0.0, ct, -st];
+        // A new-camera ray r seen in the old camera's frame: q r.
+        let q = mul(
+            &mul(
+                &rotation(down, yaw_rad),
+                &rotation([0.0, 0.0, 1.0], roll_rad),
+            ),
+            &rotation([1.0, 0.0, 0.0], pitch_rad),
+        );
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        if w == 0 || h == 0 {
+            return;
+        }
+        let f = w as f64 / 2.0 / (cam.hfov_deg.to_radians() / 2.0).tan();
+        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+        let src = img.clone();
+        let raw = src.as_raw();
+        let k1 = cam.k1;
+        for (v, row) in img.chunks_exact_mut(3 * w).enumerate() {
+            let dy = (v as f64 + 0.5 - cy) / f;
+            for (u, px) in row.chunks_exact_mut(3).enumerate() {
+                let dx = (u as f64 + 0.5 - cx) / f;
+                let g = 1.0 + k1 * (dx * dx + dy * dy);
+                let r = [dx * g, dy * g, 1.0];
+                let p: [f64; 3] = std::array::from_fn(|i| (0..3).map(|k| q[i][k] * r[k]).sum());
+                let (mut sx, mut sy) = if p[2] > 1e-6 {
+                    (p[0] / p[2], p[1] / p[2])
+                } else {
+                    // Behind the old camera: the nearest edge in that direction.
+                    (p[0] * 1e6, p[1] * 1e6)
+                };
+                if k1 > 0.0 {
+                    // Undo the distortion: rho (1 + k1 rho^2) = |s|, by Newton from rho = |s|.
+                    let m = (sx * sx + sy * sy).sqrt();
+                    if m > 0.0 {
+                        let mut rho = m;
+                        for _ in 0..8 {
+                            let fv = rho * (1.0 + k1 * rho * rho) - m;
+                            rho -= fv / (1.0 + 3.0 * k1 * rho * rho);
+                        }
+                        sx *= rho / m;
+                        sy *= rho / m;
+                    }
+                }
+                // Pixel centres are at i + 0.5; sample bilinearly, clamped to the edge.
+                let fu = (sx * f + cx - 0.5).clamp(0.0, (w - 1) as f64);
+                let fv = (sy * f + cy - 0.5).clamp(0.0, (h - 1) as f64);
+                let (u0, v0) = (fu.floor() as usize, fv.floor() as usize);
+                let (u1, v1) = ((u0 + 1).min(w - 1), (v0 + 1).min(h - 1));
+                let (au, av) = (fu - u0 as f64, fv - v0 as f64);
+                for (c, out) in px.iter_mut().enumerate() {
+                    let at = |x: usize, y: usize| f64::from(raw[(y * w + x) * 3 + c]);
+                    let top = at(u0, v0) * (1.0 - au) + at(u1, v0) * au;
+                    let bottom = at(u0, v1) * (1.0 - au) + at(u1, v1) * au;
+                    *out = (top * (1.0 - av) + bottom * av).round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        // The camera stays where it was; the body origin, `offset` from it, swings round it.
+        let [of, or, _] = cam.offset_body_m;
+        let psi = f64::from(pose.yaw_rad);
+        let swing = |a: f64| (of * a.cos() - or * a.sin(), of * a.sin() + or * a.cos());
+        let (x0, y0) = swing(psi);
+        let (x1, y1) = swing(psi + yaw_rad);
+        pose.x_m += (x0 - x1) as f32;
+        pose.y_m += (y0 - y1) as f32;
+        let yaw = (psi + yaw_rad + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+            - std::f64::consts::PI;
+        pose.yaw_rad = yaw as f32;
+    }
+}
