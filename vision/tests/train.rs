@@ -424,3 +424,68 @@ fn per_session_heads_fit_rooms_whose_frames_disagree_and_keep_the_shared_head() 
     assert_eq!(head(&multi), initial, "the shared head is untouched");
     assert_ne!(weights(&multi), weights(&shared));
 }
+
+#[test]
+fn adam_with_synthetic_views_learns_and_resumes_exactly_and_refuses_an_sgd_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, val) = (synthetic(64, 1, "a"), synthetic(16, 2, "b"));
+    let adam = |epochs: usize| TrainConfig {
+        adam: Some(vision::AdamParams {
+            lr: 2e-3,
+            ..Default::default()
+        }),
+        view_augment: Some(vision::ViewAugment::default()),
+        ..config(epochs)
+    };
+    // GIVEN four uninterrupted epochs with Adam and turned views
+    let straight = dir.path().join("straight.safetensors");
+    let report = vision::train(adam(4), &train, &val, &straight, TrainHooks::default()).unwrap();
+    let (first, last) = (&report.epochs[0], &report.epochs[3]);
+    assert!(
+        last.train_loss < 0.8 * first.train_loss,
+        "loss did not fall: {first:?} -> {last:?}"
+    );
+    // WHEN the same run is split in two
+    let split = dir.path().join("split.safetensors");
+    vision::train(adam(2), &train, &val, &split, TrainHooks::default()).unwrap();
+    let resumed_cfg = TrainConfig {
+        resume: Some(vision::checkpoint_path(&split)),
+        ..adam(4)
+    };
+    let resumed = vision::train(resumed_cfg, &train, &val, &split, TrainHooks::default()).unwrap();
+    // THEN the moments and step counts were restored: the same losses and weights
+    for (a, b) in report.epochs.iter().zip(&resumed.epochs) {
+        assert_eq!(a.train_loss, b.train_loss, "epoch {}", a.epoch);
+    }
+    assert_eq!(
+        weights(&vision::checkpoint_path(&straight)),
+        weights(&vision::checkpoint_path(&split))
+    );
+    // AND an SGD checkpoint is not resumed with Adam, nor an Adam one with SGD
+    let sgd = dir.path().join("sgd.safetensors");
+    vision::train(config(1), &train, &val, &sgd, TrainHooks::default()).unwrap();
+    let err = vision::train(
+        TrainConfig {
+            resume: Some(vision::checkpoint_path(&sgd)),
+            ..adam(2)
+        },
+        &train,
+        &val,
+        &sgd,
+        TrainHooks::default(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("not Adam's"), "{err}");
+    let err = vision::train(
+        TrainConfig {
+            resume: Some(vision::checkpoint_path(&straight)),
+            ..config(5)
+        },
+        &train,
+        &val,
+        &straight,
+        TrainHooks::default(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("not SGD's momentum"), "{err}");
+}
