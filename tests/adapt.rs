@@ -89,6 +89,20 @@ fn adapting_to_a_new_room_learns_it_within_the_budget() {
         "the validation and test Table I: {stdout}"
     );
     assert!(stdout.contains("only hidden, head trained"), "{stdout}");
+    assert!(
+        stderr.contains("synthetic views: 75%"),
+        "a rendered dataset gives its lens: {stderr}"
+    );
+    // The model is the best epoch or the last epochs' average, whichever validates better, and
+    // the epochs kept for the average are gone.
+    assert!(stdout.contains("model: the "), "{stdout}");
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .expect("read dir")
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".epoch"))
+        .collect();
+    assert!(left.is_empty(), "kept epochs left behind: {left:?}");
     for f in [
         "adapted.curve.png",
         "adapted.history.json",

@@ -27,6 +27,8 @@ pub const MIN_HEADING_BINS: usize = 30;
 pub const HEAD_ONLY_BELOW: usize = 2_000;
 /// Most validation images (an even subsample of the held-out session beyond it).
 const MAX_VAL_IMAGES: usize = 800;
+/// Epochs at the end of the run whose weights are averaged (checkpoint averaging).
+pub const AVERAGE_LAST: usize = 8;
 
 /// `blimp adapt` arguments.
 #[derive(Clone, Debug, clap::Args)]
@@ -351,8 +353,9 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     }
 
     let remaining = deadline.saturating_duration_since(Instant::now());
-    // The final evaluations: a forward pass over the validation and test sets.
-    let n_eval: usize = val.len() + tests.iter().map(|(_, t)| t.len()).sum::<usize>();
+    // The final evaluations: the averaging's four passes over the validation set (the average
+    // and the best epoch, error and loss), then one over the validation and test sets.
+    let n_eval: usize = 5 * val.len() + tests.iter().map(|(_, t)| t.len()).sum::<usize>();
     // The starting point's weights are read again by training (`init`): this copy is the probe.
     let plan = plan(&start, train.len(), val.len(), n_eval, remaining)?;
     eprintln!(
@@ -400,16 +403,39 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
             .with_context(|| format!("creating {}", parent.display()))?;
     }
     let glitches = glitch_augmentation(0.03);
+    // The last epochs' weights, kept for averaging (a copy of each epoch's checkpoint, the
+    // oldest dropped past AVERAGE_LAST).
+    let ckpt = vision::checkpoint_path(&args.out);
+    let mut kept: std::collections::VecDeque<PathBuf> = std::collections::VecDeque::new();
+    let mut keep = |e: &vision::EpochStats| {
+        let copy = crate::cmd::train::epoch_checkpoint_path(&args.out, e.epoch + 1);
+        match std::fs::copy(&ckpt, &copy) {
+            Ok(_) => kept.push_back(copy),
+            Err(err) => eprintln!("warning: could not keep {}: {err}", copy.display()),
+        }
+        while kept.len() > AVERAGE_LAST {
+            if let Some(old) = kept.pop_front() {
+                let _ = std::fs::remove_file(old);
+            }
+        }
+    };
     let hooks = TrainHooks {
         progress: true,
         augment: Some(&glitches as &vision::AugmentFn),
-        on_epoch: None,
+        on_epoch: Some(&mut keep),
         device,
         deadline: Some(deadline - Duration::from_secs_f64(plan.eval_s)),
         fit_epochs_to_deadline: true,
     };
     let (train_set, val_set) = (InMemorySamples(train), InMemorySamples(val));
-    let report = vision::train(config, &train_set, &val_set, &args.out, hooks)?;
+    let report = vision::train(config, &train_set, &val_set, &args.out, hooks);
+    let kept: Vec<PathBuf> = kept.into_iter().collect();
+    let report = report?;
+    let averaged = average_if_better(&args.out, &kept, &val_set);
+    for k in &kept {
+        let _ = std::fs::remove_file(k);
+    }
+    let averaged = averaged?;
 
     let net = runtime::cnn::load_model(&args.out)?;
     let mut table = vec![
@@ -426,7 +452,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     table.push("| the paper (Table I) | 14,000 | 4.47 | 4.56 | 7.32 (6.49) | 1.53 (3.72) |".into());
     let best = &report.epochs[report.best_epoch.min(report.epochs.len() - 1)];
     let summary = format!(
-        "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), {} lr {} cosine, {}, {:.0} images/s\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
+        "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), {} lr {} cosine, {}, {:.0} images/s\nmodel: {}\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
         init.display(),
         sources.join(" + "),
         plan.epochs,
@@ -440,6 +466,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
             format!("only {} trained", plan.train_only.join(", "))
         },
         plan.images_per_s,
+        averaged,
         started.elapsed().as_secs_f64() / 60.0,
         args.minutes,
         table.join("\n"),
@@ -450,6 +477,55 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     std::fs::write(&md, &summary).with_context(|| format!("writing {}", md.display()))?;
     println!("{summary}report: {}", md.display());
     Ok(())
+}
+
+/// Checkpoint averaging at the end of a run: the mean of the `kept` epochs' weights replaces
+/// the model at `out` (the best epoch) when its validation loss is lower. Says which it kept.
+fn average_if_better(
+    out: &Path,
+    kept: &[PathBuf],
+    val: &InMemorySamples,
+) -> anyhow::Result<String> {
+    if kept.len() < 2 {
+        return Ok("the best epoch".into());
+    }
+    let paths: Vec<&Path> = kept.iter().map(PathBuf::as_path).collect();
+    let avg =
+        vision::average(&paths, &candle_core::Device::Cpu).context("averaging the last epochs")?;
+    let best = runtime::cnn::load_model(out)?;
+    let (a, b) = (
+        vision::evaluate(&avg, val, 16, false)?,
+        vision::evaluate(&best, val, 16, false)?,
+    );
+    let (la, lb) = (
+        vision::validation_loss(&avg, val, 16)?,
+        vision::validation_loss(&best, val, 16)?,
+    );
+    let line =
+        |r: &vision::EvalReport| format!("{:.2} cm, {:.2} deg", r.pos_cm.mean, r.heading_deg.mean);
+    eprintln!(
+        "validation: the average of the last {} epochs {}, the best epoch {}",
+        kept.len(),
+        line(&a),
+        line(&b)
+    );
+    if la < lb {
+        avg.save(out)
+            .with_context(|| format!("writing {}", out.display()))?;
+        Ok(format!(
+            "the average of the last {} epochs (validation {} against the best epoch's {})",
+            kept.len(),
+            line(&a),
+            line(&b)
+        ))
+    } else {
+        Ok(format!(
+            "the best epoch (validation {} against the last {} epochs' average {})",
+            line(&b),
+            kept.len(),
+            line(&a)
+        ))
+    }
 }
 
 /// A camera model file (`blimp dataset --camera`'s TOML) as the synthetic views' camera.
@@ -635,5 +711,18 @@ mod tests {
         std::fs::write(&file, "hfov_deg = 200.0\n").expect("write");
         let e = format!("{:#}", camera_file(&file).expect_err("out of range"));
         assert!(e.contains("hfov_deg") && e.contains("camera.toml"), "{e}");
+    }
+
+    #[test]
+    fn the_plan_trains_every_layer_with_adam_unless_the_dataset_is_small() {
+        let net = runtime::cnn::load_model(&runtime::cnn::default_model_path()).expect("model");
+        let big = plan(&net, 9_000, 800, 2_200, Duration::from_secs(600)).expect("plan");
+        assert!(big.adam && big.train_only.is_empty(), "{big:?}");
+        assert_eq!(big.lr, 5e-4);
+        assert!(big.epochs >= 1);
+        let small = plan(&net, 1_500, 150, 300, Duration::from_secs(600)).expect("plan");
+        assert!(!small.adam, "{small:?}");
+        assert_eq!(small.train_only, ["hidden", "head"]);
+        assert!(small.epochs > big.epochs, "{small:?} vs {big:?}");
     }
 }

@@ -121,6 +121,25 @@ pub struct EvalReport {
 }
 
 /// Runs `net` over every sample, in batches.
+/// The training loss of predictions: the L1 distance of `(x, y, cos psi, sin psi)` to the
+/// truth, mean over the four outputs and the samples (what training validates by).
+pub(crate) fn mean_l1(preds: &[Prediction]) -> f32 {
+    preds
+        .iter()
+        .map(|p| {
+            let t = p.truth.to_target();
+            (0..4).map(|i| (p.raw[i] - t[i]).abs()).sum::<f32>() / 4.0
+        })
+        .sum::<f32>()
+        / preds.len().max(1) as f32
+}
+
+/// The validation loss [`crate::train`] picks its best epoch by, of `net` on `samples`
+/// (batches of `batch`).
+pub fn validation_loss(net: &LocNet, samples: &dyn Samples, batch: usize) -> Result<f32> {
+    Ok(mean_l1(&predict_all(net, samples, batch, false)?))
+}
+
 pub(crate) fn predict_all(
     net: &LocNet,
     samples: &dyn Samples,

@@ -48,7 +48,9 @@ pub use ablation::{AblationConfig, AblationMap, ablate, write_ablation};
 pub use bench::{InferenceTiming, TrainStepTiming, bench_inference, bench_train_step};
 pub use data::{AugmentFn, ColourJitter, InMemorySamples, LabelledImage, Samples};
 pub use error::{ModelFileProblem, Result, VisionError};
-pub use eval::{ErrorStats, EvalReport, Prediction, SessionReport, evaluate, write_eval_report};
+pub use eval::{
+    ErrorStats, EvalReport, Prediction, SessionReport, evaluate, validation_loss, write_eval_report,
+};
 pub use modelfile::{FORMAT, average, load, load_state_dict, load_torchvision_vgg16, save};
 pub use models::{
     Architecture, Compact, CompactConfig, ConvBackend, LocNet, ModelSpec, Normalisation, Pose2,

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::{AugmentFn, ColourJitter, LabelledImage, Samples};
 use crate::error::{Result, VisionError};
-use crate::eval::{predict_all, summarise_errors};
+use crate::eval::{mean_l1, predict_all, summarise_errors};
 use crate::modelfile::{self, OPTIM_PREFIX};
 use crate::models::{Architecture, LocNet, ModelSpec, Normalisation, Provenance, images_to_tensor};
 use crate::optim::{Adam, AdamParams, SgdMomentum, SgdParams, StepLr};
@@ -526,14 +526,7 @@ pub fn train(
             (None, None, None)
         } else {
             let preds = predict_all(&net, val, config.batch_size.max(16), false)?;
-            let vl = preds
-                .iter()
-                .map(|p| {
-                    let t = p.truth.to_target();
-                    (0..4).map(|i| (p.raw[i] - t[i]).abs()).sum::<f32>() / 4.0
-                })
-                .sum::<f32>()
-                / preds.len() as f32;
+            let vl = mean_l1(&preds);
             let (pos, head) = summarise_errors(&preds);
             (Some(vl), Some(pos.mean), Some(head.mean))
         };
