@@ -96,6 +96,9 @@ fn adapting_to_a_new_room_learns_it_within_the_budget() {
     // The model is the best epoch or the last epochs' average, whichever validates better, and
     // the epochs kept for the average are gone.
     assert!(stdout.contains("model: the "), "{stdout}");
+    // Test-time turns were tried on the validation session, and the model says which it kept.
+    assert!(stdout.contains("test-time turns: "), "{stdout}");
+    assert!(stderr.contains("with test-time turns"), "{stderr}");
     let left: Vec<_> = std::fs::read_dir(dir.path())
         .expect("read dir")
         .filter_map(|e| e.ok())

@@ -29,6 +29,8 @@ pub const HEAD_ONLY_BELOW: usize = 2_000;
 const MAX_VAL_IMAGES: usize = 800;
 /// Epochs at the end of the run whose weights are averaged (checkpoint averaging).
 pub const AVERAGE_LAST: usize = 8;
+/// The test-time turns `blimp adapt` tries, degrees (kept when they validate better).
+pub const TEST_TIME_TURNS_DEG: [f64; 5] = [0.0, -4.0, 4.0, -8.0, 8.0];
 
 /// `blimp adapt` arguments.
 #[derive(Clone, Debug, clap::Args)]
@@ -355,7 +357,10 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     let remaining = deadline.saturating_duration_since(Instant::now());
     // The final evaluations: the averaging's four passes over the validation set (the average
     // and the best epoch, error and loss), then one over the validation and test sets.
-    let n_eval: usize = 5 * val.len() + tests.iter().map(|(_, t)| t.len()).sum::<usize>();
+    // With test-time turns, the last two cost one inference a turn.
+    let turns = TEST_TIME_TURNS_DEG.len();
+    let n_eval: usize =
+        (4 + 2 * turns) * val.len() + turns * tests.iter().map(|(_, t)| t.len()).sum::<usize>();
     // The starting point's weights are read again by training (`init`): this copy is the probe.
     let plan = plan(&start, train.len(), val.len(), n_eval, remaining)?;
     eprintln!(
@@ -436,6 +441,10 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         let _ = std::fs::remove_file(k);
     }
     let averaged = averaged?;
+    let turned = match &views {
+        Some(v) => turns_if_better(&args.out, v.camera, &val_set)?,
+        None => "none (the lens is not known)".to_string(),
+    };
 
     let net = runtime::cnn::load_model(&args.out)?;
     let mut table = vec![
@@ -452,7 +461,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     table.push("| the paper (Table I) | 14,000 | 4.47 | 4.56 | 7.32 (6.49) | 1.53 (3.72) |".into());
     let best = &report.epochs[report.best_epoch.min(report.epochs.len() - 1)];
     let summary = format!(
-        "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), {} lr {} cosine, {}, {:.0} images/s\nmodel: {}\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
+        "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), {} lr {} cosine, {}, {:.0} images/s\nmodel: {}\ntest-time turns: {}\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
         init.display(),
         sources.join(" + "),
         plan.epochs,
@@ -467,6 +476,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         },
         plan.images_per_s,
         averaged,
+        turned,
         started.elapsed().as_secs_f64() / 60.0,
         args.minutes,
         table.join("\n"),
@@ -524,6 +534,35 @@ fn average_if_better(
             line(&b),
             kept.len(),
             line(&a)
+        ))
+    }
+}
+
+/// Test-time turns ([`TEST_TIME_TURNS_DEG`] through `camera`) for the model at `out` when
+/// they lower its validation loss: written into the model file. Says which it kept.
+fn turns_if_better(
+    out: &Path,
+    camera: vision::ViewCamera,
+    val: &InMemorySamples,
+) -> anyhow::Result<String> {
+    let mut net = runtime::cnn::load_model(out)?;
+    let plain = vision::validation_loss(&net, val, 16)?;
+    net.set_turns(Some(vision::TestTimeTurns {
+        turns_deg: TEST_TIME_TURNS_DEG.to_vec(),
+        camera,
+    }))?;
+    let turned = vision::validation_loss(&net, val, 16)?;
+    eprintln!("validation loss: {plain:.4} as it is, {turned:.4} with test-time turns");
+    if turned < plain {
+        net.save(out)
+            .with_context(|| format!("writing {}", out.display()))?;
+        Ok(format!(
+            "{TEST_TIME_TURNS_DEG:?} deg, {} inferences an image (validation loss {turned:.4} against {plain:.4} without)",
+            TEST_TIME_TURNS_DEG.len()
+        ))
+    } else {
+        Ok(format!(
+            "none (validation loss {plain:.4}, {turned:.4} with {TEST_TIME_TURNS_DEG:?} deg)"
         ))
     }
 }

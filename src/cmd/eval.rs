@@ -1,5 +1,6 @@
 //! `blimp eval`: a model's error on a dataset split (the paper's Table I).
 
+use anyhow::Context;
 use std::path::PathBuf;
 
 use vision::LabelledImage;
@@ -24,6 +25,11 @@ pub struct EvalArgs {
     /// Where to run the network: `cpu` or `cuda[:N]` (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Test-time turns, degrees, comma separated (e.g. `0,-4,4,-8,8`; `0` alone: none),
+    /// instead of the model's own: each image is seen turned by each, through the dataset's
+    /// lens, and the predictions turned back and averaged.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub turns: Option<Vec<f64>>,
 }
 
 /// Evaluates a model: the paper's Table I plus medians, p95, per-session rows, throughput.
@@ -33,8 +39,32 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(runtime::cnn::default_model_path);
     let device = parse_device(&args.device)?;
-    let net = runtime::cnn::load_model_on(&model, &device)?;
+    let mut net = runtime::cnn::load_model_on(&model, &device)?;
     let samples = SplitSamples::load(&args.data, &args.split)?;
+    if let Some(turns) = &args.turns {
+        let turns = if turns.as_slice() == [0.0] {
+            None
+        } else {
+            let camera = samples.camera().with_context(|| {
+                format!(
+                    "--turns: {} does not give its camera's field of view (dataset.toml [camera] hfov_deg)",
+                    args.data.display()
+                )
+            })?;
+            Some(vision::TestTimeTurns {
+                turns_deg: turns.clone(),
+                camera,
+            })
+        };
+        net.set_turns(turns).context("--turns")?;
+    }
+    if let Some(t) = net.turns() {
+        eprintln!(
+            "test-time turns {:?} deg ({} inferences an image)",
+            t.turns_deg,
+            t.turns_deg.len()
+        );
+    }
     let mut report = vision::evaluate(&net, &samples, 16, true)?;
     let flagged = glitch_flags(samples.samples());
     report.add_subset("frames the glitch detector flags", |p| flagged[p.index]);

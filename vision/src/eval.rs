@@ -175,9 +175,15 @@ fn predict_timed(
             .map(|&i| samples.get(i))
             .collect::<Result<_>>()?;
         let images: Vec<_> = loaded.iter().map(|s| s.image.clone()).collect();
-        let xs = net.preprocess(&images)?;
-        let t = Instant::now();
-        let raw = net.infer(&xs)?;
+        // With test-time turns, the network's time includes turning the views.
+        let (t, raw) = if net.turns().is_some() {
+            let t = Instant::now();
+            (t, net.infer_images(&images)?)
+        } else {
+            let xs = net.preprocess(&images)?;
+            let t = Instant::now();
+            (t, net.infer(&xs)?)
+        };
         let rows = raw.to_vec2::<f32>()?;
         model_secs += t.elapsed().as_secs_f64();
         let poses = outputs_to_poses(&raw)?;

@@ -61,4 +61,4 @@ pub use optim::{Adam, AdamParams, SgdMomentum, SgdParams, StepLr};
 pub use train::{
     EpochStats, LrSchedule, TrainConfig, TrainHooks, TrainReport, checkpoint_path, l1_loss, train,
 };
-pub use views::{ViewAugment, ViewCamera};
+pub use views::{TestTimeTurns, ViewAugment, ViewCamera};

@@ -46,6 +46,9 @@ pub(crate) fn save_with(
     extra_tensors: Vec<(String, Tensor)>,
 ) -> Result<()> {
     let mut meta = metadata(net.spec())?;
+    if let Some(t) = net.turns() {
+        meta.insert(TURNS_KEY.into(), serde_json::to_string(t)?);
+    }
     meta.extend(extra_meta);
     let mut tensors: Vec<(String, Tensor)> = net
         .vars_unshared() // read only
@@ -194,8 +197,35 @@ fn parse_hw(s: &str) -> Option<[usize; 2]> {
 /// shape. The error says exactly what is wrong.
 pub fn load(path: &Path, device: &Device) -> Result<LocNet> {
     let raw = read(path)?;
-    from_tensors(path, raw.spec, &raw.tensors, device, false)
+    let mut net = from_tensors(path, raw.spec, &raw.tensors, device, false)?;
+    if let Some(t) = raw.meta.get(TURNS_KEY) {
+        let turns: crate::views::TestTimeTurns = serde_json::from_str(t).map_err(|e| {
+            VisionError::model_file(
+                path,
+                P::BadMetadata {
+                    key: TURNS_KEY,
+                    value: t.clone(),
+                    reason: e.to_string(),
+                },
+            )
+        })?;
+        turns.validate().map_err(|reason| {
+            VisionError::model_file(
+                path,
+                P::BadMetadata {
+                    key: TURNS_KEY,
+                    value: t.clone(),
+                    reason,
+                },
+            )
+        })?;
+        net.set_turns(Some(turns))?;
+    }
+    Ok(net)
 }
+
+/// The metadata key of a model's test-time turns (JSON of [`crate::TestTimeTurns`]).
+const TURNS_KEY: &str = "test_time_turns";
 
 /// Averages the weights of model files (or training checkpoints) of one architecture: checkpoint
 /// averaging, e.g. of a run's last epochs at a small learning rate, which lands nearer the middle

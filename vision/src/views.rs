@@ -175,78 +175,245 @@ impl ViewAugment {
         roll_rad: f64,
         pitch_rad: f64,
     ) {
-        let cam = &self.camera;
-        let (st, ct) = cam.tilt_deg.to_radians().sin_cos();
-        // The body's down axis in the camera frame (x right, y down, z forward), the camera
-        // tilted up by `tilt` about the body's right axis.
-        let down = [0.0, ct, -st];
-        // A new-camera ray r seen in the old camera's frame: q r.
-        let q = mul(
-            &mul(
-                &rotation(down, yaw_rad),
-                &rotation([0.0, 0.0, 1.0], roll_rad),
-            ),
-            &rotation([1.0, 0.0, 0.0], pitch_rad),
-        );
-        let (w, h) = (img.width() as usize, img.height() as usize);
-        if w == 0 || h == 0 {
-            return;
-        }
-        let f = w as f64 / 2.0 / (cam.hfov_deg.to_radians() / 2.0).tan();
-        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
-        let src = img.clone();
-        let raw = src.as_raw();
-        let k1 = cam.k1;
-        for (v, row) in img.chunks_exact_mut(3 * w).enumerate() {
-            let dy = (v as f64 + 0.5 - cy) / f;
-            for (u, px) in row.chunks_exact_mut(3).enumerate() {
-                let dx = (u as f64 + 0.5 - cx) / f;
-                let g = 1.0 + k1 * (dx * dx + dy * dy);
-                let r = [dx * g, dy * g, 1.0];
-                let p: [f64; 3] = std::array::from_fn(|i| (0..3).map(|k| q[i][k] * r[k]).sum());
-                let (mut sx, mut sy) = if p[2] > 1e-6 {
-                    (p[0] / p[2], p[1] / p[2])
-                } else {
-                    // Behind the old camera: the nearest edge in that direction.
-                    (p[0] * 1e6, p[1] * 1e6)
-                };
-                if k1 > 0.0 {
-                    // Undo the distortion: rho (1 + k1 rho^2) = |s|, by Newton from rho = |s|.
-                    let m = (sx * sx + sy * sy).sqrt();
-                    if m > 0.0 {
-                        let mut rho = m;
-                        for _ in 0..8 {
-                            let fv = rho * (1.0 + k1 * rho * rho) - m;
-                            rho -= fv / (1.0 + 3.0 * k1 * rho * rho);
-                        }
-                        sx *= rho / m;
-                        sy *= rho / m;
-                    }
-                }
-                // Pixel centres are at i + 0.5; sample bilinearly, clamped to the edge.
-                let fu = (sx * f + cx - 0.5).clamp(0.0, (w - 1) as f64);
-                let fv = (sy * f + cy - 0.5).clamp(0.0, (h - 1) as f64);
-                let (u0, v0) = (fu.floor() as usize, fv.floor() as usize);
-                let (u1, v1) = ((u0 + 1).min(w - 1), (v0 + 1).min(h - 1));
-                let (au, av) = (fu - u0 as f64, fv - v0 as f64);
-                for (c, out) in px.iter_mut().enumerate() {
-                    let at = |x: usize, y: usize| f64::from(raw[(y * w + x) * 3 + c]);
-                    let top = at(u0, v0) * (1.0 - au) + at(u1, v0) * au;
-                    let bottom = at(u0, v1) * (1.0 - au) + at(u1, v1) * au;
-                    *out = (top * (1.0 - av) + bottom * av).round().clamp(0.0, 255.0) as u8;
-                }
-            }
-        }
+        warp(&self.camera, img, yaw_rad, roll_rad, pitch_rad);
         // The camera stays where it was; the body origin, `offset` from it, swings round it.
-        let [of, or, _] = cam.offset_body_m;
         let psi = f64::from(pose.yaw_rad);
-        let swing = |a: f64| (of * a.cos() - or * a.sin(), of * a.sin() + or * a.cos());
-        let (x0, y0) = swing(psi);
-        let (x1, y1) = swing(psi + yaw_rad);
+        let (x0, y0) = swing(&self.camera, psi);
+        let (x1, y1) = swing(&self.camera, psi + yaw_rad);
         pose.x_m += (x0 - x1) as f32;
         pose.y_m += (y0 - y1) as f32;
-        let yaw = (psi + yaw_rad + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-            - std::f64::consts::PI;
-        pose.yaw_rad = yaw as f32;
+        pose.yaw_rad = wrap(psi + yaw_rad) as f32;
+    }
+}
+
+/// `a` in [-pi, pi).
+fn wrap(a: f64) -> f64 {
+    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+}
+
+/// The camera's horizontal offset from the body origin in the room frame at heading `psi`, m.
+fn swing(camera: &ViewCamera, psi_rad: f64) -> (f64, f64) {
+    let [of, or, _] = camera.offset_body_m;
+    let (s, c) = psi_rad.sin_cos();
+    (of * c - or * s, of * s + or * c)
+}
+
+/// `img` as `camera` sees it after turning by `yaw_rad` about the body's vertical, then
+/// `roll_rad` about the optical axis and `pitch_rad` about the camera's x axis.
+fn warp(camera: &ViewCamera, img: &mut RgbImage, yaw_rad: f64, roll_rad: f64, pitch_rad: f64) {
+    let cam = camera;
+    let (st, ct) = cam.tilt_deg.to_radians().sin_cos();
+    // The body's down axis in the camera frame (x right, y down, z forward), the camera
+    // tilted up by `tilt` about the body's right axis.
+    let down = [0.0, ct, -st];
+    // A new-camera ray r seen in the old camera's frame: q r.
+    let q = mul(
+        &mul(
+            &rotation(down, yaw_rad),
+            &rotation([0.0, 0.0, 1.0], roll_rad),
+        ),
+        &rotation([1.0, 0.0, 0.0], pitch_rad),
+    );
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    if w == 0 || h == 0 {
+        return;
+    }
+    let f = w as f64 / 2.0 / (cam.hfov_deg.to_radians() / 2.0).tan();
+    let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+    let src = img.clone();
+    let raw = src.as_raw();
+    let k1 = cam.k1;
+    for (v, row) in img.chunks_exact_mut(3 * w).enumerate() {
+        let dy = (v as f64 + 0.5 - cy) / f;
+        for (u, px) in row.chunks_exact_mut(3).enumerate() {
+            let dx = (u as f64 + 0.5 - cx) / f;
+            let g = 1.0 + k1 * (dx * dx + dy * dy);
+            let r = [dx * g, dy * g, 1.0];
+            let p: [f64; 3] = std::array::from_fn(|i| (0..3).map(|k| q[i][k] * r[k]).sum());
+            let (mut sx, mut sy) = if p[2] > 1e-6 {
+                (p[0] / p[2], p[1] / p[2])
+            } else {
+                // Behind the old camera: the nearest edge in that direction.
+                (p[0] * 1e6, p[1] * 1e6)
+            };
+            if k1 > 0.0 {
+                // Undo the distortion: rho (1 + k1 rho^2) = |s|, by Newton from rho = |s|.
+                let m = (sx * sx + sy * sy).sqrt();
+                if m > 0.0 {
+                    let mut rho = m;
+                    for _ in 0..8 {
+                        let fv = rho * (1.0 + k1 * rho * rho) - m;
+                        rho -= fv / (1.0 + 3.0 * k1 * rho * rho);
+                    }
+                    sx *= rho / m;
+                    sy *= rho / m;
+                }
+            }
+            // Pixel centres are at i + 0.5; sample bilinearly, clamped to the edge.
+            let fu = (sx * f + cx - 0.5).clamp(0.0, (w - 1) as f64);
+            let fv = (sy * f + cy - 0.5).clamp(0.0, (h - 1) as f64);
+            let (u0, v0) = (fu.floor() as usize, fv.floor() as usize);
+            let (u1, v1) = ((u0 + 1).min(w - 1), (v0 + 1).min(h - 1));
+            let (au, av) = (fu - u0 as f64, fv - v0 as f64);
+            for (c, out) in px.iter_mut().enumerate() {
+                let at = |x: usize, y: usize| f64::from(raw[(y * w + x) * 3 + c]);
+                let top = at(u0, v0) * (1.0 - au) + at(u1, v0) * au;
+                let bottom = at(u0, v1) * (1.0 - au) + at(u1, v1) * au;
+                *out = (top * (1.0 - av) + bottom * av).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+}
+
+/// Test-time turns: the network sees each image turned by every one of `turns_deg` (through
+/// the lens, as [`ViewAugment`] turns training images), each prediction is turned back (its
+/// heading less the turn, its position corrected for the camera's offset), and the predictions
+/// are averaged: the position as a mean, the heading as the mean of its unit vectors. It costs
+/// one inference per turn. Stored in the model file (`test_time_turns`), so a model that
+/// `blimp adapt` found better with it flies with it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TestTimeTurns {
+    /// The turns, degrees: 1 to 9 of them, each within 45 deg (0 is the image as it is).
+    pub turns_deg: Vec<f64>,
+    /// The camera the images come from.
+    pub camera: ViewCamera,
+}
+
+impl TestTimeTurns {
+    /// Checks the ranges the fields' docs give.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(1..=9).contains(&self.turns_deg.len()) {
+            return Err(format!(
+                "test-time turns: {} turns (1 to 9)",
+                self.turns_deg.len()
+            ));
+        }
+        if let Some(t) = self
+            .turns_deg
+            .iter()
+            .find(|t| !(t.is_finite() && t.abs() <= 45.0))
+        {
+            return Err(format!("test-time turns: a turn of {t} deg (at most 45)"));
+        }
+        ViewAugment {
+            camera: self.camera,
+            ..ViewAugment::default()
+        }
+        .validate()
+    }
+
+    /// The views of one image, one per turn.
+    pub(crate) fn views(&self, img: &RgbImage) -> Vec<RgbImage> {
+        self.turns_deg
+            .iter()
+            .map(|&t| {
+                let mut v = img.clone();
+                if t != 0.0 {
+                    warp(&self.camera, &mut v, t.to_radians(), 0.0, 0.0);
+                }
+                v
+            })
+            .collect()
+    }
+
+    /// One image's output `(x, y, cos, sin)` from its views' outputs (in the order of
+    /// `turns_deg`).
+    pub(crate) fn combine(&self, outputs: &[[f32; 4]]) -> [f32; 4] {
+        let k = outputs.len().max(1) as f64;
+        // Each view's heading vector turned back by its turn.
+        let back: Vec<(f64, f64)> = outputs
+            .iter()
+            .zip(&self.turns_deg)
+            .map(|(o, t)| {
+                let (s, c) = t.to_radians().sin_cos();
+                let (oc, os) = (f64::from(o[2]), f64::from(o[3]));
+                (oc * c + os * s, os * c - oc * s)
+            })
+            .collect();
+        let (mc, ms) = back
+            .iter()
+            .fold((0.0, 0.0), |(a, b), (c, s)| (a + c / k, b + s / k));
+        let psi = ms.atan2(mc);
+        // A view turned by t put the body origin where the camera's offset swung it.
+        let (x0, y0) = swing(&self.camera, psi);
+        let (mut x, mut y) = (0.0, 0.0);
+        for (o, t) in outputs.iter().zip(&self.turns_deg) {
+            let (x1, y1) = swing(&self.camera, psi + t.to_radians());
+            x += (f64::from(o[0]) - (x0 - x1)) / k;
+            y += (f64::from(o[1]) - (y0 - y1)) / k;
+        }
+        [x as f32, y as f32, mc as f32, ms as f32]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn combining_views_turns_each_back_and_undoes_the_offsets_swing() {
+        // A camera 0.3 m ahead of and 0.1 m right of the body origin, and a network that is
+        // exact: the view turned by t shows the body where `turn` would put its label.
+        let camera = ViewCamera {
+            offset_body_m: [0.3, 0.1, 0.0],
+            ..ViewCamera::default()
+        };
+        let turns = TestTimeTurns {
+            turns_deg: vec![0.0, -8.0, 4.0],
+            camera,
+        };
+        let view = ViewAugment {
+            camera,
+            ..ViewAugment::default()
+        };
+        let truth = Pose2 {
+            x_m: 0.4,
+            y_m: -0.7,
+            yaw_rad: 3.0,
+        };
+        let outputs: Vec<[f32; 4]> = turns
+            .turns_deg
+            .iter()
+            .map(|t| {
+                let mut img = RgbImage::new(8, 8);
+                let mut p = truth;
+                view.turn(&mut img, &mut p, t.to_radians(), 0.0, 0.0);
+                p.to_target()
+            })
+            .collect();
+        let [x, y, c, s] = turns.combine(&outputs);
+        assert!(
+            (x - truth.x_m).abs() < 1e-5 && (y - truth.y_m).abs() < 1e-5,
+            "{x} {y}"
+        );
+        let yaw = s.atan2(c);
+        assert!((yaw - truth.yaw_rad).abs() < 1e-5, "{yaw}");
+        assert!(
+            ((c * c + s * s).sqrt() - 1.0).abs() < 1e-5,
+            "views that agree keep unit norm"
+        );
+        // Views that disagree on the heading shrink its vector (the runtime's "not recognised").
+        let mut wild = outputs.clone();
+        wild[1][2] = -wild[1][2];
+        wild[1][3] = -wild[1][3];
+        let [_, _, c, s] = turns.combine(&wild);
+        assert!((c * c + s * s).sqrt() < 0.5);
+    }
+
+    #[test]
+    fn turns_out_of_range_are_refused() {
+        let ok = TestTimeTurns {
+            turns_deg: vec![0.0, 8.0],
+            camera: ViewCamera::default(),
+        };
+        assert!(ok.validate().is_ok());
+        for bad in [vec![], vec![0.0; 10], vec![46.0], vec![f64::NAN]] {
+            let t = TestTimeTurns {
+                turns_deg: bad.clone(),
+                ..ok.clone()
+            };
+            assert!(t.validate().is_err(), "{bad:?}");
+        }
     }
 }

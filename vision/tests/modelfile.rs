@@ -280,3 +280,50 @@ fn average_is_the_mean_of_each_weight_and_refuses_other_models() {
     assert!(e.to_string().contains("its architecture differs"), "{e}");
     assert!(vision::average(&[], &Device::Cpu).is_err());
 }
+
+#[test]
+fn test_time_turns_are_saved_with_the_model_and_checked_when_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut net = small_net();
+    let turns = vision::TestTimeTurns {
+        turns_deg: vec![0.0, -5.0, 5.0],
+        camera: vision::ViewCamera::default(),
+    };
+    let img = image::RgbImage::from_fn(32, 32, |x, y| {
+        image::Rgb([(x * 8) as u8, (y * 8) as u8, ((x * y) % 255) as u8])
+    });
+    let plain = net.infer_images(std::slice::from_ref(&img)).unwrap();
+    let direct = net
+        .infer(&net.preprocess(std::slice::from_ref(&img)).unwrap())
+        .unwrap();
+    assert_eq!(
+        plain.to_vec2::<f32>().unwrap(),
+        direct.to_vec2::<f32>().unwrap(),
+        "no turns: the network's own output"
+    );
+    // Out of range: refused, the net keeps none.
+    let mut bad = turns.clone();
+    bad.turns_deg = vec![0.0; 10];
+    assert!(net.set_turns(Some(bad)).is_err());
+    assert!(net.turns().is_none());
+    net.set_turns(Some(turns.clone())).unwrap();
+    let turned = net.predict(std::slice::from_ref(&img)).unwrap();
+    let path = dir.path().join("m.safetensors");
+    net.save(&path).unwrap();
+    let back = vision::load(&path, &Device::Cpu).unwrap();
+    assert_eq!(back.turns(), Some(&turns));
+    assert_eq!(back.predict(std::slice::from_ref(&img)).unwrap(), turned);
+    // A file whose turns are out of range names the key.
+    let broken = dir.path().join("broken.safetensors");
+    rewrite(&path, &broken, |_, meta| {
+        meta.insert(
+            "test_time_turns".into(),
+            r#"{"turns_deg":[0.0,90.0],"camera":{"hfov_deg":100.0,"k1":0.0,"tilt_deg":0.0,"offset_body_m":[0.0,0.0,0.0]}}"#.into(),
+        );
+    });
+    let err = vision::load(&broken, &Device::Cpu).unwrap_err().to_string();
+    assert!(
+        err.contains("test_time_turns") && err.contains("90"),
+        "{err}"
+    );
+}

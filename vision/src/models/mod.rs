@@ -185,6 +185,8 @@ pub struct LocNet {
     varmap: VarMap,
     device: Device,
     packed: PackCache,
+    /// Test-time turns applied by [`LocNet::infer_images`] (and so by the predictions).
+    turns: Option<crate::views::TestTimeTurns>,
 }
 
 /// The compact network's kernels packed for [`LocNet::infer`], once. Sound because the only
@@ -241,7 +243,48 @@ impl LocNet {
             varmap,
             device: device.clone(),
             packed: PackCache::default(),
+            turns: None,
         })
+    }
+
+    /// The test-time turns the predictions are averaged over, if any.
+    pub fn turns(&self) -> Option<&crate::views::TestTimeTurns> {
+        self.turns.as_ref()
+    }
+
+    /// Sets (or, with `None`, clears) the test-time turns; refuses ones out of range. Saved
+    /// with the model.
+    pub fn set_turns(&mut self, turns: Option<crate::views::TestTimeTurns>) -> Result<()> {
+        if let Some(t) = &turns {
+            t.validate().map_err(VisionError::Config)?;
+        }
+        self.turns = turns;
+        Ok(())
+    }
+
+    /// Images -> `[B, 4]` raw outputs, as [`LocNet::infer`] of the preprocessed images, or
+    /// with test-time turns the average over each image's turned views (on the CPU).
+    pub fn infer_images(&self, images: &[RgbImage]) -> Result<Tensor> {
+        let Some(turns) = &self.turns else {
+            return self.infer(&self.preprocess(images)?);
+        };
+        let views: Vec<RgbImage> = images
+            .par_iter()
+            .flat_map_iter(|im| turns.views(im))
+            .collect();
+        let rows = self
+            .infer(&self.preprocess(&views)?)?
+            .to_dtype(DType::F32)?
+            .to_vec2::<f32>()?;
+        let k = turns.turns_deg.len();
+        let out: Vec<f32> = rows
+            .chunks(k)
+            .flat_map(|views| {
+                let v: Vec<[f32; 4]> = views.iter().map(|r| [r[0], r[1], r[2], r[3]]).collect();
+                turns.combine(&v)
+            })
+            .collect();
+        Ok(Tensor::from_vec(out, (images.len(), 4), &Device::Cpu)?)
     }
 
     /// The model's description.
@@ -389,8 +432,7 @@ impl LocNet {
 
     /// Estimates the pose in each image, with the norm of the predicted `(cos, sin)` vector.
     pub fn predict_with_norm(&self, images: &[RgbImage]) -> Result<Vec<(Pose2, f32)>> {
-        let out = self.infer(&self.preprocess(images)?)?;
-        outputs_to_poses(&out)
+        outputs_to_poses(&self.infer_images(images)?)
     }
 
     /// Multiply-accumulates per image.
