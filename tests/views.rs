@@ -97,34 +97,19 @@ fn check(camera: CameraModel, yaw_deg: f64, roll_deg: f64, pitch_deg: f64) {
         ),
     ];
     if camera.tilt_deg == 0.0 {
-        others.push((
-            "roll -1 deg",
-            Pose {
-                roll_rad: truth.roll_rad - one,
+        for (what, d_roll, d_pitch) in [
+            ("roll -1 deg", -one, 0.0),
+            ("roll +1 deg", one, 0.0),
+            ("pitch -1 deg", 0.0, -one),
+            ("pitch +1 deg", 0.0, one),
+        ] {
+            let p = Pose {
+                roll_rad: truth.roll_rad + d_roll,
+                pitch_rad: truth.pitch_rad + d_pitch,
                 ..truth
-            },
-        ));
-        others.push((
-            "roll +1 deg",
-            Pose {
-                roll_rad: truth.roll_rad + one,
-                ..truth
-            },
-        ));
-        others.push((
-            "pitch -1 deg",
-            Pose {
-                pitch_rad: truth.pitch_rad - one,
-                ..truth
-            },
-        ));
-        others.push((
-            "pitch +1 deg",
-            Pose {
-                pitch_rad: truth.pitch_rad + one,
-                ..truth
-            },
-        ));
+            };
+            others.push((what, p));
+        }
     }
     let unturned = mean_abs_diff(&before, &render(&room, &scene, &truth, &camera), margin);
     assert!(

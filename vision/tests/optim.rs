@@ -25,6 +25,16 @@
 use candle_core::{Device, Tensor, Var};
 use vision::{Adam, AdamParams, SgdMomentum, SgdParams, StepLr};
 
+/// `sum(0.5 a w^2 + b w)`, the script's loss.
+fn loss(w: &Var, a: &Tensor, b: &Tensor) -> Tensor {
+    ((w.sqr().unwrap() * a).unwrap() * 0.5)
+        .unwrap()
+        .add(&(w.as_tensor() * b).unwrap())
+        .unwrap()
+        .sum_all()
+        .unwrap()
+}
+
 fn run(params: SgdParams) -> Vec<f32> {
     let dev = Device::Cpu;
     let w = Var::new(&[1.0f32, -2.0, 3.0], &dev).unwrap();
@@ -32,13 +42,7 @@ fn run(params: SgdParams) -> Vec<f32> {
     let b = Tensor::new(&[0.1f32, -0.3, 0.2], &dev).unwrap();
     let mut opt = SgdMomentum::new(vec![("w".into(), w.clone())], params).unwrap();
     for _ in 0..3 {
-        let loss = ((w.sqr().unwrap() * &a).unwrap() * 0.5)
-            .unwrap()
-            .add(&(w.as_tensor() * &b).unwrap())
-            .unwrap()
-            .sum_all()
-            .unwrap();
-        opt.backward_step(&loss).unwrap();
+        opt.backward_step(&loss(&w, &a, &b)).unwrap();
     }
     w.to_vec1::<f32>().unwrap()
 }
@@ -247,13 +251,7 @@ fn run_adam(params: AdamParams, split_after: Option<usize>) -> Vec<f32> {
                 opt.set_buffer(&name, t).unwrap();
             }
         }
-        let loss = ((w.sqr().unwrap() * &a).unwrap() * 0.5)
-            .unwrap()
-            .add(&(w.as_tensor() * &b).unwrap())
-            .unwrap()
-            .sum_all()
-            .unwrap();
-        opt.backward_step(&loss).unwrap();
+        opt.backward_step(&loss(&w, &a, &b)).unwrap();
     }
     w.to_vec1::<f32>().unwrap()
 }

@@ -464,28 +464,17 @@ fn adam_with_synthetic_views_learns_and_resumes_exactly_and_refuses_an_sgd_check
     // AND an SGD checkpoint is not resumed with Adam, nor an Adam one with SGD
     let sgd = dir.path().join("sgd.safetensors");
     vision::train(config(1), &train, &val, &sgd, TrainHooks::default()).unwrap();
-    let err = vision::train(
-        TrainConfig {
-            resume: Some(vision::checkpoint_path(&sgd)),
-            ..adam(2)
-        },
-        &train,
-        &val,
-        &sgd,
-        TrainHooks::default(),
-    )
-    .unwrap_err();
-    assert!(err.to_string().contains("not Adam's"), "{err}");
-    let err = vision::train(
-        TrainConfig {
-            resume: Some(vision::checkpoint_path(&straight)),
-            ..config(5)
-        },
-        &train,
-        &val,
-        &straight,
-        TrainHooks::default(),
-    )
-    .unwrap_err();
-    assert!(err.to_string().contains("not SGD's momentum"), "{err}");
+    let resume_error = |from: &std::path::Path, cfg: TrainConfig| {
+        let cfg = TrainConfig {
+            resume: Some(vision::checkpoint_path(from)),
+            ..cfg
+        };
+        vision::train(cfg, &train, &val, from, TrainHooks::default())
+            .unwrap_err()
+            .to_string()
+    };
+    let err = resume_error(&sgd, adam(2));
+    assert!(err.contains("not Adam's"), "{err}");
+    let err = resume_error(&straight, config(5));
+    assert!(err.contains("not SGD's momentum"), "{err}");
 }
