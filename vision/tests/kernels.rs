@@ -384,16 +384,7 @@ fn gradients_match_candle_backprop() {
             let got = g
                 .get(v)
                 .unwrap_or_else(|| panic!("case {i}: no {name} gradient"));
-            let scale = want
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-                .max(1.0);
+            let scale = largest_magnitude(want).max(1.0);
             let d = max_abs_diff(got, want) / scale;
             assert!(
                 d < 1e-4,

@@ -129,16 +129,7 @@ fn compact_fast_and_candle_backends_agree_on_outputs_and_gradients() {
     let d = max_abs_diff(&results[0].0, &results[1].0);
     assert!(d < 1e-4, "outputs differ by {d}");
     for ((n, a), (_, b)) in results[0].1.iter().zip(&results[1].1) {
-        let scale = b
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-            .max(1e-3);
+        let scale = largest_magnitude(b).max(1e-3);
         let d = max_abs_diff(a, b) / scale;
         assert!(d < 1e-3, "gradient of {n} differs by {d} (relative)");
     }
