@@ -15,6 +15,7 @@
 //! `f = (w/2) / tan(hfov/2)`, ray `(d (1 + k1 |d|^2), 1)` in the camera frame (x right, y down,
 //! z forward), mounted `tilt_deg` up from the body's forward axis at `offset_body_m`.
 
+use geometry::{Rotation3, Vector2, Vector3, heading_to_ned, wrap_pi};
 use image::RgbImage;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -77,25 +78,6 @@ impl Default for ViewAugment {
             camera: ViewCamera::default(),
         }
     }
-}
-
-/// A 3x3 rotation, row major.
-type Mat3 = [[f64; 3]; 3];
-
-fn mul(a: &Mat3, b: &Mat3) -> Mat3 {
-    std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum()))
-}
-
-/// Right-handed rotation by `angle_rad` about the unit vector `axis`.
-fn rotation(axis: [f64; 3], angle_rad: f64) -> Mat3 {
-    let (s, c) = angle_rad.sin_cos();
-    let [x, y, z] = axis;
-    let t = 1.0 - c;
-    [
-        [c + x * x * t, x * y * t - z * s, x * z * t + y * s],
-        [y * x * t + z * s, c + y * y * t, y * z * t - x * s],
-        [z * x * t - y * s, z * y * t + x * s, c + z * z * t],
-    ]
 }
 
 impl ViewAugment {
@@ -182,38 +164,28 @@ impl ViewAugment {
         let (x1, y1) = swing(&self.camera, psi + yaw_rad);
         pose.x_m += (x0 - x1) as f32;
         pose.y_m += (y0 - y1) as f32;
-        pose.yaw_rad = wrap(psi + yaw_rad) as f32;
+        pose.yaw_rad = wrap_pi(psi + yaw_rad) as f32;
     }
-}
-
-/// `a` in [-pi, pi).
-fn wrap(a: f64) -> f64 {
-    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }
 
 /// The camera's horizontal offset from the body origin in the room frame at heading `psi`, m.
 fn swing(camera: &ViewCamera, psi_rad: f64) -> (f64, f64) {
-    let [of, or, _] = camera.offset_body_m;
-    let (s, c) = psi_rad.sin_cos();
-    (of * c - or * s, of * s + or * c)
+    let [forward, right, _] = camera.offset_body_m;
+    let ne = heading_to_ned(psi_rad) * Vector2::new(forward, right);
+    (ne.x, ne.y)
 }
 
 /// `img` as `camera` sees it after turning by `yaw_rad` about the body's vertical, then
 /// `roll_rad` about the optical axis and `pitch_rad` about the camera's x axis.
-fn warp(camera: &ViewCamera, img: &mut RgbImage, yaw_rad: f64, roll_rad: f64, pitch_rad: f64) {
-    let cam = camera;
+fn warp(cam: &ViewCamera, img: &mut RgbImage, yaw_rad: f64, roll_rad: f64, pitch_rad: f64) {
     let (st, ct) = cam.tilt_deg.to_radians().sin_cos();
     // The body's down axis in the camera frame (x right, y down, z forward), the camera
     // tilted up by `tilt` about the body's right axis.
-    let down = [0.0, ct, -st];
-    // A new-camera ray r seen in the old camera's frame: q r.
-    let q = mul(
-        &mul(
-            &rotation(down, yaw_rad),
-            &rotation([0.0, 0.0, 1.0], roll_rad),
-        ),
-        &rotation([1.0, 0.0, 0.0], pitch_rad),
-    );
+    let down = Vector3::new(0.0, ct, -st);
+    // A new-camera ray r seen in the old camera's frame: q r (right-handed rotations).
+    let q = Rotation3::from_scaled_axis(down * yaw_rad)
+        * Rotation3::from_scaled_axis(Vector3::z() * roll_rad)
+        * Rotation3::from_scaled_axis(Vector3::x() * pitch_rad);
     let (w, h) = (img.width() as usize, img.height() as usize);
     if w == 0 || h == 0 {
         return;
@@ -228,8 +200,7 @@ fn warp(camera: &ViewCamera, img: &mut RgbImage, yaw_rad: f64, roll_rad: f64, pi
         for (u, px) in row.chunks_exact_mut(3).enumerate() {
             let dx = (u as f64 + 0.5 - cx) / f;
             let g = 1.0 + k1 * (dx * dx + dy * dy);
-            let r = [dx * g, dy * g, 1.0];
-            let p: [f64; 3] = std::array::from_fn(|i| (0..3).map(|k| q[i][k] * r[k]).sum());
+            let p = q * Vector3::new(dx * g, dy * g, 1.0);
             let (mut sx, mut sy) = if p[2] > 1e-6 {
                 (p[0] / p[2], p[1] / p[2])
             } else {
