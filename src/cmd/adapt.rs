@@ -355,12 +355,12 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     }
 
     let remaining = deadline.saturating_duration_since(Instant::now());
-    // The final evaluations: the averaging's four passes over the validation set (the average
-    // and the best epoch, error and loss), then one over the validation and test sets.
-    // With test-time turns, the last two cost one inference a turn.
+    // The final evaluations, over the validation set: the average of the last epochs, then
+    // the chosen model with test-time turns (one inference a turn); then the final model
+    // over the validation and test sets (with turns, if kept).
     let turns = TEST_TIME_TURNS_DEG.len();
     let n_eval: usize =
-        (4 + 2 * turns) * val.len() + turns * tests.iter().map(|(_, t)| t.len()).sum::<usize>();
+        (1 + 2 * turns) * val.len() + turns * tests.iter().map(|(_, t)| t.len()).sum::<usize>();
     // The starting point's weights are read again by training (`init`): this copy is the probe.
     let plan = plan(&start, train.len(), val.len(), n_eval, remaining)?;
     eprintln!(
@@ -436,13 +436,14 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     let report = vision::train(config, &train_set, &val_set, &args.out, hooks);
     let kept: Vec<PathBuf> = kept.into_iter().collect();
     let report = report?;
-    let averaged = average_if_better(&args.out, &kept, &val_set);
+    let best = &report.epochs[report.best_epoch.min(report.epochs.len() - 1)];
+    let averaged = average_if_better(&args.out, &kept, &val_set, best);
     for k in &kept {
         let _ = std::fs::remove_file(k);
     }
-    let averaged = averaged?;
+    let (averaged, loss) = averaged?;
     let turned = match &views {
-        Some(v) => turns_if_better(&args.out, v.camera, &val_set)?,
+        Some(v) => turns_if_better(&args.out, v.camera, &val_set, loss)?,
         None => "none (the lens is not known)".to_string(),
     };
 
@@ -459,7 +460,6 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         table.push(table_line(name, &vision::evaluate(&net, set, 16, false)?));
     }
     table.push("| the paper (Table I) | 14,000 | 4.47 | 4.56 | 7.32 (6.49) | 1.53 (3.72) |".into());
-    let best = &report.epochs[report.best_epoch.min(report.epochs.len() - 1)];
     let summary = format!(
         "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), {} lr {} cosine, {}, {:.0} images/s\nmodel: {}\ntest-time turns: {}\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
         init.display(),
@@ -490,63 +490,63 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
 }
 
 /// Checkpoint averaging at the end of a run: the mean of the `kept` epochs' weights replaces
-/// the model at `out` (the best epoch) when its validation loss is lower. Says which it kept.
+/// the model at `out` (the best epoch, whose validation figures training recorded in `best`)
+/// when its validation loss is lower. Says which it kept, and that model's validation loss.
 fn average_if_better(
     out: &Path,
     kept: &[PathBuf],
     val: &InMemorySamples,
-) -> anyhow::Result<String> {
+    best: &vision::EpochStats,
+) -> anyhow::Result<(String, f32)> {
+    let (Some(lb), Some(pos_m), Some(head_deg)) =
+        (best.val_loss, best.val_pos_err_m, best.val_heading_err_deg)
+    else {
+        anyhow::bail!("the best epoch has no validation figures");
+    };
+    let b = format!("{:.2} cm, {head_deg:.2} deg", 100.0 * pos_m);
     if kept.len() < 2 {
-        return Ok("the best epoch".into());
+        return Ok(("the best epoch".into(), lb));
     }
     let paths: Vec<&Path> = kept.iter().map(PathBuf::as_path).collect();
     let avg =
         vision::average(&paths, &candle_core::Device::Cpu).context("averaging the last epochs")?;
-    let best = runtime::cnn::load_model(out)?;
-    let (a, b) = (
-        vision::evaluate(&avg, val, 16, false)?,
-        vision::evaluate(&best, val, 16, false)?,
-    );
-    let (la, lb) = (
-        vision::validation_loss(&avg, val, 16)?,
-        vision::validation_loss(&best, val, 16)?,
-    );
-    let line =
-        |r: &vision::EvalReport| format!("{:.2} cm, {:.2} deg", r.pos_cm.mean, r.heading_deg.mean);
+    let (r, la) = vision::evaluate_with_loss(&avg, val, 16, false)?;
+    let a = format!("{:.2} cm, {:.2} deg", r.pos_cm.mean, r.heading_deg.mean);
     eprintln!(
-        "validation: the average of the last {} epochs {}, the best epoch {}",
-        kept.len(),
-        line(&a),
-        line(&b)
+        "validation: the average of the last {} epochs {a}, the best epoch {b}",
+        kept.len()
     );
     if la < lb {
         avg.save(out)
             .with_context(|| format!("writing {}", out.display()))?;
-        Ok(format!(
-            "the average of the last {} epochs (validation {} against the best epoch's {})",
-            kept.len(),
-            line(&a),
-            line(&b)
+        Ok((
+            format!(
+                "the average of the last {} epochs (validation {a} against the best epoch's {b})",
+                kept.len()
+            ),
+            la,
         ))
     } else {
-        Ok(format!(
-            "the best epoch (validation {} against the last {} epochs' average {})",
-            line(&b),
-            kept.len(),
-            line(&a)
+        Ok((
+            format!(
+                "the best epoch (validation {b} against the last {} epochs' average {a})",
+                kept.len()
+            ),
+            lb,
         ))
     }
 }
 
-/// Test-time turns ([`TEST_TIME_TURNS_DEG`] through `camera`) for the model at `out` when
-/// they lower its validation loss: written into the model file. Says which it kept.
+/// Test-time turns ([`TEST_TIME_TURNS_DEG`] through `camera`) for the model at `out`, whose
+/// validation loss without them is `plain`, when they lower it: written into the model file.
+/// Says which it kept.
 fn turns_if_better(
     out: &Path,
     camera: vision::ViewCamera,
     val: &InMemorySamples,
+    plain: f32,
 ) -> anyhow::Result<String> {
     let mut net = runtime::cnn::load_model(out)?;
-    let plain = vision::validation_loss(&net, val, 16)?;
     net.set_turns(Some(vision::TestTimeTurns {
         turns_deg: TEST_TIME_TURNS_DEG.to_vec(),
         camera,

@@ -216,19 +216,31 @@ pub fn evaluate(
     batch: usize,
     progress: bool,
 ) -> Result<EvalReport> {
+    Ok(evaluate_with_loss(net, samples, batch, progress)?.0)
+}
+
+/// [`evaluate`] and the [`validation_loss`] of the same predictions, in one pass.
+pub fn evaluate_with_loss(
+    net: &LocNet,
+    samples: &dyn Samples,
+    batch: usize,
+    progress: bool,
+) -> Result<(EvalReport, f32)> {
     if samples.is_empty() {
         return Err(VisionError::EmptySet("test"));
     }
     let t0 = Instant::now();
     let (preds, model_secs) = predict_timed(net, samples, batch, progress)?;
     let total = t0.elapsed().as_secs_f64();
-    Ok(report_from(
+    let loss = mean_l1(&preds);
+    let report = report_from(
         net.spec().architecture.name(),
         preds,
         batch,
         model_secs,
         total,
-    ))
+    );
+    Ok((report, loss))
 }
 
 fn report_from(

@@ -49,7 +49,8 @@ pub use bench::{InferenceTiming, TrainStepTiming, bench_inference, bench_train_s
 pub use data::{AugmentFn, ColourJitter, InMemorySamples, LabelledImage, Samples};
 pub use error::{ModelFileProblem, Result, VisionError};
 pub use eval::{
-    ErrorStats, EvalReport, Prediction, SessionReport, evaluate, validation_loss, write_eval_report,
+    ErrorStats, EvalReport, Prediction, SessionReport, evaluate, evaluate_with_loss,
+    validation_loss, write_eval_report,
 };
 pub use modelfile::{FORMAT, average, load, load_state_dict, load_torchvision_vgg16, save};
 pub use models::{
