@@ -575,12 +575,7 @@ fn camera_file(path: &Path) -> anyhow::Result<vision::ViewCamera> {
         toml::from_str(&text).with_context(|| format!("camera file {}", path.display()))?;
     c.validate()
         .with_context(|| format!("camera file {}", path.display()))?;
-    Ok(vision::ViewCamera {
-        hfov_deg: c.hfov_deg,
-        k1: c.k1,
-        tilt_deg: c.tilt_deg,
-        offset_body_m: c.offset_body_m,
-    })
+    Ok(crate::cmd::train::lens(&c))
 }
 
 /// The synthetic views `blimp adapt` trains with: the default turns with the sources' camera,

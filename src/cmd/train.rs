@@ -70,31 +70,24 @@ impl SplitSamples {
     }
 }
 
-/// The camera of a `dataset.toml` `[camera]` table (the renderer's camera model's fields):
-/// `None` without `hfov_deg`; the other fields default to the renderer's.
+/// The camera of a `dataset.toml` `[camera]` table (the renderer's camera model, as `blimp
+/// dataset` writes it): `None` without `hfov_deg` (a recording's table names its source, not
+/// its lens) or when the table is not a valid camera model.
 pub fn view_camera(table: &toml::Table) -> Option<vision::ViewCamera> {
-    let num = |k: &str| {
-        table
-            .get(k)
-            .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
-    };
-    let d = vision::ViewCamera::default();
-    let offset = table
-        .get("offset_body_m")
-        .and_then(|v| v.as_array())
-        .and_then(|a| {
-            let v: Vec<f64> = a
-                .iter()
-                .filter_map(|x| x.as_float().or_else(|| x.as_integer().map(|i| i as f64)))
-                .collect();
-            <[f64; 3]>::try_from(v).ok()
-        });
-    Some(vision::ViewCamera {
-        hfov_deg: num("hfov_deg")?,
-        k1: num("k1").unwrap_or(d.k1),
-        tilt_deg: num("tilt_deg").unwrap_or(d.tilt_deg),
-        offset_body_m: offset.unwrap_or(d.offset_body_m),
-    })
+    table.get("hfov_deg")?;
+    let c: sim::render::CameraModel = toml::Value::Table(table.clone()).try_into().ok()?;
+    c.validate().ok()?;
+    Some(lens(&c))
+}
+
+/// The synthetic views' camera of a renderer camera model.
+pub fn lens(c: &sim::render::CameraModel) -> vision::ViewCamera {
+    vision::ViewCamera {
+        hfov_deg: c.hfov_deg,
+        k1: c.k1,
+        tilt_deg: c.tilt_deg,
+        offset_body_m: c.offset_body_m,
+    }
 }
 
 /// `name (source)` from `dataset.toml`'s room table, e.g. `default office (rendered)`.
