@@ -3,7 +3,7 @@
 //! with (pinhole or distorted, level or tilted, at the body origin or offset from it).
 
 use sim::render::{CameraModel, Pose, Room, SceneVariation, render};
-use vision::{Pose2, ViewAugment, ViewCamera};
+use vision::{Pose2, ViewAugment};
 
 /// Mean absolute difference per channel, over the pixels at least `margin` px from the
 /// border (the strip a turn cannot see is filled from the edge).
@@ -28,12 +28,7 @@ fn check(camera: CameraModel, yaw_deg: f64, roll_deg: f64, pitch_deg: f64) {
     let scene = SceneVariation::default();
     let pose = Pose::level(0.4, -0.3, 1.6, 0.7);
     let view = ViewAugment {
-        camera: ViewCamera {
-            hfov_deg: camera.hfov_deg,
-            k1: camera.k1,
-            tilt_deg: camera.tilt_deg,
-            offset_body_m: camera.offset_body_m,
-        },
+        camera: blimp::cmd::train::lens(&camera),
         ..ViewAugment::default()
     };
     let mut img = render(&room, &scene, &pose, &camera);
