@@ -88,7 +88,10 @@ fn adapting_to_a_new_room_learns_it_within_the_budget() {
         stdout.contains("validation (held-out session)") && stdout.contains("test split of"),
         "the validation and test Table I: {stdout}"
     );
-    assert!(stdout.contains("only hidden, head trained"), "{stdout}");
+    assert!(
+        stdout.contains("Adam lr 0.0005 cosine, every layer trained"),
+        "{stdout}"
+    );
     assert!(
         stderr.contains("synthetic views: 75%"),
         "a rendered dataset gives its lens: {stderr}"

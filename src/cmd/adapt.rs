@@ -3,10 +3,10 @@
 //!
 //! It decides what a user would otherwise have to: the starting point (the room-agnostic
 //! pretrained model `models/agnostic.safetensors` when it is there, else the shipped model),
-//! what to train (every layer, or only the fully connected layers for a small dataset), the
-//! validation split (a whole held-out session, as the test set will be), the augmentation
-//! (colour jitter and wireless-camera glitches), and the schedule (cosine annealing over as many
-//! epochs as the budget holds, measured on this machine before it starts). It refuses a dataset
+//! the optimiser (Adam over every layer), the validation split (a whole held-out session, as the
+//! test set will be), the augmentation (colour jitter, wireless-camera glitches and synthetic
+//! views), and the schedule (cosine annealing over as many epochs as the budget holds,
+//! measured on this machine before it starts). It refuses a dataset
 //! that is too small or that does not cover the flight area and the headings, saying which.
 
 use std::path::{Path, PathBuf};
@@ -23,8 +23,6 @@ pub const MIN_TRAIN_IMAGES: usize = 500;
 pub const MIN_AREA_COVERAGE: f64 = 0.7;
 /// Fewest of the 36 ten-degree heading bins the training poses must visit.
 pub const MIN_HEADING_BINS: usize = 30;
-/// Below this many training images only the fully connected layers are trained.
-pub const HEAD_ONLY_BELOW: usize = 2_000;
 /// Most validation images (an even subsample of the held-out session beyond it).
 const MAX_VAL_IMAGES: usize = 800;
 /// Epochs at the end of the run whose weights are averaged (checkpoint averaging).
@@ -202,13 +200,9 @@ pub fn renders_dir(out: &Path) -> PathBuf {
 pub struct Plan {
     /// Training epochs that fit the time budget (passes over the training images).
     pub epochs: usize,
-    /// Initial learning rate (cosine annealing to a hundredth).
+    /// Initial learning rate of Adam, which trains every layer (cosine annealing to a
+    /// hundredth).
     pub lr: f64,
-    /// Adam (every layer trained) rather than SGD with momentum (the fully connected layers
-    /// of a small dataset).
-    pub adam: bool,
-    /// Layers trained (empty: all).
-    pub train_only: Vec<String>,
     /// Measured training throughput, images/s.
     pub images_per_s: f64,
     /// Time kept for the final evaluations, s.
@@ -236,21 +230,9 @@ pub fn plan(
     let epochs = ((epochs as f64) * (1.0 - eval_s / remaining.as_secs_f64().max(1.0)))
         .floor()
         .max(1.0) as usize;
-    let fc: Vec<String> = ["hidden", "head"]
-        .into_iter()
-        .filter(|p| {
-            net.named_vars()
-                .iter()
-                .any(|(n, _)| n.starts_with(&format!("{p}.")))
-        })
-        .map(String::from)
-        .collect();
-    let head_only = n_train < HEAD_ONLY_BELOW;
     Ok(Plan {
         epochs,
-        lr: if head_only { 0.005 } else { 5e-4 },
-        adam: !head_only,
-        train_only: if head_only { fc } else { Vec::new() },
+        lr: 5e-4,
         images_per_s: ips,
         eval_s,
     })
@@ -364,20 +346,14 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     // The starting point's weights are read again by training (`init`): this copy is the probe.
     let plan = plan(&start, train.len(), val.len(), n_eval, remaining)?;
     eprintln!(
-        "plan: {} epochs of {} images ({} validation, a held-out session), {:.0} images/s measured, {} cosine from lr {}, training {}, colour jitter and 3% glitches",
+        "plan: {} epochs of {} images ({} validation, a held-out session), {:.0} images/s measured, Adam over every layer, cosine from lr {}, colour jitter and 3% glitches",
         plan.epochs,
         train.len(),
         val.len(),
         plan.images_per_s,
-        if plan.adam { "Adam" } else { "SGD" },
         plan.lr,
-        if plan.train_only.is_empty() {
-            "every layer".to_string()
-        } else {
-            format!("only {}", plan.train_only.join(", "))
-        }
     );
-    let mut config = TrainConfig {
+    let config = TrainConfig {
         architecture: spec.architecture.clone(),
         normalisation: spec.normalisation,
         epochs: plan.epochs,
@@ -392,17 +368,13 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         dataset: sources.join(" + "),
         room: rooms.join(" + "),
         schedule: vision::LrSchedule::Cosine,
-        train_only: plan.train_only.clone(),
         view_augment: views,
-        ..TrainConfig::default()
-    };
-    config.sgd.lr = plan.lr;
-    if plan.adam {
-        config.adam = Some(vision::AdamParams {
+        adam: Some(vision::AdamParams {
             lr: plan.lr,
             ..vision::AdamParams::default()
-        });
-    }
+        }),
+        ..TrainConfig::default()
+    };
     if let Some(parent) = args.out.parent() {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("creating {}", parent.display()))?;
@@ -461,19 +433,13 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     }
     table.push("| the paper (Table I) | 14,000 | 4.47 | 4.56 | 7.32 (6.49) | 1.53 (3.72) |".into());
     let summary = format!(
-        "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), {} lr {} cosine, {}, {:.0} images/s\nmodel: {}\ntest-time turns: {}\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
+        "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), Adam lr {} cosine, every layer trained, {:.0} images/s\nmodel: {}\ntest-time turns: {}\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
         init.display(),
         sources.join(" + "),
         plan.epochs,
         report.epochs.len(),
         best.epoch + 1,
-        if plan.adam { "Adam" } else { "SGD" },
         plan.lr,
-        if plan.train_only.is_empty() {
-            "every layer trained".to_string()
-        } else {
-            format!("only {} trained", plan.train_only.join(", "))
-        },
         plan.images_per_s,
         averaged,
         turned,
@@ -748,15 +714,13 @@ mod tests {
     }
 
     #[test]
-    fn the_plan_trains_every_layer_with_adam_unless_the_dataset_is_small() {
+    fn the_plan_fits_more_epochs_of_fewer_images_in_the_same_time() {
         let net = runtime::cnn::load_model(&runtime::cnn::default_model_path()).expect("model");
         let big = plan(&net, 9_000, 800, 2_200, Duration::from_secs(600)).expect("plan");
-        assert!(big.adam && big.train_only.is_empty(), "{big:?}");
         assert_eq!(big.lr, 5e-4);
         assert!(big.epochs >= 1);
         let small = plan(&net, 1_500, 150, 300, Duration::from_secs(600)).expect("plan");
-        assert!(!small.adam, "{small:?}");
-        assert_eq!(small.train_only, ["hidden", "head"]);
         assert!(small.epochs > big.epochs, "{small:?} vs {big:?}");
+        assert_eq!(small.lr, big.lr, "one plan for every size");
     }
 }

@@ -200,7 +200,9 @@ pub struct TrainArgs {
     #[arg(long, value_enum, default_value = "step")]
     pub schedule: ScheduleArg,
     /// Train only the layers whose names start with these prefixes, comma separated (e.g.
-    /// `hidden,head`; the convolutions are `convs.0` to `convs.5`); default: every layer.
+    /// `hidden,head`; the convolutions are `convs.0` up, as many as the network has); default:
+    /// every layer. For `compact`, the frozen layers take no gradient and the backward pass
+    /// stops above the lowest trained convolution, so a step is faster.
     #[arg(long, value_delimiter = ',')]
     pub train_only: Vec<String>,
     /// Pretrain with one output layer per training session (one per room in a

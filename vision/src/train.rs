@@ -406,7 +406,7 @@ pub fn train(
     };
     let ckpt = checkpoint_path(out);
 
-    let (net, mut opt, mut history, mut best) = match (&config.resume, &config.init) {
+    let (mut net, mut opt, mut history, mut best) = match (&config.resume, &config.init) {
         (Some(path), _) => resume(path, spec, &config, &device)?,
         (None, init) => {
             let net = match init {
@@ -417,6 +417,7 @@ pub fn train(
             (net, opt, Vec::new(), None)
         }
     };
+    net.freeze_untrained(&config.train_only);
     let start_epoch = history.len();
     let mut heads = if config.per_session_heads {
         if config.resume.is_some() {

@@ -361,3 +361,47 @@ fn inference_after_the_weights_change_uses_the_new_weights() {
     assert_ne!(before, after);
     assert_eq!(after, reference);
 }
+
+#[test]
+fn frozen_layers_take_no_gradient_and_change_nothing_else() {
+    // Frozen first convolutions run outside the graph; a frozen middle layer or the hidden
+    // layer is a constant inside it. The output and the trained layers' gradients are the same
+    // numbers as with every layer trained.
+    let xs = input(3, 64, 48, 7);
+    let ys = Tensor::from_vec(
+        (0..12).map(|i| (i as f32 / 6.0) - 1.0).collect::<Vec<_>>(),
+        (3, 4),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let (out_all, grads_all) =
+        output_and_gradients(&compact([64, 48], vec![4, 8, 8, 16], 8), &xs, &ys);
+    for trained in [
+        vec!["convs.2", "convs.3", "hidden", "head"],
+        vec!["convs.1", "convs.3", "head"],
+        vec!["head"],
+        vec!["convs.0", "head"],
+    ] {
+        let mut net = compact([64, 48], vec![4, 8, 8, 16], 8);
+        let prefixes: Vec<String> = trained.iter().map(|s| s.to_string()).collect();
+        net.freeze_untrained(&prefixes);
+        let out = net.forward(&xs).unwrap();
+        assert_eq!(
+            max_abs_diff(&out, &out_all),
+            0.0,
+            "{trained:?}: the output changed"
+        );
+        let grads = vision::l1_loss(&out, &ys).unwrap().backward().unwrap();
+        for ((name, var), (_, g_all)) in net.named_vars().iter().zip(&grads_all) {
+            let is_trained = trained.iter().any(|p| name.starts_with(p));
+            match grads.get(var) {
+                Some(g) => {
+                    assert!(is_trained, "{trained:?}: frozen {name} took a gradient");
+                    let d = max_abs_diff(g, g_all) / largest_magnitude(g_all).max(1e-3);
+                    assert!(d < 1e-6, "{trained:?}: gradient of {name} differs by {d}");
+                }
+                None => assert!(!is_trained, "{trained:?}: no gradient for trained {name}"),
+            }
+        }
+    }
+}

@@ -160,6 +160,33 @@ impl Compact {
         })
     }
 
+    /// Freezes every layer none of whose tensors `trained` selects (given a tensor name such as
+    /// `convs.3.weight`): its weights become constants of the graph, so training computes no
+    /// gradient for them, and none below the lowest trained convolution (the frozen first
+    /// convolutions run outside the graph). Same numbers either way.
+    pub(crate) fn freeze(&mut self, trained: impl Fn(&str) -> bool) {
+        let kept = |layer: &str| {
+            ["weight", "bias"]
+                .iter()
+                .any(|t| trained(&format!("{layer}.{t}")))
+        };
+        for (i, c) in self.convs.iter_mut().enumerate() {
+            if !kept(&format!("convs.{i}")) {
+                c.freeze();
+            }
+        }
+        let freeze_linear =
+            |l: &Linear| Linear::new(l.weight().detach(), l.bias().map(Tensor::detach));
+        if let Some(h) = &mut self.hidden {
+            if !kept("hidden") {
+                *h = freeze_linear(h);
+            }
+        }
+        if !kept("head") {
+            self.head = freeze_linear(&self.head);
+        }
+    }
+
     /// `[B, 3, H, W]` (normalised) -> `[B, F]`, what the head sees: the flattened last
     /// feature map, through the hidden layer and its ReLU when there is one. With gradients.
     pub fn features(&self, xs: &Tensor) -> Result<Tensor> {
@@ -179,9 +206,21 @@ impl Compact {
                     .zip(&ws)
                     .map(|(c, w)| c.stack_conv(w))
                     .collect();
-                conv_stack_nhwc(&xs.permute((0, 2, 3, 1))?, &stack)?
-                    .relu()?
-                    .permute((0, 3, 1, 2))?
+                // Frozen first layers (see `Compact::freeze`) run as a chain of their own,
+                // outside the graph: the backward pass stops above them.
+                let frozen = if xs.track_op() {
+                    0
+                } else {
+                    self.convs.iter().take_while(|c| c.is_frozen()).count()
+                };
+                let x = xs.permute((0, 2, 3, 1))?;
+                let y = if frozen == 0 || frozen == stack.len() {
+                    conv_stack_nhwc(&x, &stack)?
+                } else {
+                    let below = conv_stack_nhwc(&x, &stack[..frozen])?.relu()?;
+                    conv_stack_nhwc(&below, &stack[frozen..])?
+                };
+                y.relu()?.permute((0, 3, 1, 2))?
             }
             ConvBackend::Candle => {
                 let mut x = xs.clone();

@@ -59,6 +59,18 @@ impl Conv {
         })
     }
 
+    /// Makes the kernel and bias constants of the autograd graph (a frozen layer): they share
+    /// the variables' storage, but no gradient is computed for them.
+    pub(crate) fn freeze(&mut self) {
+        self.weight = self.weight.detach();
+        self.bias = self.bias.detach();
+    }
+
+    /// Whether neither the kernel nor the bias takes a gradient (see [`Conv::freeze`]).
+    pub(crate) fn is_frozen(&self) -> bool {
+        !self.weight.track_op() && !self.bias.track_op()
+    }
+
     /// The kernel in the custom ops' `[K, K, Cin, Cout]` layout (a copy).
     pub(crate) fn weight_nhwc(&self) -> Result<Tensor> {
         self.weight.permute((2, 3, 1, 0))?.contiguous()

@@ -247,6 +247,19 @@ impl LocNet {
         })
     }
 
+    /// Freezes the layers that none of `prefixes` (as [`crate::TrainConfig::train_only`];
+    /// empty: every layer is trained) selects, so that training computes no gradient for
+    /// them: a `compact` network then skips the backward pass below its lowest trained
+    /// layer. A VGG-16 is left as it is (its frozen layers' gradients are computed, unused).
+    pub fn freeze_untrained(&mut self, prefixes: &[String]) {
+        if prefixes.is_empty() {
+            return;
+        }
+        if let Net::Compact(c) = &mut self.net {
+            c.freeze(|name| prefixes.iter().any(|p| name.starts_with(p.as_str())));
+        }
+    }
+
     /// The test-time turns the predictions are averaged over, if any.
     pub fn turns(&self) -> Option<&crate::views::TestTimeTurns> {
         self.turns.as_ref()
