@@ -177,10 +177,10 @@ impl Compact {
         }
         let freeze_linear =
             |l: &Linear| Linear::new(l.weight().detach(), l.bias().map(Tensor::detach));
-        if let Some(h) = &mut self.hidden {
-            if !kept("hidden") {
-                *h = freeze_linear(h);
-            }
+        if let Some(h) = &mut self.hidden
+            && !kept("hidden")
+        {
+            *h = freeze_linear(h);
         }
         if !kept("head") {
             self.head = freeze_linear(&self.head);
