@@ -19,6 +19,9 @@ use crate::cmd::train::{SplitSamples, glitch_augmentation, parse_device};
 
 /// Fewest training images `blimp adapt` accepts.
 pub const MIN_TRAIN_IMAGES: usize = 500;
+/// Fewest training images of `--data` beside `--room`'s renders (the renders cover the flight
+/// area; these are what the validation is held out from).
+pub const MIN_IMAGES_BESIDE_RENDERS: usize = 100;
 /// Least share of the flight area's 0.25 m cells the training poses must visit.
 pub const MIN_AREA_COVERAGE: f64 = 0.7;
 /// Fewest of the 36 ten-degree heading bins the training poses must visit.
@@ -175,12 +178,29 @@ fn flight_area_m(info: &dataset::DatasetInfo) -> f64 {
 
 /// Loads a dataset's `train` split after checking it can be adapted to, and its `test`
 /// split if it has one.
-fn load_checked(root: &Path) -> anyhow::Result<(SplitSamples, Option<SplitSamples>)> {
+///
+/// With `beside_renders` (recordings trained on together with `--room`'s renders, which cover
+/// the flight area and the headings), the recordings only need enough images to validate on:
+/// at least [`MIN_IMAGES_BESIDE_RENDERS`], wherever they were taken.
+fn load_checked(
+    root: &Path,
+    beside_renders: bool,
+) -> anyhow::Result<(SplitSamples, Option<SplitSamples>)> {
     let ds = dataset::load(root).with_context(|| format!("loading dataset {}", root.display()))?;
     let train = ds
         .split("train")
         .with_context(|| format!("dataset {} has no `train` split", root.display()))?;
-    if let Some(why) = refusal(&train.samples, flight_area_m(&ds.info)) {
+    let why = if beside_renders {
+        (train.samples.len() < MIN_IMAGES_BESIDE_RENDERS).then(|| {
+            format!(
+                "{} training images; beside renders blimp adapt needs at least {MIN_IMAGES_BESIDE_RENDERS} to validate on (record longer)",
+                train.samples.len()
+            )
+        })
+    } else {
+        refusal(&train.samples, flight_area_m(&ds.info))
+    };
+    if let Some(why) = why {
         anyhow::bail!("dataset {} cannot be adapted to: {why}", root.display());
     }
     let test = match ds.split("test") {
@@ -296,7 +316,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         );
         crate::cmd::dataset::generate(&render_args(args, room, &dir, w, h), &dir)?;
         eprintln!("rendered in {:.0} s", t0.elapsed().as_secs_f64());
-        let (tr, test) = load_checked(&dir)?;
+        let (tr, test) = load_checked(&dir, false)?;
         rooms.push(tr.room().to_string());
         cameras.push(tr.camera());
         sources.push(format!("{} renders of {}", tr.len(), room.display()));
@@ -307,7 +327,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         }
     }
     if let Some(data) = &args.data {
-        let (tr, test) = load_checked(data)?;
+        let (tr, test) = load_checked(data, args.room.is_some())?;
         rooms.push(tr.room().to_string());
         cameras.push(match &args.camera {
             Some(file) => Some(camera_file(file)?),
@@ -604,6 +624,41 @@ mod tests {
             },
             session: session.into(),
         }
+    }
+
+    /// A dataset of `n` training frames of the repainted office, 32x32, in `dir`.
+    fn small_dataset(dir: &Path, n: usize) {
+        let args = AdaptArgs {
+            data: None,
+            room: Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("rooms/repainted-office.toml")),
+            out: dir.join("m.safetensors"),
+            minutes: 1.0,
+            init: None,
+            renders: n,
+            seed: 4,
+            device: "cpu".into(),
+            camera: None,
+        };
+        let room = args.room.clone().expect("room");
+        crate::cmd::dataset::generate(&render_args(&args, &room, dir, 32, 32), dir)
+            .expect("render");
+    }
+
+    #[test]
+    fn recordings_beside_renders_need_only_enough_images_to_validate_on() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let (few, fewer) = (dir.path().join("few"), dir.path().join("fewer"));
+        small_dataset(&few, 150);
+        small_dataset(&fewer, 60);
+        // On their own, 150 frames are too few (and cover too little).
+        let e = format!("{:#}", load_checked(&few, false).expect_err("too few alone"));
+        assert!(e.contains("150 training images") && e.contains("at least 500"), "{e}");
+        // Beside renders, which cover the flight area, they are what validates.
+        let (train, test) = load_checked(&few, true).expect("enough beside renders");
+        assert_eq!(train.len(), 150);
+        assert!(test.is_some());
+        let e = format!("{:#}", load_checked(&fewer, true).expect_err("too few to validate"));
+        assert!(e.contains("60 training images") && e.contains("at least 100"), "{e}");
     }
 
     #[test]
