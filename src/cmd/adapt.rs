@@ -651,14 +651,26 @@ mod tests {
         small_dataset(&few, 150);
         small_dataset(&fewer, 60);
         // On their own, 150 frames are too few (and cover too little).
-        let e = format!("{:#}", load_checked(&few, false).expect_err("too few alone"));
-        assert!(e.contains("150 training images") && e.contains("at least 500"), "{e}");
+        let e = format!(
+            "{:#}",
+            load_checked(&few, false).expect_err("too few alone")
+        );
+        assert!(
+            e.contains("150 training images") && e.contains("at least 500"),
+            "{e}"
+        );
         // Beside renders, which cover the flight area, they are what validates.
         let (train, test) = load_checked(&few, true).expect("enough beside renders");
         assert_eq!(train.len(), 150);
         assert!(test.is_some());
-        let e = format!("{:#}", load_checked(&fewer, true).expect_err("too few to validate"));
-        assert!(e.contains("60 training images") && e.contains("at least 100"), "{e}");
+        let e = format!(
+            "{:#}",
+            load_checked(&fewer, true).expect_err("too few to validate")
+        );
+        assert!(
+            e.contains("60 training images") && e.contains("at least 100"),
+            "{e}"
+        );
     }
 
     #[test]
