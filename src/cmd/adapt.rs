@@ -653,7 +653,7 @@ mod tests {
         // On their own, 150 frames are too few (and cover too little).
         let e = format!(
             "{:#}",
-            load_checked(&few, false).expect_err("too few alone")
+            load_checked(&few, false).err().expect("too few alone")
         );
         assert!(
             e.contains("150 training images") && e.contains("at least 500"),
@@ -665,7 +665,9 @@ mod tests {
         assert!(test.is_some());
         let e = format!(
             "{:#}",
-            load_checked(&fewer, true).expect_err("too few to validate")
+            load_checked(&fewer, true)
+                .err()
+                .expect("too few to validate")
         );
         assert!(
             e.contains("60 training images") && e.contains("at least 100"),
