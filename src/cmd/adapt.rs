@@ -84,13 +84,28 @@ pub fn default_init() -> PathBuf {
 }
 
 /// Why a dataset cannot be adapted to, or `None` if it can: too few images, or poses that do
-/// not cover the flight area or the headings.
-pub fn refusal(samples: &[dataset::PoseRow], flight_area_m: f64) -> Option<String> {
-    if samples.len() < MIN_TRAIN_IMAGES {
+/// not cover the flight area or the headings. With `beside_renders` (recordings trained on
+/// together with `--room`'s renders, which cover the flight area and the headings), the
+/// recordings only need enough images to validate on: at least [`MIN_IMAGES_BESIDE_RENDERS`],
+/// wherever they were taken.
+pub fn refusal(
+    samples: &[dataset::PoseRow],
+    flight_area_m: f64,
+    beside_renders: bool,
+) -> Option<String> {
+    let (least, purpose) = if beside_renders {
+        (MIN_IMAGES_BESIDE_RENDERS, " beside renders, to validate on")
+    } else {
+        (MIN_TRAIN_IMAGES, "")
+    };
+    if samples.len() < least {
         return Some(format!(
-            "{} training images; blimp adapt needs at least {MIN_TRAIN_IMAGES} (record longer)",
+            "{} training images; blimp adapt needs at least {least}{purpose} (record longer)",
             samples.len()
         ));
+    }
+    if beside_renders {
+        return None;
     }
     let c = dataset::coverage(samples, flight_area_m, 0.25);
     let area = c.cells_covered as f64 / c.cells_total.max(1) as f64;
@@ -177,11 +192,7 @@ fn flight_area_m(info: &dataset::DatasetInfo) -> f64 {
 }
 
 /// Loads a dataset's `train` split after checking it can be adapted to, and its `test`
-/// split if it has one.
-///
-/// With `beside_renders` (recordings trained on together with `--room`'s renders, which cover
-/// the flight area and the headings), the recordings only need enough images to validate on:
-/// at least [`MIN_IMAGES_BESIDE_RENDERS`], wherever they were taken.
+/// split if it has one; `beside_renders` as [`refusal`]'s.
 fn load_checked(
     root: &Path,
     beside_renders: bool,
@@ -190,17 +201,7 @@ fn load_checked(
     let train = ds
         .split("train")
         .with_context(|| format!("dataset {} has no `train` split", root.display()))?;
-    let why = if beside_renders {
-        (train.samples.len() < MIN_IMAGES_BESIDE_RENDERS).then(|| {
-            format!(
-                "{} training images; beside renders blimp adapt needs at least {MIN_IMAGES_BESIDE_RENDERS} to validate on (record longer)",
-                train.samples.len()
-            )
-        })
-    } else {
-        refusal(&train.samples, flight_area_m(&ds.info))
-    };
-    if let Some(why) = why {
+    if let Some(why) = refusal(&train.samples, flight_area_m(&ds.info), beside_renders) {
         anyhow::bail!("dataset {} cannot be adapted to: {why}", root.display());
     }
     let test = match ds.split("test") {
@@ -711,7 +712,7 @@ mod tests {
     fn small_or_narrow_datasets_are_refused_with_the_reason() {
         let few: Vec<_> = (0..100).map(|_| pose(0.0, 0.0, 0.0)).collect();
         assert!(
-            refusal(&few, 3.0)
+            refusal(&few, 3.0, false)
                 .expect("too few")
                 .contains("at least 500")
         );
@@ -723,7 +724,7 @@ mod tests {
                 pose(3.0 * a - 1.5 + 0.01, 3.0 * b - 1.5 + 0.01, yaw)
             })
             .collect();
-        assert_eq!(refusal(&full, 3.0), None);
+        assert_eq!(refusal(&full, 3.0, false), None);
         // Only one corner of the area.
         let corner: Vec<_> = full
             .iter()
@@ -734,7 +735,7 @@ mod tests {
             })
             .collect();
         assert!(
-            refusal(&corner, 3.0)
+            refusal(&corner, 3.0, false)
                 .expect("narrow")
                 .contains("flight area")
         );
@@ -748,7 +749,7 @@ mod tests {
             })
             .collect();
         assert!(
-            refusal(&one_way, 3.0)
+            refusal(&one_way, 3.0, false)
                 .expect("one heading")
                 .contains("heading")
         );

@@ -342,8 +342,14 @@ fn trainable(net: &LocNet, prefixes: &[String]) -> Result<Vec<(String, candle_co
     }
     Ok(vars
         .into_iter()
-        .filter(|(name, _)| prefixes.iter().any(|p| name.starts_with(p.as_str())))
+        .filter(|(name, _)| trains(prefixes, name))
         .collect())
+}
+
+/// Whether `train_only` (as [`TrainConfig::train_only`]; empty: every variable) trains the
+/// variable `name`.
+pub(crate) fn trains(train_only: &[String], name: &str) -> bool {
+    train_only.is_empty() || train_only.iter().any(|p| name.starts_with(p.as_str()))
 }
 
 /// L1 loss, mean over all elements (PyTorch's `nn.L1Loss()`).

@@ -256,7 +256,7 @@ impl LocNet {
             return;
         }
         if let Net::Compact(c) = &mut self.net {
-            c.freeze(|name| prefixes.iter().any(|p| name.starts_with(p.as_str())));
+            c.freeze(|name| crate::train::trains(prefixes, name));
         }
     }
 
