@@ -17,16 +17,7 @@ use sim::render::{CameraModel, Room, SceneVariation, render};
 
 #[path = "../runtime/tests/support/fly_scene.rs"]
 mod fly_scene;
-use fly_scene::{GCS, Heard, POSE, arm, gcs_heartbeat, mocap};
-
-/// `N` distinct UDP ports, free at the time of asking, for `blimp fly` to bind (`udpin`). The
-/// `N` sockets are held at once, so no port repeats. Bind the test's own sockets (which ask the
-/// kernel for any free port) before asking, so that none of them can take a port meant for the
-/// bridge between now and its bind.
-fn free_udp_ports<const N: usize>() -> [u16; N] {
-    let held: [UdpSocket; N] = std::array::from_fn(|_| any_port_socket());
-    held.map(|s| s.local_addr().expect("local addr").port())
-}
+use fly_scene::{GCS, Heard, POSE, arm, bridge_udp_ports, gcs_heartbeat, mocap};
 
 /// A socket on any free port, for a test's own sender (ground station, motion capture).
 fn any_port_socket() -> UdpSocket {
@@ -207,7 +198,7 @@ fn fly_arms_localizes_and_reports_live_error_against_motion_capture() {
     let gondola = PtyGondola::start(true);
     let frames = camera_folder(tmp.path(), 180, 128, 128);
     let (gcs_sock, mocap_sock) = (any_port_socket(), any_port_socket());
-    let [gcs_port, truth_port] = free_udp_ports();
+    let [gcs_port, truth_port] = bridge_udp_ports();
     let out = tmp.path().join("report");
     let fly = fly_in_background(options(
         &gondola,
@@ -274,7 +265,7 @@ fn fly_refuses_to_arm_with_the_reason() {
         (&good, false, "gondola silent"),
     ];
     let sockets: [UdpSocket; 3] = std::array::from_fn(|_| any_port_socket());
-    let ports: [u16; 3] = free_udp_ports();
+    let ports: [u16; 3] = bridge_udp_ports();
     let runs: Vec<_> = cases
         .into_iter()
         .zip(ports)

@@ -18,7 +18,7 @@ use runtime::fly::{FlyLoop, FlyReport, LoopSettings, Now};
 use sim::render::{CameraModel, Room, SceneVariation, render};
 
 mod support;
-use support::fly_scene::{GCS, Heard, POSE, arm, gcs_heartbeat, mocap};
+use support::fly_scene::{GCS, Heard, POSE, arm, bridge_udp_ports, gcs_heartbeat, mocap};
 
 /// The virtual wall clock at the loop's start (any Unix time after 2015, for signing).
 const UNIX_START: Duration = Duration::from_secs(1_800_000_000);
@@ -46,12 +46,7 @@ fn run(s: &Scenario) -> (Heard<Duration>, FlyReport, Steps) {
     let px = model_px(&net);
     let gcs = UdpSocket::bind("127.0.0.1:0").expect("bind");
     gcs.set_nonblocking(true).expect("nonblocking");
-    // The bridge binds a port the kernel picks; ask for one, release it, give it to the bridge.
-    let port = UdpSocket::bind("127.0.0.1:0")
-        .expect("bind")
-        .local_addr()
-        .expect("addr")
-        .port();
+    let [port] = bridge_udp_ports();
     let bridge = Bridge::new(&BridgeOptions {
         mavlink: vec![format!("udpin:127.0.0.1:{port}").parse().expect("spec")],
         ..BridgeOptions::new(runtime::config::Config::default())

@@ -20,13 +20,45 @@ def blimp_bin() -> pathlib.Path:
     return path
 
 
+def _ephemeral_low() -> int:
+    try:
+        return int(pathlib.Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
+_LOW = max(1024, _ephemeral_low() - 10_000)
+_SPAN = _ephemeral_low() - _LOW
+_next = os.getpid() % _SPAN
+
+
+def _unclaimed_port(kind) -> int:
+    """A port free when asked for, below the kernel's ephemeral range, where no socket bound to
+    port 0 (the bridge's own, a client's, another test's) can be given it before its user binds
+    it: a port asked of the kernel and released can be. Taken in turn, so never twice."""
+    global _next
+    for _ in range(_SPAN):
+        port = _LOW + _next % _SPAN
+        _next += 1
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free port in {_LOW}..{_LOW + _SPAN}")
+
+
 def free_udp_port() -> int:
-    """A UDP port free at the time of asking, for a client that binds it itself (MAVSDK): have
-    it bind before the bridge starts. Where we open the socket ourselves, `gcs.udpin_any_port`
-    binds first and so cannot race."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A UDP port for one side (the bridge's `udpin`, or a client that binds it itself, as
+    MAVSDK does) to bind some time later. Where we open the socket ourselves,
+    `gcs.udpin_any_port` binds at once and so needs none."""
+    return _unclaimed_port(socket.SOCK_DGRAM)
+
+
+def free_tcp_port() -> int:
+    """A TCP port for the bridge to listen on some time later (see `free_udp_port`)."""
+    return _unclaimed_port(socket.SOCK_STREAM)
 
 
 class Bridge:

@@ -4,7 +4,6 @@ queryable answers, and the liveliness token vanishes when the bridge stops."""
 
 import json
 import os
-import socket
 import time
 
 import pytest
@@ -15,14 +14,8 @@ from pymavlink import mavutil  # noqa: E402
 
 zenoh = pytest.importorskip("zenoh")
 
-from conftest import SPEED  # noqa: E402
+from conftest import SPEED, free_tcp_port  # noqa: E402
 from gcs import udpin_any_port  # noqa: E402
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def open_client(endpoint, timeout=15.0):

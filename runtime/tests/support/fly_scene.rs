@@ -3,6 +3,9 @@
 //! taken from, the ground station's messages, the motion capture's, and what the ground station
 //! listens for.
 
+use std::net::UdpSocket;
+use std::sync::atomic::{AtomicU16, Ordering};
+
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use sim::render::Pose;
@@ -91,4 +94,34 @@ impl<T> Heard<T> {
             _ => {}
         }
     }
+}
+
+/// `N` distinct UDP ports on 127.0.0.1, free when asked for, for the bridge to bind (`udpin`)
+/// some time later.
+///
+/// A port asked of the kernel and released (bind to port 0, drop) can be handed to any other
+/// socket bound to port 0 before the bridge binds it, and in CI one was ("Address already in
+/// use"). These ports lie below the kernel's ephemeral range
+/// (`/proc/sys/net/ipv4/ip_local_port_range`, from 32768 by default), which is where every
+/// socket bound to port 0 gets its port, and they are taken in turn from one counter, so no two
+/// tests of this process are given the same port. The counter starts at an offset set by the
+/// process id, so two test processes side by side start apart.
+pub fn bridge_udp_ports<const N: usize>() -> [u16; N] {
+    static NEXT: AtomicU16 = AtomicU16::new(0);
+    let ephemeral_low: u16 = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse().ok())
+        .unwrap_or(32768);
+    let low = ephemeral_low.saturating_sub(10_000).max(1024);
+    let span = ephemeral_low - low;
+    let offset = (std::process::id() % u32::from(span)) as u16;
+    std::array::from_fn(|_| {
+        for _ in 0..span {
+            let port = low + (offset + NEXT.fetch_add(1, Ordering::Relaxed) % span) % span;
+            if UdpSocket::bind(("127.0.0.1", port)).is_ok() {
+                return port;
+            }
+        }
+        panic!("no free UDP port in {low}..{ephemeral_low}")
+    })
 }
