@@ -96,6 +96,11 @@ fn adapting_to_a_new_room_learns_it_within_the_budget() {
         stderr.contains("synthetic views: 75%"),
         "a rendered dataset gives its lens: {stderr}"
     );
+    // Rendered 0.2 s apart (`blimp dataset`'s default): the report says to spread them out.
+    assert!(
+        stdout.contains("note: the training frames are 0.20 s apart"),
+        "{stdout}"
+    );
     // The model is the best epoch or the last epochs' average, whichever validates better, and
     // the epochs kept for the average are gone.
     assert!(stdout.contains("model: the "), "{stdout}");

@@ -150,6 +150,54 @@ mod tests {
         }
     }
 
+    #[test]
+    fn a_session_appended_to_a_split_follows_its_rows_and_replaces_no_frame() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut info = write_small(dir.path(), ImageFormat::Png);
+        let image = info.image;
+        let img = RgbImage::from_pixel(16, 12, image::Rgb([9, 9, 9]));
+        let mut w = SplitWriter::append(dir.path(), "train", &image).expect("append");
+        for i in 6..9 {
+            w.write_image(sample(i, 5), &img).expect("write");
+        }
+        let split = w.finish().expect("finish");
+        assert_eq!(split.count, 9);
+        assert_eq!(split.sessions, [0, 1, 5]);
+        info.splits.insert("train".into(), split);
+        write_info(dir.path(), &info).expect("info");
+        let ds = load(dir.path()).expect("load");
+        let train = ds.split("train").expect("train");
+        let files: Vec<_> = train.samples.iter().map(|s| s.file.as_str()).collect();
+        assert_eq!(
+            files[5..],
+            ["000005.png", "000006.png", "000007.png", "000008.png"]
+        );
+        assert_eq!(
+            train.load_image(2).expect("old frame").get_pixel(3, 4).0,
+            [45, 80, 80]
+        );
+        assert_eq!(
+            train.load_image(8).expect("new frame").get_pixel(3, 4).0,
+            [9, 9, 9]
+        );
+
+        // A frame in the way of the next name is an error, not written over.
+        let stray = dir.path().join("train").join("000009.png");
+        std::fs::write(&stray, b"not ours").expect("stray");
+        let mut w = SplitWriter::append(dir.path(), "train", &image).expect("append");
+        let e = w.write_image(sample(9, 6), &img).expect_err("in the way");
+        assert!(e.to_string().contains("never replaces"), "{e}");
+        assert_eq!(std::fs::read(&stray).expect("stray"), b"not ours");
+
+        // A damaged poses.csv is refused before anything is added.
+        let csv = dir.path().join("test").join(POSES_FILE);
+        let mut text = std::fs::read_to_string(&csv).expect("csv");
+        text.push_str("000006.png,oops\n");
+        std::fs::write(&csv, &text).expect("damage");
+        SplitWriter::append(dir.path(), "test", &image).expect_err("damaged");
+        assert_eq!(std::fs::read_to_string(&csv).expect("csv"), text);
+    }
+
     fn expect_err(root: &Path) -> String {
         match load(root) {
             Ok(_) => panic!("loaded a bad dataset"),

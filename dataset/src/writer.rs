@@ -32,6 +32,8 @@ pub struct SplitWriter {
     csv_path: PathBuf,
     count: usize,
     sessions: BTreeSet<u32>,
+    /// Refuse to write over an existing frame (when adding to a split).
+    keep_existing: bool,
 }
 
 impl SplitWriter {
@@ -49,6 +51,43 @@ impl SplitWriter {
             csv_path,
             count: 0,
             sessions: BTreeSet::new(),
+            keep_existing: false,
+        })
+    }
+
+    /// Opens `root/split/` to add frames after the rows its `poses.csv` holds (another
+    /// recording session into the same split), or creates it as [`create`](Self::create) does
+    /// when it has no `poses.csv`. The existing rows are read and checked first (a damaged
+    /// file is an error, and nothing is written); new frames are numbered after them, and one
+    /// whose file already exists is an error rather than written over. The caller checks that
+    /// the frames' size and format are the split's (`dataset.toml`).
+    pub fn append(root: &Path, split: &str, image: &ImageInfo) -> Result<Self, DatasetError> {
+        let dir = root.join(split);
+        let csv_path = dir.join(POSES_FILE);
+        if !csv_path.exists() {
+            return Self::create(root, split, image);
+        }
+        let rows = crate::read_poses(&csv_path)?;
+        let ends_a_line = fs::read(&csv_path)
+            .map_err(io(&csv_path))?
+            .last()
+            .is_none_or(|&b| b == b'\n');
+        let file = fs::OpenOptions::new()
+            .append(true)
+            .open(&csv_path)
+            .map_err(io(&csv_path))?;
+        let mut csv = BufWriter::new(file);
+        if !ends_a_line {
+            writeln!(csv).map_err(io(&csv_path))?;
+        }
+        Ok(Self {
+            dir,
+            image: *image,
+            csv,
+            csv_path,
+            count: rows.len(),
+            sessions: rows.iter().map(|r| r.session).collect(),
+            keep_existing: true,
         })
     }
 
@@ -103,6 +142,12 @@ impl SplitWriter {
             message,
         })?;
         let path = self.dir.join(&sample.file);
+        if self.keep_existing && path.exists() {
+            return Err(DatasetError::Invalid {
+                path,
+                message: "already exists; a frame added to a split never replaces one".into(),
+            });
+        }
         fs::write(&path, bytes).map_err(io(&path))?;
         writeln!(self.csv, "{}", sample.to_row()).map_err(io(&self.csv_path))?;
         self.count += 1;

@@ -126,6 +126,40 @@ pub fn refusal(
     None
 }
 
+/// Frames of one session closer together than this, s (median) draw a note: the same number of
+/// frames spread over a longer walk adapts better.
+pub const CLOSE_FRAMES_S: f64 = 0.3;
+
+/// A note when a recording's frames lie close together in time: the median gap between
+/// consecutive frames of a session below [`CLOSE_FRAMES_S`]. In two evaluation rooms, 10,000
+/// frames 0.5 s apart adapted to 7.7 and 7.4 cm where 10,000 taken 0.2 s apart reached 10.3
+/// and 8.9 cm (BENCHMARKS.md, "Adapting to a new room"); a camera at 30 Hz takes them 33 ms
+/// apart.
+pub fn spacing_note(samples: &[dataset::PoseRow]) -> Option<String> {
+    let mut by_session: std::collections::BTreeMap<u32, Vec<f64>> = Default::default();
+    for s in samples {
+        by_session.entry(s.session).or_default().push(s.timestamp_s);
+    }
+    let mut gaps = Vec::new();
+    let mut span_s = 0.0;
+    for times in by_session.values_mut() {
+        times.sort_by(f64::total_cmp);
+        gaps.extend(times.windows(2).map(|w| w[1] - w[0]));
+        span_s += times.last().unwrap_or(&0.0) - times.first().unwrap_or(&0.0);
+    }
+    if gaps.is_empty() {
+        return None;
+    }
+    gaps.sort_by(f64::total_cmp);
+    let median_s = gaps[gaps.len() / 2];
+    (median_s < CLOSE_FRAMES_S).then(|| {
+        format!(
+            "the training frames are {median_s:.2} s apart (median; {:.0} min of recording in all): as many frames spread over a longer walk adapt better (blimp record --every 0.5)",
+            span_s / 60.0
+        )
+    })
+}
+
 /// Splits training samples into (train, validation): a whole session held out (the one whose
 /// size is nearest a tenth of the data) when there are three or more, else the last tenth of
 /// every session.
@@ -192,11 +226,12 @@ fn flight_area_m(info: &dataset::DatasetInfo) -> f64 {
 }
 
 /// Loads a dataset's `train` split after checking it can be adapted to, and its `test`
-/// split if it has one; `beside_renders` as [`refusal`]'s.
+/// split if it has one; `beside_renders` as [`refusal`]'s. Also the train split's
+/// [`spacing_note`].
 fn load_checked(
     root: &Path,
     beside_renders: bool,
-) -> anyhow::Result<(SplitSamples, Option<SplitSamples>)> {
+) -> anyhow::Result<(SplitSamples, Option<SplitSamples>, Option<String>)> {
     let ds = dataset::load(root).with_context(|| format!("loading dataset {}", root.display()))?;
     let train = ds
         .split("train")
@@ -204,11 +239,12 @@ fn load_checked(
     if let Some(why) = refusal(&train.samples, flight_area_m(&ds.info), beside_renders) {
         anyhow::bail!("dataset {} cannot be adapted to: {why}", root.display());
     }
+    let note = spacing_note(&train.samples);
     let test = match ds.split("test") {
         Some(_) => Some(SplitSamples::load(root, "test")?),
         None => None,
     };
-    Ok((SplitSamples::load(root, "train")?, test))
+    Ok((SplitSamples::load(root, "train")?, test, note))
 }
 
 /// Where `--room` renders go: `<out>.renders/` beside the model.
@@ -302,6 +338,8 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     let mut sources = Vec::new();
     // The camera of each source, for the synthetic views.
     let mut cameras: Vec<Option<vision::ViewCamera>> = Vec::new();
+    // Advice on the data, repeated in the report.
+    let mut notes: Vec<String> = Vec::new();
     if let Some(room) = &args.room {
         anyhow::ensure!(
             args.renders >= MIN_TRAIN_IMAGES,
@@ -317,7 +355,8 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         );
         crate::cmd::dataset::generate(&render_args(args, room, &dir, w, h), &dir)?;
         eprintln!("rendered in {:.0} s", t0.elapsed().as_secs_f64());
-        let (tr, test) = load_checked(&dir, false)?;
+        // Rendered by adapt itself: no note on how they were taken.
+        let (tr, test, _) = load_checked(&dir, false)?;
         rooms.push(tr.room().to_string());
         cameras.push(tr.camera());
         sources.push(format!("{} renders of {}", tr.len(), room.display()));
@@ -328,7 +367,11 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         }
     }
     if let Some(data) = &args.data {
-        let (tr, test) = load_checked(data, args.room.is_some())?;
+        let (tr, test, spacing) = load_checked(data, args.room.is_some())?;
+        if let Some(note) = spacing {
+            eprintln!("note: {note}");
+            notes.push(note);
+        }
         rooms.push(tr.room().to_string());
         cameras.push(match &args.camera {
             Some(file) => Some(camera_file(file)?),
@@ -454,9 +497,13 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     }
     table.push("| the paper (Table I) | 14,000 | 4.47 | 4.56 | 7.32 (6.49) | 1.53 (3.72) |".into());
     let summary = format!(
-        "# blimp adapt\n\nstarting point: {}\ndata: {}\nplan: {} epochs planned, {} run (best {}), Adam lr {} cosine, every layer trained, {:.0} images/s\nmodel: {}\ntest-time turns: {}\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
+        "# blimp adapt\n\nstarting point: {}\ndata: {}\n{}plan: {} epochs planned, {} run (best {}), Adam lr {} cosine, every layer trained, {:.0} images/s\nmodel: {}\ntest-time turns: {}\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
         init.display(),
         sources.join(" + "),
+        notes
+            .iter()
+            .map(|n| format!("note: {n}\n"))
+            .collect::<String>(),
         plan.epochs,
         report.epochs.len(),
         best.epoch + 1,
@@ -646,6 +693,39 @@ mod tests {
     }
 
     #[test]
+    fn close_frames_draw_a_note_and_spread_ones_none() {
+        // Two sessions, each from t = 0 (so per session, not across them), shuffled.
+        let rows = |gap_s: f64| -> Vec<dataset::PoseRow> {
+            let mut rows: Vec<_> = (0..600)
+                .map(|i| dataset::PoseRow {
+                    file: String::new(),
+                    timestamp_s: (i / 2) as f64 * gap_s,
+                    position_ned_m: [0.0, 0.0, -1.5],
+                    yaw_rad: 0.0,
+                    roll_rad: 0.0,
+                    pitch_rad: 0.0,
+                    session: (i % 2) as u32,
+                })
+                .collect();
+            rows.reverse();
+            rows
+        };
+        let note = spacing_note(&rows(1.0 / 30.0)).expect("30 Hz frames");
+        assert!(
+            note.contains("0.03 s apart") && note.contains("--every 0.5"),
+            "{note}"
+        );
+        // 2 sessions x 299 gaps x 0.2 s: 2.0 min.
+        let note = spacing_note(&rows(0.2)).expect("0.2 s frames");
+        assert!(
+            note.contains("0.20 s apart") && note.contains("2 min"),
+            "{note}"
+        );
+        assert_eq!(spacing_note(&rows(0.5)), None);
+        assert_eq!(spacing_note(&rows(0.2)[..1]), None, "one frame has no gap");
+    }
+
+    #[test]
     fn recordings_beside_renders_need_only_enough_images_to_validate_on() {
         let dir = tempfile::tempdir().expect("temp dir");
         let (few, fewer) = (dir.path().join("few"), dir.path().join("fewer"));
@@ -661,7 +741,7 @@ mod tests {
             "{e}"
         );
         // Beside renders, which cover the flight area, they are what validates.
-        let (train, test) = load_checked(&few, true).expect("enough beside renders");
+        let (train, test, _) = load_checked(&few, true).expect("enough beside renders");
         assert_eq!(train.len(), 150);
         assert!(test.is_some());
         let e = format!(

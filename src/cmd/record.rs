@@ -6,8 +6,8 @@
 //! Clocks and pairing are [`runtime::mocap`]'s: a frame is paired when a truth pose was sent at
 //! most `--tolerance` before it and another at most `--tolerance` after it (linear
 //! interpolation, yaw along the shorter arc); otherwise it is dropped and counted. The frames
-//! are written in the dataset format of the `dataset` crate, one split and one session per
-//! recording.
+//! are written in the dataset format of the `dataset` crate: each recording is one session of
+//! a split, created by the first recording and added to by the next ones (`--session`).
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -35,10 +35,12 @@ pub struct RecordArgs {
     /// Dataset folder (created; `dataset.toml` is updated if it exists).
     #[arg(long)]
     pub out: PathBuf,
-    /// Split to write (must not exist yet).
+    /// Split to write. A split that exists gets this recording added to it as another session
+    /// (its frames are kept; `--session` must be new to it).
     #[arg(long, default_value = "train")]
     pub split: String,
-    /// Session number of this recording.
+    /// Session number of this recording (one per walk: `blimp adapt` holds a whole session
+    /// out to validate on).
     #[arg(long, default_value_t = 0)]
     pub session: u32,
     /// Largest gap between a frame and the truth poses around it, s.
@@ -50,6 +52,12 @@ pub struct RecordArgs {
     /// Image format: jpeg or png.
     #[arg(long, default_value = "jpeg")]
     pub format: ImageFormat,
+    /// Keep at most one frame every SECONDS of camera time (default: every frame, 33 ms apart
+    /// at 30 Hz). The same number of images taken over a longer walk sees more places: in two
+    /// evaluation rooms, 10,000 frames 0.5 s apart adapted to 7.7 and 7.4 cm where 10,000
+    /// taken 0.2 s apart reached 10.3 and 8.9 cm (BENCHMARKS.md, "Adapting to a new room").
+    #[arg(long, value_name = "SECONDS")]
+    pub every: Option<f64>,
     /// Stop after this many frames from the camera.
     #[arg(long)]
     pub max_frames: Option<u64>,
@@ -72,6 +80,8 @@ pub struct RecordStats {
     pub dropped_no_truth: u64,
     /// Frames dropped: a different size from the first frame.
     pub dropped_size: u64,
+    /// Frames left out by `--every`: taken too soon after the last one written.
+    pub thinned: u64,
     /// Truth poses received.
     pub truth_poses: u64,
 }
@@ -82,12 +92,35 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
         args.tolerance > 0.0 && args.tolerance.is_finite(),
         "--tolerance must be > 0"
     );
-    let split_dir = args.out.join(&args.split);
     anyhow::ensure!(
-        !split_dir.join(dataset::POSES_FILE).exists(),
-        "{} already holds a recording; choose another --split",
-        split_dir.display()
+        args.every.is_none_or(|s| s > 0.0 && s.is_finite()),
+        "--every must be > 0 s"
     );
+    // Another session into an existing split: check the split and the session number before
+    // the camera starts.
+    let poses = args.out.join(&args.split).join(dataset::POSES_FILE);
+    let existing = if poses.exists() {
+        let rows = dataset::read_poses(&poses)
+            .with_context(|| format!("--split {} exists but cannot be added to", args.split))?;
+        let mut sessions: Vec<u32> = rows.iter().map(|r| r.session).collect();
+        sessions.sort_unstable();
+        sessions.dedup();
+        anyhow::ensure!(
+            !sessions.contains(&args.session),
+            "{} already holds session {} (sessions {sessions:?}); pass another --session",
+            poses.display(),
+            args.session
+        );
+        let info_path = args.out.join(dataset::INFO_FILE);
+        let info: DatasetInfo = toml::from_str(
+            &std::fs::read_to_string(&info_path)
+                .with_context(|| format!("reading {}", info_path.display()))?,
+        )
+        .with_context(|| format!("parsing {}", info_path.display()))?;
+        Some(info.image)
+    } else {
+        None
+    };
     let stop = Arc::new(AtomicBool::new(false));
     {
         let s = stop.clone();
@@ -110,6 +143,8 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
     let mut truth = TruthTrack::default();
     let mut pending: VecDeque<Frame> = VecDeque::new();
     let mut writer: Option<(SplitWriter, ImageInfo)> = None;
+    // Camera time of the last frame written, for --every.
+    let mut last_written_s: Option<f64> = None;
     let mut raw = Vec::new();
     let started = Instant::now();
     let mut camera_done = false;
@@ -168,14 +203,27 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
                             height_px: frame.image.height(),
                             format: args.format,
                         };
+                        if let Some(split_image) = existing {
+                            anyhow::ensure!(
+                                split_image == image,
+                                "split {}'s frames are {split_image:?}, this camera's {image:?}: nothing added",
+                                args.split
+                            );
+                        }
                         writer =
-                            Some((SplitWriter::create(&args.out, &args.split, &image)?, image));
+                            Some((SplitWriter::append(&args.out, &args.split, &image)?, image));
                     }
                     let Some((w, image)) = writer.as_mut() else {
                         break;
                     };
                     if frame.image.dimensions() != (image.width_px, image.height_px) {
                         stats.dropped_size += 1;
+                        continue;
+                    }
+                    if let (Some(every), Some(last)) = (args.every, last_written_s)
+                        && frame.timestamp_s - last < every
+                    {
+                        stats.thinned += 1;
                         continue;
                     }
                     let sample = PoseRow {
@@ -189,6 +237,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
                     };
                     w.write_image(sample, &frame.image)?;
                     stats.recorded += 1;
+                    last_written_s = Some(frame.timestamp_s);
                 }
             }
         }
@@ -264,6 +313,9 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
     );
     rec.insert("truth".into(), toml::Value::String(args.truth.to_string()));
     rec.insert("tolerance_s".into(), toml::Value::Float(args.tolerance));
+    if let Some(every) = args.every {
+        rec.insert("every_s".into(), toml::Value::Float(every));
+    }
     rec.insert("frames".into(), toml::Value::Integer(stats.frames as i64));
     rec.insert(
         "recorded".into(),
@@ -277,6 +329,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
         "dropped_size".into(),
         toml::Value::Integer(stats.dropped_size as i64),
     );
+    rec.insert("thinned".into(), toml::Value::Integer(stats.thinned as i64));
     rec.insert(
         "truth_poses".into(),
         toml::Value::Integer(stats.truth_poses as i64),
@@ -285,12 +338,14 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
         "glitched_frames".into(),
         toml::Value::Integer(glitches.glitched() as i64),
     );
-    info.generator
-        .insert(format!("record_{}", args.split), toml::Value::Table(rec));
+    info.generator.insert(
+        format!("record_{}_session{}", args.split, args.session),
+        toml::Value::Table(rec),
+    );
     info.splits.insert(args.split.clone(), split);
     dataset::write_info(&args.out, &info)?;
     println!(
-        "recorded {} of {} frames into {} (split {}, session {}); dropped {} without a truth pose within {} s, {} of another size; {} truth poses; camera glitches: {}",
+        "recorded {} of {} frames into {} (split {}, session {}); dropped {} without a truth pose within {} s, {} of another size; {} left out by --every; {} truth poses; camera glitches: {}",
         stats.recorded,
         stats.frames,
         args.out.display(),
@@ -299,6 +354,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
         stats.dropped_no_truth,
         args.tolerance,
         stats.dropped_size,
+        stats.thinned,
         stats.truth_poses,
         glitches
     );
