@@ -338,8 +338,8 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     let mut sources = Vec::new();
     // The camera of each source, for the synthetic views.
     let mut cameras: Vec<Option<vision::ViewCamera>> = Vec::new();
-    // Advice on the data, repeated in the report.
-    let mut notes: Vec<String> = Vec::new();
+    // Advice on `--data`'s frames, repeated in the report.
+    let mut note: Option<String> = None;
     if let Some(room) = &args.room {
         anyhow::ensure!(
             args.renders >= MIN_TRAIN_IMAGES,
@@ -368,10 +368,10 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     }
     if let Some(data) = &args.data {
         let (tr, test, spacing) = load_checked(data, args.room.is_some())?;
-        if let Some(note) = spacing {
-            eprintln!("note: {note}");
-            notes.push(note);
+        if let Some(n) = &spacing {
+            eprintln!("note: {n}");
         }
+        note = spacing;
         rooms.push(tr.room().to_string());
         cameras.push(match &args.camera {
             Some(file) => Some(camera_file(file)?),
@@ -500,10 +500,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         "# blimp adapt\n\nstarting point: {}\ndata: {}\n{}plan: {} epochs planned, {} run (best {}), Adam lr {} cosine, every layer trained, {:.0} images/s\nmodel: {}\ntest-time turns: {}\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
         init.display(),
         sources.join(" + "),
-        notes
-            .iter()
-            .map(|n| format!("note: {n}\n"))
-            .collect::<String>(),
+        note.map(|n| format!("note: {n}\n")).unwrap_or_default(),
         plan.epochs,
         report.epochs.len(),
         best.epoch + 1,

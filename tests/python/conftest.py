@@ -27,8 +27,9 @@ def _ephemeral_low() -> int:
         return 32768
 
 
-_LOW = max(1024, _ephemeral_low() - 10_000)
-_SPAN = _ephemeral_low() - _LOW
+_EPHEMERAL_LOW = _ephemeral_low()
+_LOW = max(1024, _EPHEMERAL_LOW - 10_000)
+_SPAN = _EPHEMERAL_LOW - _LOW
 _next = os.getpid() % _SPAN
 
 
