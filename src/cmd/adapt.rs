@@ -5,8 +5,8 @@
 //! pretrained model `models/agnostic.safetensors` when it is there, else the shipped model),
 //! the optimiser (Adam over every layer), the validation split (a whole held-out session, as the
 //! test set will be), the augmentation (colour jitter, wireless-camera glitches and synthetic
-//! views), and the schedule (cosine annealing over as many epochs as the budget holds,
-//! measured on this machine before it starts). It refuses a dataset
+//! views), and the schedule (cosine annealing over the time the budget leaves for training,
+//! the epochs it holds planned on this machine before it starts). It refuses a dataset
 //! that is too small or that does not cover the flight area and the headings, saying which.
 
 use std::path::{Path, PathBuf};
@@ -410,7 +410,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     // The starting point's weights are read again by training (`init`): this copy is the probe.
     let plan = plan(&start, train.len(), val.len(), n_eval, remaining)?;
     eprintln!(
-        "plan: {} epochs of {} images ({} validation, a held-out session), {:.0} images/s measured, Adam over every layer, cosine from lr {}, colour jitter and 3% glitches",
+        "plan: {} epochs of {} images ({} validation, a held-out session), {:.0} images/s measured, Adam over every layer, cosine over the time left from lr {}, colour jitter and 3% glitches",
         plan.epochs,
         train.len(),
         val.len(),
@@ -466,7 +466,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         on_epoch: Some(&mut keep),
         device,
         deadline: Some(deadline - Duration::from_secs_f64(plan.eval_s)),
-        fit_epochs_to_deadline: true,
+        anneal_to_deadline: true,
     };
     let (train_set, val_set) = (InMemorySamples(train), InMemorySamples(val));
     let report = vision::train(config, &train_set, &val_set, &args.out, hooks);

@@ -352,7 +352,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         augment: (args.glitches > 0.0).then_some(&glitches as &vision::AugmentFn),
         device,
         deadline: None,
-        fit_epochs_to_deadline: false,
+        anneal_to_deadline: false,
     };
     let report = vision::train(config, &train, &val, &args.out, hooks)?;
     println!(

@@ -135,11 +135,12 @@ pub struct TrainHooks<'a> {
     /// Stop before an epoch that would end after this instant (judged by the last epoch's
     /// duration): a time budget. The model is the best epoch so far, as always.
     pub deadline: Option<Instant>,
-    /// With a deadline: after the first epoch, set the number of epochs to what the time
-    /// left holds at that epoch's pace (a quarter to four times `epochs`), so a schedule
-    /// planned on a guess of the speed fills the budget. The first epoch's rate is the same
-    /// whatever the total under both schedules.
-    pub fit_epochs_to_deadline: bool,
+    /// With a deadline and the cosine schedule: anneal over the time from the first batch to
+    /// the deadline instead of over `epochs` (the rate set before every batch from the share
+    /// of that time spent), running epochs, up to four times `epochs`, until the next would
+    /// end after the deadline. However the machine's speed changes during the run (a noisy
+    /// laptop), the rate has annealed by its end; `epochs` is then only the plan.
+    pub anneal_to_deadline: bool,
 }
 
 impl Default for TrainHooks<'_> {
@@ -150,7 +151,7 @@ impl Default for TrainHooks<'_> {
             on_epoch: None,
             device: Device::Cpu,
             deadline: None,
-            fit_epochs_to_deadline: false,
+            anneal_to_deadline: false,
         }
     }
 }
@@ -437,23 +438,36 @@ pub fn train(
     };
     let val: &dyn Samples = if heads.is_some() { &NoSamples } else { val };
 
-    // With `fit_epochs_to_deadline`, the first epoch's time re-plans the rest.
-    let mut total = config.epochs;
+    // With `anneal_to_deadline`, the cosine runs over the time from here to the deadline.
+    let timed = match (hooks.deadline, config.schedule) {
+        (Some(deadline), LrSchedule::Cosine) if hooks.anneal_to_deadline => {
+            let from = Instant::now();
+            Some((from, deadline.saturating_duration_since(from)))
+        }
+        _ => None,
+    };
+    let total = if timed.is_some() {
+        4 * config.epochs
+    } else {
+        config.epochs
+    };
+    // The rate of a batch: of the epoch under the step and the epoch cosine, of the time
+    // spent under the timed cosine.
+    let rate_at = |epoch: usize| match (config.schedule, timed) {
+        (LrSchedule::Step, _) => sched.lr(epoch),
+        (LrSchedule::Cosine, None) => cosine(lr0, epoch as f64 / (total.max(2) - 1) as f64),
+        (LrSchedule::Cosine, Some((from, span))) => cosine(
+            lr0,
+            from.elapsed().as_secs_f64() / span.as_secs_f64().max(1e-9),
+        ),
+    };
+    // The number of epochs shown: the plan, or under the timed cosine what the time left
+    // holds at the last epoch's pace.
+    let mut expected = config.epochs;
     let mut epoch = start_epoch;
     while epoch < total {
         let t0 = Instant::now();
-        let lr = match config.schedule {
-            LrSchedule::Step => sched.lr(epoch),
-            LrSchedule::Cosine => {
-                let t = epoch as f64 / (total.max(2) - 1) as f64;
-                let min = lr0 / 100.0;
-                min + 0.5 * (lr0 - min) * (1.0 + (std::f64::consts::PI * t).cos())
-            }
-        };
-        opt.set_learning_rate(lr);
-        if let Some(h) = heads.as_mut() {
-            h.opt.set_learning_rate(lr * config.batch_size as f64);
-        }
+        let lr = rate_at(epoch);
         let mut order: Vec<usize> = (0..train.len()).collect();
         order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(
             config.seed,
@@ -464,7 +478,7 @@ pub fn train(
         let bar = progress_bar(
             hooks.progress,
             batches.len() as u64,
-            format!("epoch {}/{}", epoch + 1, total),
+            format!("epoch {}/{}", epoch + 1, expected),
         );
         let (mut loss_sum, mut seen) = (0f64, 0usize);
         let (hw, norm) = (net.input_hw(), net.spec().normalisation);
@@ -491,6 +505,11 @@ pub fn train(
             });
             for (bi, batch) in rx.iter().enumerate() {
                 let (xs, ys) = batch?;
+                let lr = if timed.is_some() { rate_at(epoch) } else { lr };
+                opt.set_learning_rate(lr);
+                if let Some(h) = heads.as_mut() {
+                    h.opt.set_learning_rate(lr * config.batch_size as f64);
+                }
                 let n = ys.dim(0)?;
                 let pred = match &heads {
                     None => net.forward_t(&xs, true)?,
@@ -548,9 +567,9 @@ pub fn train(
             seconds: t0.elapsed().as_secs_f32(),
         };
         if hooks.progress {
-            eprintln!("{}", describe(&stats, total));
+            eprintln!("{}", describe(&stats, expected));
         }
-        tracing::info!(target: "vision::train", "{}", describe(&stats, total));
+        tracing::info!(target: "vision::train", "{}", describe(&stats, expected));
         let score = stats.val_loss.unwrap_or(-(epoch as f32)); // no validation: keep the last
         if best.is_none_or(|(_, b)| score < b) {
             best = Some((epoch, score));
@@ -563,19 +582,9 @@ pub fn train(
         }
         if let Some(deadline) = hooks.deadline {
             let left = deadline.saturating_duration_since(Instant::now());
-            if hooks.fit_epochs_to_deadline && epoch == start_epoch {
-                // The first epoch ran at the schedule's first rate whatever the total, so the
-                // total can still change: as many epochs as the time left holds, from a
-                // quarter to four times the plan.
-                let fit = epoch + 1 + (left.as_secs_f64() / t0.elapsed().as_secs_f64()) as usize;
-                let planned = total;
-                total = fit.clamp((planned / 4).max(epoch + 1), planned * 4);
-                if hooks.progress && total != planned {
-                    eprintln!(
-                        "re-planned from the first epoch's {:.0} s: {total} epochs instead of {planned}",
-                        t0.elapsed().as_secs_f64()
-                    );
-                }
+            if timed.is_some() {
+                let fit = (left.as_secs_f64() / t0.elapsed().as_secs_f64().max(1e-9)) as usize;
+                expected = (epoch + 1 + fit).min(total);
             }
             if epoch + 1 < total && t0.elapsed() > left {
                 if hooks.progress {
@@ -600,6 +609,12 @@ pub fn train(
         curve_png,
         history_json,
     })
+}
+
+/// Cosine annealing from `lr0` at `t = 0` to `lr0 / 100` at `t = 1` (`t` clamped to [0, 1]).
+fn cosine(lr0: f64, t: f64) -> f64 {
+    let min = lr0 / 100.0;
+    min + 0.5 * (lr0 - min) * (1.0 + (std::f64::consts::PI * t.clamp(0.0, 1.0)).cos())
 }
 
 fn describe(s: &EpochStats, epochs: usize) -> String {
@@ -754,4 +769,26 @@ fn resume(path: &Path, spec: ModelSpec, config: &TrainConfig, device: &Device) -
         }
     }
     Ok((net, opt, history, best))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::cosine;
+
+    #[test]
+    fn cosine_anneals_from_the_rate_to_a_hundredth_and_holds_there() {
+        let lr0 = 5e-4;
+        assert!((cosine(lr0, 0.0) - lr0).abs() < 1e-15);
+        assert!((cosine(lr0, 0.5) - (lr0 + lr0 / 100.0) / 2.0).abs() < 1e-15);
+        assert!((cosine(lr0, 1.0) - lr0 / 100.0).abs() < 1e-15);
+        // Past the deadline (an epoch that ran late) and before the start, clamped.
+        assert_eq!(cosine(lr0, 1.7), cosine(lr0, 1.0));
+        assert_eq!(cosine(lr0, -0.1), cosine(lr0, 0.0));
+        let mut last = f64::INFINITY;
+        for i in 0..=100 {
+            let lr = cosine(lr0, i as f64 / 100.0);
+            assert!(lr <= last, "not decreasing at {i}%");
+            last = lr;
+        }
+    }
 }
