@@ -80,7 +80,7 @@ pub use format::{
     DatasetInfo, FORMAT_VERSION, INFO_FILE, ImageFormat, ImageInfo, POSES_FILE, POSES_HEADER,
     PoseRow, SplitInfo,
 };
-pub use reader::{Dataset, ImageCheck, Split, load, load_with, read_poses};
+pub use reader::{Dataset, ImageCheck, Split, load, load_with, read_info, read_poses};
 pub use writer::{SplitWriter, encode, write_info};
 
 #[cfg(test)]

@@ -94,14 +94,21 @@ pub fn load(root: &Path) -> Result<Dataset, DatasetError> {
     load_with(root, ImageCheck::Header)
 }
 
+/// Reads `root/dataset.toml` as it is (the twin of [`write_info`](crate::write_info)), without
+/// the checks [`load`] makes of it and of the splits.
+pub fn read_info(root: &Path) -> Result<DatasetInfo, DatasetError> {
+    let info_path = root.join(INFO_FILE);
+    let text = fs::read_to_string(&info_path).map_err(io(&info_path))?;
+    toml::from_str(&text).map_err(|source| DatasetError::Info {
+        path: info_path,
+        source,
+    })
+}
+
 /// [`load`] with a choice of image checks.
 pub fn load_with(root: &Path, check: ImageCheck) -> Result<Dataset, DatasetError> {
     let info_path = root.join(INFO_FILE);
-    let text = fs::read_to_string(&info_path).map_err(io(&info_path))?;
-    let info: DatasetInfo = toml::from_str(&text).map_err(|source| DatasetError::Info {
-        path: info_path.clone(),
-        source,
-    })?;
+    let info = read_info(root)?;
     let invalid = |message: String| DatasetError::Invalid {
         path: info_path.clone(),
         message,

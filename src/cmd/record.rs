@@ -111,13 +111,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
             poses.display(),
             args.session
         );
-        let info_path = args.out.join(dataset::INFO_FILE);
-        let info: DatasetInfo = toml::from_str(
-            &std::fs::read_to_string(&info_path)
-                .with_context(|| format!("reading {}", info_path.display()))?,
-        )
-        .with_context(|| format!("parsing {}", info_path.display()))?;
-        Some(info.image)
+        Some(dataset::read_info(&args.out)?.image)
     } else {
         None
     };
@@ -290,11 +284,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
     let split = w.finish()?;
     let info_path = args.out.join(dataset::INFO_FILE);
     let mut info = if info_path.exists() {
-        let existing: DatasetInfo = toml::from_str(
-            &std::fs::read_to_string(&info_path)
-                .with_context(|| format!("reading {}", info_path.display()))?,
-        )
-        .with_context(|| format!("parsing {}", info_path.display()))?;
+        let existing = dataset::read_info(&args.out)?;
         anyhow::ensure!(
             existing.image == image,
             "{}: the dataset's frames are {:?}, this recording's {:?}",
