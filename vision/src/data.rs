@@ -103,9 +103,36 @@ impl ColourJitter {
             }
             let g = 0.299 * v[0] + 0.587 * v[1] + 0.114 * v[2];
             for (i, x) in v.iter().enumerate() {
-                p.0[i] = ((x - g) * s + g).round().clamp(0.0, 255.0) as u8;
+                p.0[i] = round_to_u8_f32((x - g) * s + g);
             }
         }
+    }
+}
+
+/// `x.round().clamp(0.0, 255.0) as u8` (rounding half away from zero; NaN is 0), without
+/// the call to `round` that baseline x86-64 makes of it.
+#[inline]
+pub(crate) fn round_to_u8_f32(x: f32) -> u8 {
+    if x.is_nan() || x <= 0.0 {
+        0
+    } else if x >= 255.0 {
+        255
+    } else {
+        let t = x as u32; // the truncation; `x - t` is exact below 2^23
+        (t + u32::from(x - t as f32 >= 0.5)) as u8
+    }
+}
+
+/// [`round_to_u8_f32`] for an `f64`.
+#[inline]
+pub(crate) fn round_to_u8_f64(x: f64) -> u8 {
+    if x.is_nan() || x <= 0.0 {
+        0
+    } else if x >= 255.0 {
+        255
+    } else {
+        let t = x as u32; // the truncation; `x - t` is exact below 2^52
+        (t + u32::from(x - f64::from(t) >= 0.5)) as u8
     }
 }
 

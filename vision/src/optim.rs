@@ -241,10 +241,14 @@ impl Adam {
                 None => (g.zeros_like()?, g.zeros_like()?),
                 Some(mv) => mv,
             };
-            let m = ((m * p.beta1)? + (g * (1.0 - p.beta1))?)?;
-            let v = ((v * p.beta2)? + (g.sqr()? * (1.0 - p.beta2))?)?;
             let c1 = 1.0 - p.beta1.powf(*t as f64);
             let c2 = 1.0 - p.beta2.powf(*t as f64);
+            if adam_in_place_cpu(p, (c1, c2), var.as_tensor(), g, &m, &v)? {
+                *moments = Some((m, v));
+                continue;
+            }
+            let m = ((m * p.beta1)? + (g * (1.0 - p.beta1))?)?;
+            let v = ((v * p.beta2)? + (g.sqr()? * (1.0 - p.beta2))?)?;
             let update = ((&m * (1.0 / c1))? / ((&v * (1.0 / c2))?.sqrt()? + p.eps)?)?;
             let mut x = var.as_tensor().clone();
             if p.weight_decay != 0.0 {
@@ -263,7 +267,8 @@ impl Adam {
     }
 
     /// The state for a checkpoint: `m.NAME`, `v.NAME` and `step.NAME` (a one-element f64
-    /// tensor) for every variable that has had a gradient.
+    /// tensor) for every variable that has had a gradient. The moments are the optimiser's
+    /// own, which later steps update in place: save (or copy) them before the next step.
     pub fn buffers(&self) -> Result<Vec<(String, Tensor)>> {
         let mut out = Vec::new();
         for (((n, var), mv), &t) in self.vars.iter().zip(&self.moments).zip(&self.steps) {
@@ -417,7 +422,7 @@ fn operand<'a>(
 ) -> candle_core::Result<&'a [f32]> {
     match (s, l.contiguous_offsets()) {
         (candle_core::CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
-        _ => candle_core::bail!("sgd update: expected contiguous f32 operands"),
+        _ => candle_core::bail!("optimiser update: expected contiguous f32 operands"),
     }
 }
 
@@ -437,14 +442,10 @@ impl candle_core::InplaceOp3 for Pass {
     ) -> candle_core::Result<()> {
         use rayon::prelude::*;
         let (g, other) = (operand(s1, l1)?, operand(s2, l2)?);
-        let (candle_core::CpuStorage::F32(dv), Some((lo, hi))) = (dst, dst_l.contiguous_offsets())
-        else {
-            candle_core::bail!("sgd update: expected a contiguous f32 destination");
-        };
-        let dst = &mut dv[lo..hi];
-        if g.len() != dst.len() || other.len() != dst.len() {
+        if g.len() != other.len() {
             candle_core::bail!("sgd update: operands of different sizes");
         }
+        let dst = destination(dst, dst_l, g.len())?;
         let (Pass::FirstBuffer(p) | Pass::Buffer(p) | Pass::Value(p)) = *self;
         let (wd, mu, damp, lr) = (
             p.weight_decay as f32,
@@ -478,4 +479,151 @@ impl candle_core::InplaceOp3 for Pass {
             });
         Ok(())
     }
+}
+
+/// The update of [`Adam::step`] for one variable, in place, on contiguous f32 CPU tensors
+/// (`Ok(false)`, nothing done, otherwise: the caller uses Candle's ops): the two moments in
+/// one multi-threaded pass each, then the variable in a third. `(c1, c2)` are the bias
+/// corrections `1 - beta^t`. The same f32 operations in the same order as the Candle
+/// expression, so the same numbers (tested); it saves about a dozen tensor passes and their
+/// allocations per variable and step.
+fn adam_in_place_cpu(
+    p: AdamParams,
+    (c1, c2): (f64, f64),
+    var: &Tensor,
+    g: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+) -> Result<bool> {
+    let cpu_f32 = |t: &Tensor| {
+        t.device().is_cpu()
+            && t.dtype() == candle_core::DType::F32
+            && t.is_contiguous()
+            && t.dims() == var.dims()
+    };
+    if ![var, g, m, v].into_iter().all(cpu_f32) {
+        return Ok(false);
+    }
+    m.inplace_op2(g, &Moment((1.0 - p.beta1) as f32, p.beta1 as f32, false))?;
+    v.inplace_op2(g, &Moment((1.0 - p.beta2) as f32, p.beta2 as f32, true))?;
+    var.inplace_op3(
+        m,
+        v,
+        &AdamValue {
+            lr: p.lr as f32,
+            decay: (p.weight_decay != 0.0).then_some((1.0 - p.lr * p.weight_decay) as f32),
+            c1_inv: (1.0 / c1) as f32,
+            c2_inv: (1.0 / c2) as f32,
+            eps: p.eps as f32,
+        },
+    )?;
+    Ok(true)
+}
+
+/// On a moment, source `g`: `m = beta * m + (1 - beta) * g` (`g^2` for the second moment).
+/// Fields: `1 - beta`, `beta`, whether `g` is squared.
+struct Moment(f32, f32, bool);
+
+impl candle_core::InplaceOp2 for Moment {
+    fn name(&self) -> &'static str {
+        "blimp-adam-moment"
+    }
+
+    fn cpu_fwd(
+        &self,
+        dst: &mut candle_core::CpuStorage,
+        dst_l: &candle_core::Layout,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        use rayon::prelude::*;
+        let g = operand(s, l)?;
+        let dst = destination(dst, dst_l, g.len())?;
+        let Moment(one_less, beta, square) = *self;
+        // The branches outside the loops, so that these vectorise.
+        dst.par_chunks_mut(CHUNK)
+            .zip(g.par_chunks(CHUNK))
+            .for_each(|(m, g)| {
+                if square {
+                    for (m, &g) in m.iter_mut().zip(g) {
+                        *m = affine(*m, beta) + affine(g * g, one_less);
+                    }
+                } else {
+                    for (m, &g) in m.iter_mut().zip(g) {
+                        *m = affine(*m, beta) + affine(g, one_less);
+                    }
+                }
+            });
+        Ok(())
+    }
+}
+
+/// On the variable, sources `m`, `v`: `x = x * decay` (with weight decay), then
+/// `x = x - lr * (m * c1_inv) / (sqrt(v * c2_inv) + eps)`.
+struct AdamValue {
+    lr: f32,
+    decay: Option<f32>,
+    c1_inv: f32,
+    c2_inv: f32,
+    eps: f32,
+}
+
+impl candle_core::InplaceOp3 for AdamValue {
+    fn name(&self) -> &'static str {
+        "blimp-adam-value"
+    }
+
+    fn cpu_fwd(
+        &self,
+        dst: &mut candle_core::CpuStorage,
+        dst_l: &candle_core::Layout,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        use rayon::prelude::*;
+        let (m, v) = (operand(s1, l1)?, operand(s2, l2)?);
+        if m.len() != v.len() {
+            candle_core::bail!("adam update: operands of different sizes");
+        }
+        let dst = destination(dst, dst_l, m.len())?;
+        dst.par_chunks_mut(CHUNK)
+            .zip(m.par_chunks(CHUNK).zip(v.par_chunks(CHUNK)))
+            .for_each(|(x, (m, v))| {
+                // `sqrt(..) + eps` is Candle's affine with a factor of 1.
+                let update = |m: f32, v: f32| {
+                    affine(m, self.c1_inv) / (affine(v, self.c2_inv).sqrt() * 1.0 + self.eps)
+                };
+                // The branch outside the loops, so that these vectorise.
+                match self.decay {
+                    Some(d) => {
+                        for ((x, &m), &v) in x.iter_mut().zip(m).zip(v) {
+                            *x = affine(*x, d) - affine(update(m, v), self.lr);
+                        }
+                    }
+                    None => {
+                        for ((x, &m), &v) in x.iter_mut().zip(m).zip(v) {
+                            *x -= affine(update(m, v), self.lr);
+                        }
+                    }
+                }
+            });
+        Ok(())
+    }
+}
+
+/// The contiguous f32 data of an in-place op's destination, checked to be `len` long.
+fn destination<'a>(
+    dst: &'a mut candle_core::CpuStorage,
+    l: &candle_core::Layout,
+    len: usize,
+) -> candle_core::Result<&'a mut [f32]> {
+    let (candle_core::CpuStorage::F32(dv), Some((lo, hi))) = (dst, l.contiguous_offsets()) else {
+        candle_core::bail!("optimiser update: expected a contiguous f32 destination");
+    };
+    if hi - lo != len {
+        candle_core::bail!("optimiser update: operands of different sizes");
+    }
+    Ok(&mut dv[lo..hi])
 }

@@ -195,12 +195,18 @@ fn warp(cam: &ViewCamera, img: &mut RgbImage, yaw_rad: f64, roll_rad: f64, pitch
     let src = img.clone();
     let raw = src.as_raw();
     let k1 = cam.k1;
+    let (wf, hf) = ((w - 1) as f64, (h - 1) as f64);
     for (v, row) in img.chunks_exact_mut(3 * w).enumerate() {
         let dy = (v as f64 + 0.5 - cy) / f;
         for (u, px) in row.chunks_exact_mut(3).enumerate() {
             let dx = (u as f64 + 0.5 - cx) / f;
-            let g = 1.0 + k1 * (dx * dx + dy * dy);
-            let p = q * Vector3::new(dx * g, dy * g, 1.0);
+            let p = if k1 == 0.0 {
+                // `g` below is exactly 1.
+                q * Vector3::new(dx, dy, 1.0)
+            } else {
+                let g = 1.0 + k1 * (dx * dx + dy * dy);
+                q * Vector3::new(dx * g, dy * g, 1.0)
+            };
             let (mut sx, mut sy) = if p[2] > 1e-6 {
                 (p[0] / p[2], p[1] / p[2])
             } else {
@@ -214,23 +220,34 @@ fn warp(cam: &ViewCamera, img: &mut RgbImage, yaw_rad: f64, roll_rad: f64, pitch
                     let mut rho = m;
                     for _ in 0..8 {
                         let fv = rho * (1.0 + k1 * rho * rho) - m;
+                        if fv == 0.0 {
+                            break; // a fixed point: the steps left would not move it
+                        }
                         rho -= fv / (1.0 + 3.0 * k1 * rho * rho);
                     }
                     sx *= rho / m;
                     sy *= rho / m;
                 }
             }
-            // Pixel centres are at i + 0.5; sample bilinearly, clamped to the edge.
-            let fu = (sx * f + cx - 0.5).clamp(0.0, (w - 1) as f64);
-            let fv = (sy * f + cy - 0.5).clamp(0.0, (h - 1) as f64);
-            let (u0, v0) = (fu.floor() as usize, fv.floor() as usize);
+            // Pixel centres are at i + 0.5; sample bilinearly, clamped to the edge. The
+            // coordinates are >= 0 (or NaN, read as 0), so `as usize` is their floor.
+            let fu = (sx * f + cx - 0.5).clamp(0.0, wf);
+            let fv = (sy * f + cy - 0.5).clamp(0.0, hf);
+            let (u0, v0) = (fu as usize, fv as usize);
             let (u1, v1) = ((u0 + 1).min(w - 1), (v0 + 1).min(h - 1));
             let (au, av) = (fu - u0 as f64, fv - v0 as f64);
+            let (r0, r1) = (v0 * w, v1 * w);
+            let (i00, i10, i01, i11) = ((r0 + u0) * 3, (r0 + u1) * 3, (r1 + u0) * 3, (r1 + u1) * 3);
+            let (p00, p10, p01, p11) = (
+                &raw[i00..i00 + 3],
+                &raw[i10..i10 + 3],
+                &raw[i01..i01 + 3],
+                &raw[i11..i11 + 3],
+            );
             for (c, out) in px.iter_mut().enumerate() {
-                let at = |x: usize, y: usize| f64::from(raw[(y * w + x) * 3 + c]);
-                let top = at(u0, v0) * (1.0 - au) + at(u1, v0) * au;
-                let bottom = at(u0, v1) * (1.0 - au) + at(u1, v1) * au;
-                *out = (top * (1.0 - av) + bottom * av).round().clamp(0.0, 255.0) as u8;
+                let top = f64::from(p00[c]) * (1.0 - au) + f64::from(p10[c]) * au;
+                let bottom = f64::from(p01[c]) * (1.0 - au) + f64::from(p11[c]) * au;
+                *out = crate::data::round_to_u8_f64(top * (1.0 - av) + bottom * av);
             }
         }
     }
@@ -385,6 +402,153 @@ mod tests {
                 ..ok.clone()
             };
             assert!(t.validate().is_err(), "{bad:?}");
+        }
+    }
+
+    /// `warp` as first written (libm's `floor` and `round`, eight Newton steps always): the
+    /// faster one must give the same bytes.
+    fn warp_reference(
+        cam: &ViewCamera,
+        img: &mut RgbImage,
+        yaw_rad: f64,
+        roll_rad: f64,
+        pitch_rad: f64,
+    ) {
+        let (st, ct) = cam.tilt_deg.to_radians().sin_cos();
+        // The body's down axis in the camera frame (x right, y down, z forward), the camera
+        // tilted up by `tilt` about the body's right axis.
+        let down = Vector3::new(0.0, ct, -st);
+        // A new-camera ray r seen in the old camera's frame: q r (right-handed rotations).
+        let q = Rotation3::from_scaled_axis(down * yaw_rad)
+            * Rotation3::from_scaled_axis(Vector3::z() * roll_rad)
+            * Rotation3::from_scaled_axis(Vector3::x() * pitch_rad);
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        if w == 0 || h == 0 {
+            return;
+        }
+        let f = w as f64 / 2.0 / (cam.hfov_deg.to_radians() / 2.0).tan();
+        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+        let src = img.clone();
+        let raw = src.as_raw();
+        let k1 = cam.k1;
+        for (v, row) in img.chunks_exact_mut(3 * w).enumerate() {
+            let dy = (v as f64 + 0.5 - cy) / f;
+            for (u, px) in row.chunks_exact_mut(3).enumerate() {
+                let dx = (u as f64 + 0.5 - cx) / f;
+                let g = 1.0 + k1 * (dx * dx + dy * dy);
+                let p = q * Vector3::new(dx * g, dy * g, 1.0);
+                let (mut sx, mut sy) = if p[2] > 1e-6 {
+                    (p[0] / p[2], p[1] / p[2])
+                } else {
+                    // Behind the old camera: the nearest edge in that direction.
+                    (p[0] * 1e6, p[1] * 1e6)
+                };
+                if k1 > 0.0 {
+                    // Undo the distortion: rho (1 + k1 rho^2) = |s|, by Newton from rho = |s|.
+                    let m = (sx * sx + sy * sy).sqrt();
+                    if m > 0.0 {
+                        let mut rho = m;
+                        for _ in 0..8 {
+                            let fv = rho * (1.0 + k1 * rho * rho) - m;
+                            rho -= fv / (1.0 + 3.0 * k1 * rho * rho);
+                        }
+                        sx *= rho / m;
+                        sy *= rho / m;
+                    }
+                }
+                // Pixel centres are at i + 0.5; sample bilinearly, clamped to the edge.
+                let fu = (sx * f + cx - 0.5).clamp(0.0, (w - 1) as f64);
+                let fv = (sy * f + cy - 0.5).clamp(0.0, (h - 1) as f64);
+                let (u0, v0) = (fu.floor() as usize, fv.floor() as usize);
+                let (u1, v1) = ((u0 + 1).min(w - 1), (v0 + 1).min(h - 1));
+                let (au, av) = (fu - u0 as f64, fv - v0 as f64);
+                for (c, out) in px.iter_mut().enumerate() {
+                    let at = |x: usize, y: usize| f64::from(raw[(y * w + x) * 3 + c]);
+                    let top = at(u0, v0) * (1.0 - au) + at(u1, v0) * au;
+                    let bottom = at(u0, v1) * (1.0 - au) + at(u1, v1) * au;
+                    *out = (top * (1.0 - av) + bottom * av).round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn warp_gives_the_bytes_of_the_first_version() {
+        use rand::SeedableRng;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let cameras = [
+            ViewCamera::default(),
+            ViewCamera {
+                hfov_deg: 120.0,
+                k1: 0.2,
+                tilt_deg: 15.0,
+                offset_body_m: [0.0; 3],
+            },
+            ViewCamera {
+                hfov_deg: 60.0,
+                k1: 0.02,
+                tilt_deg: -30.0,
+                offset_body_m: [0.0; 3],
+            },
+        ];
+        for (i, cam) in cameras.iter().enumerate() {
+            for (w, h) in [(37, 23), (64, 64), (1, 5)] {
+                let img = RgbImage::from_fn(w, h, |_, _| {
+                    image::Rgb([
+                        rng.gen_range(0..=255),
+                        rng.gen_range(0..=255),
+                        rng.gen_range(0..=255),
+                    ])
+                });
+                for _ in 0..6 {
+                    let (yaw, roll, pitch) = (
+                        rng.gen_range(-0.8..0.8),
+                        rng.gen_range(-0.3..0.3),
+                        rng.gen_range(-0.3..0.3),
+                    );
+                    let (mut a, mut b) = (img.clone(), img.clone());
+                    warp(cam, &mut a, yaw, roll, pitch);
+                    warp_reference(cam, &mut b, yaw, roll, pitch);
+                    assert!(a == b, "camera {i}, {w}x{h}, turns {yaw} {roll} {pitch}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rounding_to_a_byte_is_round_then_clamp() {
+        let mut xs = vec![
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            -0.0,
+            0.0,
+            1e300,
+            -1e300,
+        ];
+        for i in -2000..=300_000 {
+            let x = f64::from(i) / 1000.0;
+            xs.extend([
+                x,
+                x.next_up(),
+                x.next_down(),
+                x + 0.5,
+                (x + 0.5).next_down(),
+            ]);
+        }
+        for x in xs {
+            let want = x.round().clamp(0.0, 255.0) as u8;
+            assert_eq!(crate::data::round_to_u8_f64(x), want, "{x}");
+            let x = x as f32;
+            let want = x.round().clamp(0.0, 255.0) as u8;
+            assert_eq!(crate::data::round_to_u8_f32(x), want, "{x}");
+            for y in [x.next_up(), x.next_down()] {
+                assert_eq!(
+                    crate::data::round_to_u8_f32(y),
+                    y.round().clamp(0.0, 255.0) as u8,
+                    "{y}"
+                );
+            }
         }
     }
 }

@@ -231,6 +231,71 @@ fn the_update_is_the_candle_expression_bit_for_bit() {
     }
 }
 
+#[test]
+fn the_adam_update_is_the_candle_expression_bit_for_bit() {
+    // As for SGD: the in-place CPU update against the Candle expression (the other devices'
+    // path), step after step, over several chunks, with and without weight decay.
+    let dev = Device::Cpu;
+    let n = 40_000;
+    let vals = |seed: u32| -> Vec<f32> {
+        (0..n as u32)
+            .map(|i| ((i.wrapping_mul(2654435761) ^ seed) % 20001) as f32 / 10000.0 - 1.0)
+            .collect()
+    };
+    for p in [
+        AdamParams {
+            lr: 0.01,
+            ..AdamParams::default()
+        },
+        AdamParams {
+            lr: 0.003,
+            beta1: 0.8,
+            beta2: 0.99,
+            eps: 1e-3,
+            weight_decay: 0.5,
+        },
+    ] {
+        let w = Var::from_vec(vals(1), n, &dev).unwrap();
+        let mut opt = Adam::new(vec![("w".into(), w.clone())], p).unwrap();
+        let mut x = Tensor::from_vec(vals(1), n, &dev).unwrap();
+        let (mut m, mut v) = (x.zeros_like().unwrap(), x.zeros_like().unwrap());
+        for step in 1..=4i32 {
+            let g = Tensor::from_vec(vals(10 + step as u32), n, &dev).unwrap();
+            // The fallback of `Adam::step`, written out.
+            m = ((m * p.beta1).unwrap() + (&g * (1.0 - p.beta1)).unwrap()).unwrap();
+            v = ((v * p.beta2).unwrap() + (g.sqr().unwrap() * (1.0 - p.beta2)).unwrap()).unwrap();
+            let c1 = 1.0 - p.beta1.powf(f64::from(step));
+            let c2 = 1.0 - p.beta2.powf(f64::from(step));
+            let update = ((&m * (1.0 / c1)).unwrap()
+                / ((&v * (1.0 / c2)).unwrap().sqrt().unwrap() + p.eps).unwrap())
+            .unwrap();
+            if p.weight_decay != 0.0 {
+                x = (&x * (1.0 - p.lr * p.weight_decay)).unwrap();
+            }
+            x = (&x - (update * p.lr).unwrap()).unwrap();
+            let loss = (w.as_tensor() * &g).unwrap().sum_all().unwrap();
+            opt.backward_step(&loss).unwrap();
+            assert_eq!(
+                w.to_vec1::<f32>().unwrap(),
+                x.to_vec1::<f32>().unwrap(),
+                "{p:?}, step {step}"
+            );
+        }
+        let saved = opt.buffers().unwrap();
+        let get = |k: &str| {
+            saved
+                .iter()
+                .find(|(n, _)| n == k)
+                .unwrap()
+                .1
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        assert_eq!(get("m.w"), m.to_vec1::<f32>().unwrap());
+        assert_eq!(get("v.w"), v.to_vec1::<f32>().unwrap());
+    }
+}
+
 /// The same problem under Adam; torch 2.15.0, the script above with
 /// `torch.optim.Adam(lr=0.1)` -> [0.7012228, -1.7005538, 3.30033] and
 /// `torch.optim.AdamW(lr=0.1, betas=(0.8, 0.99), eps=1e-3, weight_decay=0.5)` ->
