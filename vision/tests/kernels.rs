@@ -612,11 +612,11 @@ fn conv_stack_matches_the_chain_of_single_convolutions() {
         };
         chain = conv2d_nhwc(&chain, w, bias, spec).unwrap();
     }
+    // The stack takes the kernels in their own layout, the chain permuted.
     let convs: Vec<StackConv> = params
         .iter()
-        .zip(&ws)
         .zip(&layers)
-        .map(|(((_, bias), w), l)| StackConv {
+        .map(|((w, bias), l)| StackConv {
             w,
             b: bias,
             stride: l.2,

@@ -9,22 +9,27 @@
 //! whole chain `conv -> ReLU -> conv -> ... -> conv` as one op: the activations between layers
 //! stay inside it (kept for the backward pass), and the backward pass walks the layers in
 //! reverse handing each input gradient straight to the layer below. The gradient store then
-//! sees only the input, the packed parameters and the output.
+//! sees only the input, the parameters and the output. The kernels come in PyTorch's
+//! `[Cout, Cin, K, K]`, as the model's variables hold them, and the op packs them itself (as
+//! [`super::conv2d_nhwc_oihw`] does, and for the same reason: a permuted copy of every kernel
+//! per step in the graph would be a strided single-threaded copy forward, and two more entries
+//! per kernel in the gradient store backward, each a zero fill and an add).
 
 use std::sync::{Arc, Mutex};
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor, bail};
 
+use super::oihw::{pack_oihw, unpack_to_oihw};
 use super::{
-    ConvBwd, ConvSpec, Geom, View, contiguous, conv_forward, conv2d_nhwc, device_is_cpu,
+    ConvBwd, ConvSpec, Geom, View, contiguous, conv_forward, conv2d_nhwc_oihw, device_is_cpu,
     ensure_f32, f32_slice, gather_nhwc, geom,
 };
 
-/// One convolution of [`conv_stack_nhwc`]: kernel `w` `[K, K, Cin, Cout]` (PyTorch's
-/// `[Cout, Cin, K, K]` permuted `(2, 3, 1, 0)`), bias `b` `[Cout]`.
+/// One convolution of [`conv_stack_nhwc`]: kernel `w` `[Cout, Cin, K, K]` (PyTorch's layout),
+/// bias `b` `[Cout]`.
 #[derive(Debug, Clone, Copy)]
 pub struct StackConv<'a> {
-    /// Kernel, `[K, K, Cin, Cout]`.
+    /// Kernel, `[Cout, Cin, K, K]`.
     pub w: &'a Tensor,
     /// Bias, `[Cout]`.
     pub b: &'a Tensor,
@@ -38,10 +43,11 @@ pub struct StackConv<'a> {
 /// but the first goes through a ReLU, the output of the last does not.
 ///
 /// `x` is `[B, H, W, Cin]` (any strides). Returns `[B, Ho, Wo, Cout]` of the last layer,
-/// contiguous. Same numbers as chaining [`conv2d_nhwc`] (tested), differentiable in `x` and
-/// every kernel and bias. When nothing needs a gradient, on a non-CPU device, or for a single
-/// layer, it is exactly that chain; otherwise one op that keeps the intermediate activations
-/// (about one activation-sized buffer per layer) until the graph is dropped.
+/// contiguous. Same numbers as chaining [`super::conv2d_nhwc`] (tested), differentiable in `x`
+/// and every kernel and bias. When nothing needs a gradient, on a non-CPU device, or for a
+/// single layer, it is exactly that chain (as [`conv2d_nhwc_oihw`]); otherwise one op that
+/// keeps the intermediate activations (about one activation-sized buffer per layer) and the
+/// packed kernels until the graph is dropped.
 pub fn conv_stack_nhwc(x: &Tensor, convs: &[StackConv]) -> candle_core::Result<Tensor> {
     let tracked = x.track_op() || convs.iter().any(|c| c.w.track_op() || c.b.track_op());
     if !tracked || convs.len() < 2 || !device_is_cpu(x) {
@@ -52,7 +58,7 @@ pub fn conv_stack_nhwc(x: &Tensor, convs: &[StackConv]) -> candle_core::Result<T
                 pad: c.pad,
                 relu_input: i > 0,
             };
-            y = conv2d_nhwc(&y, c.w, c.b, spec)?;
+            y = conv2d_nhwc_oihw(&y, c.w, c.b, spec)?;
         }
         return Ok(y);
     }
@@ -62,7 +68,7 @@ pub fn conv_stack_nhwc(x: &Tensor, convs: &[StackConv]) -> candle_core::Result<T
     let mut parts = Vec::with_capacity(2 * convs.len());
     let mut offset = 0;
     for (i, c) in convs.iter().enumerate() {
-        let (k, k2, wcin, cout) = c.w.dims4()?;
+        let (cout, wcin, k, k2) = c.w.dims4()?;
         if k != k2 || wcin != cin || c.b.dims1()? != cout {
             bail!(
                 "conv_stack_nhwc: layer {i}: input with {cin} channels, w {:?}, b {:?} do not fit",
@@ -96,11 +102,12 @@ pub fn conv_stack_nhwc(x: &Tensor, convs: &[StackConv]) -> candle_core::Result<T
 struct StackLayer {
     g: Geom,
     cout: usize,
-    /// Start of this layer's `[w | b]` in the packed parameters.
+    /// Start of this layer's `[w | b]` in the parameters (the same in their packed copy).
     offset: usize,
 }
 
 impl StackLayer {
+    /// This layer's kernel and bias in `params` (or their packed copy).
     fn weights<'a>(&self, params: &'a [f32]) -> (&'a [f32], &'a [f32]) {
         let nw = self.g.kkc() * self.cout;
         params[self.offset..self.offset + nw + self.cout].split_at(nw)
@@ -111,15 +118,32 @@ impl StackLayer {
     }
 }
 
-/// Forward op: (x, packed parameters) -> output of the last layer.
+/// Forward op: (x, parameters: every layer's kernel `[Cout, Cin, K, K]` flattened, then its
+/// bias) -> output of the last layer.
 struct ConvStack {
     layers: Arc<Vec<StackLayer>>,
     /// What the forward pass keeps for the backward pass.
     saved: Mutex<Option<Arc<Saved>>>,
 }
 
-/// Activations kept by [`ConvStack`]'s forward pass.
+impl ConvStack {
+    /// `params` with every kernel packed as `[K, K, Cin, Cout]` (on rayon's threads).
+    fn pack(&self, params: &[f32]) -> Vec<f32> {
+        let mut packed = Vec::with_capacity(params.len());
+        for l in self.layers.iter() {
+            let (w, b) = l.weights(params);
+            packed.extend(pack_oihw(w, l.cout, l.g.cin, l.g.k * l.g.k));
+            packed.extend_from_slice(b);
+        }
+        packed
+    }
+}
+
+/// What [`ConvStack`]'s forward pass keeps for the backward pass.
 struct Saved {
+    /// The parameters with every kernel packed as `[K, K, Cin, Cout]` (the layout the
+    /// products read), the biases as they are.
+    packed: Vec<f32>,
     /// Inputs of layers 1.. (outputs of layers ..n-1).
     acts: Vec<Vec<f32>>,
     /// The op's input as contiguous NHWC, where it came as a strided view (an NCHW tensor
@@ -141,6 +165,8 @@ impl CustomOp2 for ConvStack {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = f32_slice(s1, "conv stack x")?;
         let params = contiguous(s2, l2, "conv stack parameters")?;
+        let packed = self.pack(params);
+        let params = &packed[..];
         let mut acts: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
         let (v0, g0) = (View::of(l1)?, self.layers[0].g);
         let input = (!v0.is_dense(&g0)).then(|| {
@@ -159,8 +185,11 @@ impl CustomOp2 for ConvStack {
         }
         let out = acts.pop().unwrap_or_default();
         let last = self.layers[self.layers.len() - 1];
-        *self.saved.lock().unwrap_or_else(|e| e.into_inner()) =
-            Some(Arc::new(Saved { acts, input }));
+        *self.saved.lock().unwrap_or_else(|e| e.into_inner()) = Some(Arc::new(Saved {
+            packed,
+            acts,
+            input,
+        }));
         Ok((
             CpuStorage::F32(out),
             Shape::from((last.g.b, last.g.ho, last.g.wo, last.cout)),
@@ -214,13 +243,17 @@ impl CustomOp3 for ConvStackBwd {
         &self,
         s1: &CpuStorage,
         l1: &Layout,
-        s2: &CpuStorage,
+        _s2: &CpuStorage,
         l2: &Layout,
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = f32_slice(s1, "conv stack x")?;
-        let params = contiguous(s2, l2, "conv stack parameters")?;
+        // The products read the forward pass's packed copy of the parameters.
+        let params = &self.saved.packed[..];
+        if l2.shape().elem_count() != params.len() {
+            bail!("conv stack backward: parameters of another size than the forward pass's");
+        }
         let gy = contiguous(s3, l3, "conv stack grad")?;
         let last = self.layers[self.layers.len() - 1];
         if l3.dims() != [last.g.b, last.g.ho, last.g.wo, last.cout] {
@@ -252,8 +285,12 @@ impl CustomOp3 for ConvStackBwd {
             } else {
                 0
             };
-            let n = r.len() - nx;
-            gparams[l.offset..l.offset + n].copy_from_slice(&r[nx..]);
+            // The kernel gradient back in the variable's layout, then the bias gradient.
+            let nw = l.g.kkc() * l.cout;
+            let (gw, gb) = r[nx..].split_at(nw);
+            let (dw, db) = gparams[l.offset..l.offset + nw + l.cout].split_at_mut(nw);
+            unpack_to_oihw(gw, l.cout, l.g.cin, l.g.k * l.g.k, dw);
+            db.copy_from_slice(gb);
             r.truncate(nx);
             g_out = Some(r);
         }

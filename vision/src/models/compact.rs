@@ -195,17 +195,7 @@ impl Compact {
                 // NHWC view, no copy. Each ReLU is fused into the next convolution's input;
                 // the last one runs on the small final map. Training runs the whole chain as
                 // one op (see `kernels::conv_stack_nhwc`).
-                let ws = self
-                    .convs
-                    .iter()
-                    .map(Conv::weight_nhwc)
-                    .collect::<Result<Vec<_>>>()?;
-                let stack: Vec<StackConv> = self
-                    .convs
-                    .iter()
-                    .zip(&ws)
-                    .map(|(c, w)| c.stack_conv(w))
-                    .collect();
+                let stack: Vec<StackConv> = self.convs.iter().map(Conv::stack_conv).collect();
                 // Frozen first layers (see `Compact::freeze`) run as a chain of their own,
                 // outside the graph: the backward pass stops above them.
                 let frozen = if xs.track_op() {

@@ -71,11 +71,6 @@ impl Conv {
         !self.weight.track_op() && !self.bias.track_op()
     }
 
-    /// The kernel in the custom ops' `[K, K, Cin, Cout]` layout (a copy).
-    pub(crate) fn weight_nhwc(&self) -> Result<Tensor> {
-        self.weight.permute((2, 3, 1, 0))?.contiguous()
-    }
-
     /// The kernel packed into the custom ops' `[K, K, Cin, Cout]` layout, as a plain vector
     /// (CPU tensors only).
     pub(crate) fn packed_nhwc(&self) -> Result<Vec<f32>> {
@@ -131,11 +126,10 @@ impl Conv {
         }
     }
 
-    /// This layer in a [`crate::kernels::conv_stack_nhwc`], with `w` from
-    /// [`Conv::weight_nhwc`].
-    pub(crate) fn stack_conv<'a>(&'a self, w: &'a Tensor) -> StackConv<'a> {
+    /// This layer in a [`crate::kernels::conv_stack_nhwc`] (the kernel in its own layout).
+    pub(crate) fn stack_conv(&self) -> StackConv<'_> {
         StackConv {
-            w,
+            w: &self.weight,
             b: &self.bias,
             stride: self.stride,
             pad: self.pad,
