@@ -19,7 +19,10 @@ use crate::data::{AugmentFn, ColourJitter, LabelledImage, Samples};
 use crate::error::{Result, VisionError};
 use crate::eval::{mean_l1, predict_all, summarise_errors};
 use crate::modelfile::{self, OPTIM_PREFIX};
-use crate::models::{Architecture, LocNet, ModelSpec, Normalisation, Provenance, images_to_tensor};
+use crate::models::{
+    Architecture, LocNet, ModelSpec, Normalisation, Provenance, images_to_tensor,
+    images_to_tensor_nhwc,
+};
 use crate::optim::{Adam, AdamParams, SgdMomentum, SgdParams, StepLr};
 use crate::plot;
 use crate::views::ViewAugment;
@@ -493,7 +496,12 @@ pub fn train(
                 for idx in batches {
                     let batch = load_batch(train, idx, config, epoch, augment).and_then(
                         |(images, targets)| {
-                            let xs = images_to_tensor(&images, hw, &norm, device)?;
+                            // On the CPU, stored as the convolutions read it.
+                            let xs = if device.is_cpu() {
+                                images_to_tensor_nhwc(&images, hw, &norm, device)?
+                            } else {
+                                images_to_tensor(&images, hw, &norm, device)?
+                            };
                             let ys = Tensor::from_vec(targets, (idx.len(), 4), device)?;
                             Ok((xs, ys))
                         },

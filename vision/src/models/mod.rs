@@ -482,6 +482,33 @@ pub fn images_to_tensor(
     device: &Device,
 ) -> Result<Tensor> {
     let [h, w] = hw;
+    let data = normalised(images, hw, norm, |i, c| c * h * w + i);
+    Ok(Tensor::from_vec(data, (images.len(), 3, h, w), device)?)
+}
+
+/// [`images_to_tensor`]'s numbers, stored pixel-major: a `[B, 3, H, W]` view of a contiguous
+/// `[B, H, W, 3]` tensor. The CPU networks run NHWC, so they read it without the gather a
+/// planar tensor needs (the training pipeline builds its batches so, on its own thread).
+pub(crate) fn images_to_tensor_nhwc(
+    images: &[RgbImage],
+    hw: [usize; 2],
+    norm: &Normalisation,
+    device: &Device,
+) -> Result<Tensor> {
+    let [h, w] = hw;
+    let data = normalised(images, hw, norm, |i, c| i * 3 + c);
+    Ok(Tensor::from_vec(data, (images.len(), h, w, 3), device)?.permute((0, 3, 1, 2))?)
+}
+
+/// The images resized to `hw` and normalised, image after image, pixel `i` channel `c` of
+/// each at `at(i, c)` within its `3 H W` values.
+fn normalised(
+    images: &[RgbImage],
+    hw: [usize; 2],
+    norm: &Normalisation,
+    at: impl Fn(usize, usize) -> usize + Sync,
+) -> Vec<f32> {
+    let [h, w] = hw;
     let plane = h * w;
     let mut data = vec![0f32; images.len() * 3 * plane];
     data.par_chunks_mut(3 * plane)
@@ -503,11 +530,11 @@ pub fn images_to_tensor(
             let shift: [f32; 3] = std::array::from_fn(|c| norm.mean[c] / norm.std[c]);
             for (i, px) in img.pixels().enumerate() {
                 for c in 0..3 {
-                    dst[c * plane + i] = px.0[c] as f32 * scale[c] - shift[c];
+                    dst[at(i, c)] = px.0[c] as f32 * scale[c] - shift[c];
                 }
             }
         });
-    Ok(Tensor::from_vec(data, (images.len(), 3, h, w), device)?)
+    data
 }
 
 /// Re-initialises every variable from `seed` (Candle's CPU RNG cannot be seeded).
@@ -539,4 +566,37 @@ fn seeded_init(varmap: &VarMap, seed: u64) -> Result<()> {
         var.set(&Tensor::from_vec(values, dims, var.device())?)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_pixel_major_batch_holds_the_planar_batchs_numbers() {
+        let norm = Normalisation::default();
+        let images: Vec<RgbImage> = (0..3u8)
+            .map(|k| {
+                RgbImage::from_fn(7, 5, |x, y| {
+                    image::Rgb([k * 40 + x as u8, 200 - y as u8 * 9, (x * y) as u8 + k])
+                })
+            })
+            .collect();
+        // One image of another size, resized in both.
+        let mut images = images;
+        images.push(RgbImage::from_pixel(9, 4, image::Rgb([10, 20, 30])));
+        let planar = images_to_tensor(&images, [5, 7], &norm, &Device::Cpu).unwrap();
+        let nhwc = images_to_tensor_nhwc(&images, [5, 7], &norm, &Device::Cpu).unwrap();
+        assert_eq!(nhwc.dims(), planar.dims());
+        assert!(!nhwc.is_contiguous(), "a view of pixel-major storage");
+        let (a, b) = (
+            planar.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            nhwc.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        assert_eq!(a, b);
+        assert!(
+            nhwc.permute((0, 2, 3, 1)).unwrap().is_contiguous(),
+            "NHWC as the convolutions read it, without a copy"
+        );
+    }
 }
