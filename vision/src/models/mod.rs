@@ -573,7 +573,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_pixel_major_batch_holds_the_planar_batchs_numbers() {
+    fn the_pixel_major_batch_holds_the_planar_batchs_numbers() -> Result<()> {
         let norm = Normalisation::default();
         let images: Vec<RgbImage> = (0..3u8)
             .map(|k| {
@@ -585,18 +585,19 @@ mod tests {
         // One image of another size, resized in both.
         let mut images = images;
         images.push(RgbImage::from_pixel(9, 4, image::Rgb([10, 20, 30])));
-        let planar = images_to_tensor(&images, [5, 7], &norm, &Device::Cpu).unwrap();
-        let nhwc = images_to_tensor_nhwc(&images, [5, 7], &norm, &Device::Cpu).unwrap();
+        let planar = images_to_tensor(&images, [5, 7], &norm, &Device::Cpu)?;
+        let nhwc = images_to_tensor_nhwc(&images, [5, 7], &norm, &Device::Cpu)?;
         assert_eq!(nhwc.dims(), planar.dims());
         assert!(!nhwc.is_contiguous(), "a view of pixel-major storage");
         let (a, b) = (
-            planar.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            nhwc.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            planar.flatten_all()?.to_vec1::<f32>()?,
+            nhwc.flatten_all()?.to_vec1::<f32>()?,
         );
         assert_eq!(a, b);
         assert!(
-            nhwc.permute((0, 2, 3, 1)).unwrap().is_contiguous(),
+            nhwc.permute((0, 2, 3, 1))?.is_contiguous(),
             "NHWC as the convolutions read it, without a copy"
         );
+        Ok(())
     }
 }
