@@ -99,7 +99,8 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
     // Another session into an existing split: check the split and the session number before
     // the camera starts.
     let poses = args.out.join(&args.split).join(dataset::POSES_FILE);
-    let existing = if poses.exists() {
+    let info_path = args.out.join(dataset::INFO_FILE);
+    if poses.exists() {
         let rows = dataset::read_poses(&poses)
             .with_context(|| format!("--split {} exists but cannot be added to", args.split))?;
         let mut sessions: Vec<u32> = rows.iter().map(|r| r.session).collect();
@@ -111,6 +112,10 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
             poses.display(),
             args.session
         );
+    }
+    // The frame size of the dataset this adds to (an existing split needs its dataset.toml):
+    // checked at the first frame, before anything is written.
+    let existing = if poses.exists() || info_path.exists() {
         Some(dataset::read_info(&args.out)?.image)
     } else {
         None
@@ -197,11 +202,11 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
                             height_px: frame.image.height(),
                             format: args.format,
                         };
-                        if let Some(split_image) = existing {
+                        if let Some(dataset_image) = existing {
                             anyhow::ensure!(
-                                split_image == image,
-                                "split {}'s frames are {split_image:?}, this camera's {image:?}: nothing added",
-                                args.split
+                                dataset_image == image,
+                                "{}: the dataset's frames are {dataset_image:?}, this camera's {image:?}: nothing added",
+                                info_path.display()
                             );
                         }
                         writer =
@@ -282,7 +287,6 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
         );
     };
     let split = w.finish()?;
-    let info_path = args.out.join(dataset::INFO_FILE);
     let mut info = if info_path.exists() {
         let existing = dataset::read_info(&args.out)?;
         anyhow::ensure!(

@@ -22,14 +22,14 @@ FRAMES = 60  # 2 s at 30 Hz
 SIZE = 32
 
 
-def write_png(path: pathlib.Path, rgb: tuple) -> None:
-    """A SIZE x SIZE PNG of one colour with a gradient, without any imaging library."""
-    rows = b"".join(b"\x00" + bytes(c for x in range(SIZE) for c in (rgb[0], (x * 8) % 256, rgb[2])) for _ in range(SIZE))
+def write_png(path: pathlib.Path, rgb: tuple, size: int = SIZE) -> None:
+    """A size x size PNG of one colour with a gradient, without any imaging library."""
+    rows = b"".join(b"\x00" + bytes(c for x in range(size) for c in (rgb[0], (x * 8) % 256, rgb[2])) for _ in range(size))
 
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
-    ihdr = struct.pack(">IIBBBBB", SIZE, SIZE, 8, 2, 0, 0, 0)
+    ihdr = struct.pack(">IIBBBBB", size, size, 8, 2, 0, 0, 0)
     path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
 
 
@@ -40,12 +40,12 @@ def truth_at(t: float, t0: float):
     return 0.2 * s - 0.5, -0.1 * s + 0.3, -1.5, yaw
 
 
-def camera_folder(tmp_path) -> pathlib.Path:
-    frames = tmp_path / "frames"
+def camera_folder(tmp_path, size: int = SIZE) -> pathlib.Path:
+    frames = tmp_path / f"frames{size}"
     if not frames.exists():
         frames.mkdir()
         for i in range(FRAMES):
-            write_png(frames / f"frame{i:03}.png", (i * 4 % 256, 0, 255 - i * 4 % 256))
+            write_png(frames / f"frame{i:03}.png", (i * 4 % 256, 0, 255 - i * 4 % 256), size)
     return frames
 
 
@@ -169,3 +169,17 @@ def test_a_second_session_is_added_to_the_split_and_a_repeated_one_refused(tmp_p
     code, rest, _ = record(frames, out, "--session", "1")
     assert code != 0 and "already holds session 1" in rest, rest
     assert ((out / "train" / "poses.csv").read_text(), (out / "dataset.toml").read_text()) == before
+
+
+@pytest.mark.parametrize("split", ["train", "test"])
+def test_frames_of_another_size_are_refused_before_anything_is_written(tmp_path, split):
+    """A camera whose frames are not the dataset's size adds nothing, whether it records
+    into the existing split (as another session) or starts a new one."""
+    out = tmp_path / "dataset"
+    code, rest, _ = record(camera_folder(tmp_path), out)
+    assert code == 0, rest
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    code, rest, _ = record(camera_folder(tmp_path, SIZE // 2), out, "--split", split, "--session", "1")
+    assert code != 0 and "nothing added" in rest and "dataset.toml" in rest, rest
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before, "no frame written, nothing changed"
