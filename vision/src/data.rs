@@ -110,17 +110,11 @@ impl ColourJitter {
 }
 
 /// `x.round().clamp(0.0, 255.0) as u8` (rounding half away from zero; NaN is 0), without
-/// the call to `round` that baseline x86-64 makes of it.
+/// the call to `roundf` that baseline x86-64 makes of it. (An `f32` widens to `f64` exactly,
+/// and both round the same value.)
 #[inline]
 pub(crate) fn round_to_u8_f32(x: f32) -> u8 {
-    if x.is_nan() || x <= 0.0 {
-        0
-    } else if x >= 255.0 {
-        255
-    } else {
-        let t = x as u32; // the truncation; `x - t` is exact below 2^23
-        (t + u32::from(x - t as f32 >= 0.5)) as u8
-    }
+    round_to_u8_f64(f64::from(x))
 }
 
 /// [`round_to_u8_f32`] for an `f64`.

@@ -441,11 +441,7 @@ impl candle_core::InplaceOp3 for Pass {
         l2: &candle_core::Layout,
     ) -> candle_core::Result<()> {
         use rayon::prelude::*;
-        let (g, other) = (operand(s1, l1)?, operand(s2, l2)?);
-        if g.len() != other.len() {
-            candle_core::bail!("sgd update: operands of different sizes");
-        }
-        let dst = destination(dst, dst_l, g.len())?;
+        let (dst, g, other) = operands(dst, dst_l, (s1, l1), (s2, l2))?;
         let (Pass::FirstBuffer(p) | Pass::Buffer(p) | Pass::Value(p)) = *self;
         let (wd, mu, damp, lr) = (
             p.weight_decay as f32,
@@ -583,11 +579,7 @@ impl candle_core::InplaceOp3 for AdamValue {
         l2: &candle_core::Layout,
     ) -> candle_core::Result<()> {
         use rayon::prelude::*;
-        let (m, v) = (operand(s1, l1)?, operand(s2, l2)?);
-        if m.len() != v.len() {
-            candle_core::bail!("adam update: operands of different sizes");
-        }
-        let dst = destination(dst, dst_l, m.len())?;
+        let (dst, m, v) = operands(dst, dst_l, (s1, l1), (s2, l2))?;
         dst.par_chunks_mut(CHUNK)
             .zip(m.par_chunks(CHUNK).zip(v.par_chunks(CHUNK)))
             .for_each(|(x, (m, v))| {
@@ -611,6 +603,20 @@ impl candle_core::InplaceOp3 for AdamValue {
             });
         Ok(())
     }
+}
+
+/// The contiguous f32 data of an in-place op with two sources, checked to be of one length.
+fn operands<'a>(
+    dst: &'a mut candle_core::CpuStorage,
+    dst_l: &candle_core::Layout,
+    (s1, l1): (&'a candle_core::CpuStorage, &candle_core::Layout),
+    (s2, l2): (&'a candle_core::CpuStorage, &candle_core::Layout),
+) -> candle_core::Result<(&'a mut [f32], &'a [f32], &'a [f32])> {
+    let (a, b) = (operand(s1, l1)?, operand(s2, l2)?);
+    if a.len() != b.len() {
+        candle_core::bail!("optimiser update: operands of different sizes");
+    }
+    Ok((destination(dst, dst_l, a.len())?, a, b))
 }
 
 /// The contiguous f32 data of an in-place op's destination, checked to be `len` long.

@@ -159,6 +159,13 @@ fn step_lr_matches_torch_step_lr() {
     assert!((restart.lr(48) - 0.01 * 0.729).abs() < 1e-12);
 }
 
+/// `n` values spread over [-1, 1], a different order for every `seed`.
+fn spread(n: usize, seed: u32) -> Vec<f32> {
+    (0..n as u32)
+        .map(|i| ((i.wrapping_mul(2654435761) ^ seed) % 20001) as f32 / 10000.0 - 1.0)
+        .collect()
+}
+
 #[test]
 fn the_update_is_the_candle_expression_bit_for_bit() {
     // The CPU update runs in place on plain slices; it must give exactly what the Candle
@@ -166,11 +173,7 @@ fn the_update_is_the_candle_expression_bit_for_bit() {
     // of the update's chunks.
     let dev = Device::Cpu;
     let n = 40_000;
-    let vals = |seed: u32| -> Vec<f32> {
-        (0..n as u32)
-            .map(|i| ((i.wrapping_mul(2654435761) ^ seed) % 20001) as f32 / 10000.0 - 1.0)
-            .collect()
-    };
+    let vals = |seed: u32| spread(n, seed);
     for params in [
         BASE,
         SgdParams {
@@ -237,11 +240,7 @@ fn the_adam_update_is_the_candle_expression_bit_for_bit() {
     // path), step after step, over several chunks, with and without weight decay.
     let dev = Device::Cpu;
     let n = 40_000;
-    let vals = |seed: u32| -> Vec<f32> {
-        (0..n as u32)
-            .map(|i| ((i.wrapping_mul(2654435761) ^ seed) % 20001) as f32 / 10000.0 - 1.0)
-            .collect()
-    };
+    let vals = |seed: u32| spread(n, seed);
     for p in [
         AdamParams {
             lr: 0.01,
