@@ -23,7 +23,8 @@
 //!
 //! For training, [`conv_stack_nhwc`] runs a whole chain `conv -> ReLU -> ... -> conv` as one
 //! op, so that Candle's gradient store never sees the activations between the layers (it would
-//! zero-fill and add every one of them; see the `stack` module). [`conv_pool_chain_nhwc`]
+//! zero-fill and add every one of them; see the `stack` module); it takes the kernels in
+//! PyTorch's layout and packs them itself. [`conv_pool_chain_nhwc`]
 //! (VGG-16's feature stack) does the same for convolutions and max-pools with one op per
 //! convolution, each taking its kernel in PyTorch's layout ([`conv2d_nhwc_oihw`]), so that
 //! the kernels need neither a permuted copy nor a concatenation per step (see the `chain`
