@@ -104,6 +104,20 @@ fn adapting_to_a_new_room_learns_it_within_the_budget() {
     // The model is the best epoch or the last epochs' average, whichever validates better, and
     // the epochs kept for the average are gone.
     assert!(stdout.contains("model: the "), "{stdout}");
+    // Glitch repair was tried on the validation session, and the model file keeps what the
+    // report says.
+    assert!(stderr.contains("repairing glitched frames"), "{stderr}");
+    let repair_on = stdout.contains("glitch repair: on");
+    assert!(
+        repair_on || stdout.contains("glitch repair: off"),
+        "{stdout}"
+    );
+    assert_eq!(
+        runtime::cnn::load_model(&model)
+            .expect("model")
+            .repairs_glitches(),
+        repair_on
+    );
     // Test-time turns were tried on the validation session, and the model says which it kept.
     assert!(stdout.contains("test-time turns: "), "{stdout}");
     assert!(stderr.contains("with test-time turns"), "{stderr}");

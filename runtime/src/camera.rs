@@ -141,7 +141,8 @@ pub enum DetectedGlitch {
 /// Detects the wireless-camera glitches of the paper's Fig. 4 in a stream of frames, from image
 /// statistics alone: a frozen frame repeats the previous one; a tear or roll makes one row differ
 /// from the row above far more than rows usually do; a colour band is a run of rows much more
-/// saturated than the rest. Heuristics: tuned on the renderer's glitches, they miss mild ones.
+/// saturated than the rest ([`vision::glitch::find`]). Heuristics: tuned on the renderer's
+/// glitches, they miss mild ones.
 #[derive(Clone, Debug, Default)]
 pub struct GlitchDetector {
     previous: Option<RgbImage>,
@@ -170,13 +171,11 @@ impl GlitchDetector {
 }
 
 fn classify(img: &RgbImage, previous: Option<&RgbImage>) -> Option<DetectedGlitch> {
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    if w < 4 || h < 8 {
+    if img.width() < 4 || img.height() < 8 {
         return None;
     }
-    let px: &[u8] = img;
     if let Some(prev) = previous.filter(|p| p.dimensions() == img.dimensions()) {
-        let prev: &[u8] = prev;
+        let (px, prev): (&[u8], &[u8]) = (img, prev);
         let diff: u64 = px
             .iter()
             .zip(prev)
@@ -186,50 +185,10 @@ fn classify(img: &RgbImage, previous: Option<&RgbImage>) -> Option<DetectedGlitc
             return Some(DetectedGlitch::Frozen);
         }
     }
-    let stride = w * 3;
-    // Row-to-row difference, normalised by the row's own horizontal variation.
-    let mut jumps = Vec::with_capacity(h - 1);
-    for y in 1..h {
-        let (a, b) = (
-            &px[(y - 1) * stride..y * stride],
-            &px[y * stride..(y + 1) * stride],
-        );
-        let vert: u64 = a
-            .iter()
-            .zip(b)
-            .map(|(p, q)| u64::from(p.abs_diff(*q)))
-            .sum();
-        jumps.push(vert as f64 / stride as f64);
+    match vision::glitch::find(img)? {
+        vision::glitch::FrameGlitch::Torn => Some(DetectedGlitch::Torn),
+        vision::glitch::FrameGlitch::Banded => Some(DetectedGlitch::Banded),
     }
-    let mut sorted = jumps.clone();
-    sorted.sort_by(f64::total_cmp);
-    let median = sorted[sorted.len() / 2];
-    let max = sorted[sorted.len() - 1];
-    // Saturation per row: mean of (max channel - min channel).
-    let sat: Vec<f64> = (0..h)
-        .map(|y| {
-            let row = &px[y * stride..(y + 1) * stride];
-            row.chunks_exact(3)
-                .map(|p| {
-                    f64::from(
-                        p.iter().max().copied().unwrap_or(0) - p.iter().min().copied().unwrap_or(0),
-                    )
-                })
-                .sum::<f64>()
-                / w as f64
-        })
-        .collect();
-    let mut s_sorted = sat.clone();
-    s_sorted.sort_by(f64::total_cmp);
-    let s_median = s_sorted[h / 2];
-    let banded_rows = sat.iter().filter(|s| **s > s_median + 90.0).count();
-    if banded_rows >= 1 && banded_rows <= h / 3 {
-        return Some(DetectedGlitch::Banded);
-    }
-    if max > 6.0 * median.max(1.0) + 25.0 {
-        return Some(DetectedGlitch::Torn);
-    }
-    None
 }
 
 /// A frame source.
@@ -691,6 +650,94 @@ mod tests {
             "{clean_alarms} false alarms in 40 clean frames"
         );
         assert!(caught >= 28, "caught {caught} of {total} glitches");
+    }
+
+    #[test]
+    fn repair_undoes_most_rendered_tears_rolls_and_bands_and_leaves_clean_frames() {
+        let room = Room::default();
+        let camera = CameraModel::with_size(128, 128);
+        let scene = SceneVariation::default();
+        let effects = Effects {
+            glitch_rate: 0.0,
+            ..Effects::wireless()
+        };
+        let glitches = Effects {
+            glitch_rate: 1.0,
+            glitch_weights: sim::render::GlitchWeights {
+                frozen: 0.0,
+                ..Default::default()
+            },
+            ..Effects::default()
+        };
+        let diff = |a: &RgbImage, b: &RgbImage| {
+            let (a, b): (&[u8], &[u8]) = (a, b);
+            a.iter()
+                .zip(b)
+                .map(|(p, q)| f64::from(p.abs_diff(*q)))
+                .sum::<f64>()
+                / a.len() as f64
+        };
+        // Per kind: (frames, frames whose difference from the clean frame the repair at least
+        // halved, frames it made worse).
+        let mut tally: std::collections::BTreeMap<&str, (u32, u32, u32)> = Default::default();
+        let mut clean_touched = 0;
+        let n = 90;
+        for k in 0..n {
+            let pose = Pose {
+                position_ned_m: [
+                    1.3 * (k as f64 * 0.7).sin(),
+                    1.3 * (k as f64 * 0.45).cos(),
+                    -1.0 - 0.01 * k as f64,
+                ],
+                yaw_rad: k as f64 * 0.37 - 3.0,
+                roll_rad: 0.02,
+                pitch_rad: -0.01,
+            };
+            let clean =
+                sim::render::render_frame(&room, &scene, &pose, &camera, &effects, k, None).image;
+            let mut untouched = clean.clone();
+            if vision::glitch::repair(&mut untouched).is_some() {
+                clean_touched += 1;
+            }
+            let mut rng = SplitMix::new(k + 7);
+            let g = draw_glitch(&glitches, 128, 128, &mut rng).expect("rate 1");
+            let mut img = clean.clone();
+            apply_glitch(&mut img, &g, None, &mut rng);
+            let before = diff(&img, &clean);
+            vision::glitch::repair(&mut img);
+            let after = diff(&img, &clean);
+            // White bands change rows less than a tear's seam does: the repair finds some.
+            let kind = match g {
+                Glitch::Bands {
+                    colour: [255, 255, 255],
+                    ..
+                } => "white bands",
+                g => g.name(),
+            };
+            let t = tally.entry(kind).or_default();
+            t.0 += 1;
+            t.1 += u32::from(after <= 0.5 * before);
+            t.2 += u32::from(after > before);
+        }
+        eprintln!("{tally:?}, {clean_touched} of {n} clean frames touched");
+        for (kind, (frames, halved, worse)) in &tally {
+            assert_eq!(
+                *worse, 0,
+                "{kind}: the repair made {worse} of {frames} worse"
+            );
+            if *kind == "white bands" {
+                continue;
+            }
+            assert!(*frames >= 10, "{kind}: {frames} frames");
+            assert!(
+                f64::from(*halved) >= 0.85 * f64::from(*frames),
+                "{kind}: the repair halved the damage in {halved} of {frames}"
+            );
+        }
+        assert!(
+            clean_touched <= n / 20,
+            "{clean_touched} of {n} clean frames touched"
+        );
     }
 
     #[test]

@@ -5,9 +5,11 @@
 //! pretrained model `models/agnostic.safetensors` when it is there, else the shipped model),
 //! the optimiser (Adam over every layer), the validation split (a whole held-out session, as the
 //! test set will be), the augmentation (colour jitter, wireless-camera glitches and synthetic
-//! views), and the schedule (cosine annealing over the time the budget leaves for training,
-//! the epochs it holds planned on this machine before it starts). It refuses a dataset
-//! that is too small or that does not cover the flight area and the headings, saying which.
+//! views), the schedule (cosine annealing over the time the budget leaves for training, the
+//! epochs it holds planned on this machine before it starts), and at the end whether the
+//! model averages its last epochs, repairs glitched frames and turns its views at test time
+//! (each kept when it lowers the validation loss). It refuses a dataset that is too small or
+//! that does not cover the flight area and the headings, saying which.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -401,12 +403,12 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     }
 
     let remaining = deadline.saturating_duration_since(Instant::now());
-    // The final evaluations, over the validation set: the average of the last epochs, then
-    // the chosen model with test-time turns (one inference a turn); then the final model
-    // over the validation and test sets (with turns, if kept).
+    // The final evaluations, over the validation set: the average of the last epochs, the
+    // chosen model repairing glitched frames, then with test-time turns (one inference a
+    // turn); then the final model over the validation and test sets (with turns, if kept).
     let turns = TEST_TIME_TURNS_DEG.len();
     let n_eval: usize =
-        (1 + 2 * turns) * val.len() + turns * tests.iter().map(|(_, t)| t.len()).sum::<usize>();
+        (2 + 2 * turns) * val.len() + turns * tests.iter().map(|(_, t)| t.len()).sum::<usize>();
     // The starting point's weights are read again by training (`init`): this copy is the probe.
     let plan = plan(&start, train.len(), val.len(), n_eval, remaining)?;
     eprintln!(
@@ -478,6 +480,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         let _ = std::fs::remove_file(k);
     }
     let (averaged, loss) = averaged?;
+    let (repaired, loss) = repair_if_better(&args.out, &val_set, loss)?;
     let turned = match &views {
         Some(v) => turns_if_better(&args.out, v.camera, &val_set, loss)?,
         None => "none (the lens is not known)".to_string(),
@@ -497,7 +500,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     }
     table.push("| the paper (Table I) | 14,000 | 4.47 | 4.56 | 7.32 (6.49) | 1.53 (3.72) |".into());
     let summary = format!(
-        "# blimp adapt\n\nstarting point: {}\ndata: {}\n{}plan: {} epochs planned, {} run (best {}), Adam lr {} cosine, every layer trained, {:.0} images/s\nmodel: {}\ntest-time turns: {}\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
+        "# blimp adapt\n\nstarting point: {}\ndata: {}\n{}plan: {} epochs planned, {} run (best {}), Adam lr {} cosine, every layer trained, {:.0} images/s\nmodel: {}\nglitch repair: {}\ntest-time turns: {}\nwall time: {:.1} min of {:.1}\n\n{}\n\nmodel: {}\ntraining curve: {}\n",
         init.display(),
         sources.join(" + "),
         note.map(|n| format!("note: {n}\n")).unwrap_or_default(),
@@ -507,6 +510,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
         plan.lr,
         plan.images_per_s,
         averaged,
+        repaired,
         turned,
         started.elapsed().as_secs_f64() / 60.0,
         args.minutes,
@@ -564,6 +568,35 @@ fn average_if_better(
                 kept.len()
             ),
             lb,
+        ))
+    }
+}
+
+/// Glitch repair ([`vision::glitch`]) for the model at `out`, whose validation loss without it
+/// is `plain`, when it lowers it: written into the model file. Says whether it kept it, and the
+/// validation loss of the model as it now is.
+fn repair_if_better(
+    out: &Path,
+    val: &InMemorySamples,
+    plain: f32,
+) -> anyhow::Result<(String, f32)> {
+    let mut net = runtime::cnn::load_model(out)?;
+    net.set_repair_glitches(true);
+    let repaired = vision::validation_loss(&net, val, 16)?;
+    eprintln!("validation loss: {plain:.4} as it is, {repaired:.4} repairing glitched frames");
+    if repaired < plain {
+        net.save(out)
+            .with_context(|| format!("writing {}", out.display()))?;
+        Ok((
+            format!(
+                "on: tears, rolls and colour bands undone before inference (validation loss {repaired:.4} against {plain:.4} without)"
+            ),
+            repaired,
+        ))
+    } else {
+        Ok((
+            format!("off (validation loss {plain:.4}, {repaired:.4} repairing)"),
+            plain,
         ))
     }
 }

@@ -30,6 +30,19 @@ pub struct EvalArgs {
     /// lens, and the predictions turned back and averaged.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub turns: Option<Vec<f64>>,
+    /// Repair glitched frames (tears, rolls, colour bands) before the network sees them, or
+    /// not, instead of the model's own setting.
+    #[arg(long, value_name = "on|off", value_parser = parse_on_off)]
+    pub repair_glitches: Option<bool>,
+}
+
+/// `on` or `off`.
+fn parse_on_off(s: &str) -> Result<bool, String> {
+    match s {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        _ => Err(format!("expected `on` or `off`, got `{s}`")),
+    }
 }
 
 /// Evaluates a model: the paper's Table I plus medians, p95, per-session rows, throughput.
@@ -57,6 +70,12 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             })
         };
         net.set_turns(turns).context("--turns")?;
+    }
+    if let Some(on) = args.repair_glitches {
+        net.set_repair_glitches(on);
+    }
+    if net.repairs_glitches() {
+        eprintln!("glitched frames repaired (tears, rolls, colour bands) before inference");
     }
     if let Some(t) = net.turns() {
         eprintln!(

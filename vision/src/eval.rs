@@ -175,8 +175,9 @@ fn predict_timed(
             .map(|&i| samples.get(i))
             .collect::<Result<_>>()?;
         let images: Vec<_> = loaded.iter().map(|s| s.image.clone()).collect();
-        // With test-time turns, the network's time includes turning the views.
-        let (t, raw) = if net.turns().is_some() {
+        // With test-time turns or repairs, the network's time includes turning the views and
+        // repairing the frames.
+        let (t, raw) = if net.turns().is_some() || net.repairs_glitches() {
             let t = Instant::now();
             (t, net.infer_images(&images)?)
         } else {

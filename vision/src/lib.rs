@@ -35,6 +35,7 @@ mod bench;
 mod data;
 mod error;
 mod eval;
+pub mod glitch;
 pub mod kernels;
 mod modelfile;
 mod models;

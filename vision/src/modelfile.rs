@@ -49,6 +49,9 @@ pub(crate) fn save_with(
     if let Some(t) = net.turns() {
         meta.insert(TURNS_KEY.into(), serde_json::to_string(t)?);
     }
+    if net.repairs_glitches() {
+        meta.insert(REPAIR_KEY.into(), "true".into());
+    }
     meta.extend(extra_meta);
     let mut tensors: Vec<(String, Tensor)> = net
         .vars_unshared() // read only
@@ -221,11 +224,30 @@ pub fn load(path: &Path, device: &Device) -> Result<LocNet> {
         })?;
         net.set_turns(Some(turns))?;
     }
+    if let Some(v) = raw.meta.get(REPAIR_KEY) {
+        let on = match v.as_str() {
+            "true" => true,
+            "false" => false,
+            _ => {
+                return Err(VisionError::model_file(
+                    path,
+                    P::BadMetadata {
+                        key: REPAIR_KEY,
+                        value: v.clone(),
+                        reason: "expected `true` or `false`".into(),
+                    },
+                ));
+            }
+        };
+        net.set_repair_glitches(on);
+    }
     Ok(net)
 }
 
 /// The metadata key of a model's test-time turns (JSON of [`crate::TestTimeTurns`]).
 const TURNS_KEY: &str = "test_time_turns";
+/// The metadata key saying whether a model repairs glitched frames (`true` or `false`).
+const REPAIR_KEY: &str = "repair_glitches";
 
 /// Averages the weights of model files (or training checkpoints) of one architecture: checkpoint
 /// averaging, e.g. of a run's last epochs at a small learning rate, which lands nearer the middle

@@ -327,3 +327,63 @@ fn test_time_turns_are_saved_with_the_model_and_checked_when_read() {
         "{err}"
     );
 }
+
+#[test]
+fn glitch_repair_is_saved_with_the_model_and_repairs_what_the_network_sees() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut net = small_net();
+    let clean = image::RgbImage::from_fn(32, 32, |x, y| {
+        image::Rgb([(100 + x * 2) as u8, (80 + y * 2) as u8, 120])
+    });
+    // Magenta bands over rows 8-9 and 20-21 (the wireless camera's colour bands).
+    let mut banded = clean.clone();
+    for y in [8, 9, 20, 21] {
+        for x in 0..32 {
+            let p = banded.get_pixel_mut(x, y);
+            for (v, t) in p.0.iter_mut().zip([255u16, 0, 255]) {
+                *v = ((u16::from(*v) + 3 * t) / 4) as u8;
+            }
+        }
+    }
+    let of = |net: &LocNet, img: &image::RgbImage| {
+        net.infer_images(std::slice::from_ref(img))
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap()
+    };
+    assert!(!net.repairs_glitches(), "off unless asked");
+    assert_ne!(of(&net, &banded), of(&net, &clean));
+    let path = dir.path().join("plain.safetensors");
+    net.save(&path).unwrap();
+    assert!(
+        !vision::load(&path, &Device::Cpu)
+            .unwrap()
+            .repairs_glitches()
+    );
+    net.set_repair_glitches(true);
+    let path = dir.path().join("m.safetensors");
+    net.save(&path).unwrap();
+    let back = vision::load(&path, &Device::Cpu).unwrap();
+    assert!(back.repairs_glitches());
+    assert_eq!(
+        of(&back, &banded),
+        of(&back, &clean),
+        "the bands filled in from the rows around them: the clean picture's output"
+    );
+    assert_eq!(
+        of(&back, &clean),
+        of(&small_net(), &clean),
+        "a clean frame as it is"
+    );
+    // A value other than true or false names the key.
+    let broken = dir.path().join("broken.safetensors");
+    rewrite(&path, &broken, |_, meta| {
+        meta.insert("repair_glitches".into(), "yes".into());
+    });
+    match problem(&broken) {
+        ModelFileProblem::BadMetadata { key, value, .. } => {
+            assert_eq!((key, value.as_str()), ("repair_glitches", "yes"));
+        }
+        other => panic!("{other:?}"),
+    }
+}

@@ -187,6 +187,8 @@ pub struct LocNet {
     packed: PackCache,
     /// Test-time turns applied by [`LocNet::infer_images`] (and so by the predictions).
     turns: Option<crate::views::TestTimeTurns>,
+    /// Whether [`LocNet::infer_images`] repairs glitched frames first ([`crate::glitch`]).
+    repair_glitches: bool,
 }
 
 /// The compact network's kernels packed for [`LocNet::infer`], once. Sound because the only
@@ -244,6 +246,7 @@ impl LocNet {
             device: device.clone(),
             packed: PackCache::default(),
             turns: None,
+            repair_glitches: false,
         })
     }
 
@@ -275,9 +278,36 @@ impl LocNet {
         Ok(())
     }
 
+    /// Whether the predictions repair glitched frames first.
+    pub fn repairs_glitches(&self) -> bool {
+        self.repair_glitches
+    }
+
+    /// Sets whether [`LocNet::infer_images`] (and so the predictions) undoes the wireless
+    /// camera's tears, rolls and colour bands ([`crate::glitch::repair`]) before the network
+    /// sees a frame. Saved with the model.
+    pub fn set_repair_glitches(&mut self, on: bool) {
+        self.repair_glitches = on;
+    }
+
     /// Images -> `[B, 4]` raw outputs, as [`LocNet::infer`] of the preprocessed images, or
-    /// with test-time turns the average over each image's turned views (on the CPU).
+    /// with test-time turns the average over each image's turned views (on the CPU); glitched
+    /// frames repaired first if [`LocNet::repairs_glitches`].
     pub fn infer_images(&self, images: &[RgbImage]) -> Result<Tensor> {
+        let repaired: Vec<RgbImage>;
+        let images = if self.repair_glitches {
+            repaired = images
+                .par_iter()
+                .map(|im| {
+                    let mut im = im.clone();
+                    crate::glitch::repair(&mut im);
+                    im
+                })
+                .collect();
+            &repaired[..]
+        } else {
+            images
+        };
         let Some(turns) = &self.turns else {
             return self.infer(&self.preprocess(images)?);
         };
