@@ -174,16 +174,10 @@ fn classify(img: &RgbImage, previous: Option<&RgbImage>) -> Option<DetectedGlitc
     if img.width() < 4 || img.height() < 8 {
         return None;
     }
-    if let Some(prev) = previous.filter(|p| p.dimensions() == img.dimensions()) {
-        let (px, prev): (&[u8], &[u8]) = (img, prev);
-        let diff: u64 = px
-            .iter()
-            .zip(prev)
-            .map(|(a, b)| u64::from(a.abs_diff(*b)))
-            .sum();
-        if (diff as f64) / (px.len() as f64) < 0.25 {
-            return Some(DetectedGlitch::Frozen);
-        }
+    if let Some(prev) = previous.filter(|p| p.dimensions() == img.dimensions())
+        && vision::glitch::mean_abs_difference(img, prev) < 0.25
+    {
+        return Some(DetectedGlitch::Frozen);
     }
     match vision::glitch::find(img)? {
         vision::glitch::FrameGlitch::Torn => Some(DetectedGlitch::Torn),
@@ -669,14 +663,7 @@ mod tests {
             },
             ..Effects::default()
         };
-        let diff = |a: &RgbImage, b: &RgbImage| {
-            let (a, b): (&[u8], &[u8]) = (a, b);
-            a.iter()
-                .zip(b)
-                .map(|(p, q)| f64::from(p.abs_diff(*q)))
-                .sum::<f64>()
-                / a.len() as f64
-        };
+        let diff = |a: &RgbImage, b: &RgbImage| vision::glitch::mean_abs_difference(a, b);
         // Per kind: (frames, frames whose difference from the clean frame the repair at least
         // halved, frames it made worse).
         let mut tally: std::collections::BTreeMap<&str, (u32, u32, u32)> = Default::default();

@@ -61,7 +61,7 @@ impl Rows {
         let px: &[u8] = img;
         let stride = w * 3;
         let jumps: Vec<f64> = (1..h)
-            .map(|y| row_diff_u8(row(px, stride, y - 1), row(px, stride, y)))
+            .map(|y| mean_abs_difference(row(px, stride, y - 1), row(px, stride, y)))
             .collect();
         let saturation: Vec<f64> = (0..h)
             .map(|y| {
@@ -116,8 +116,9 @@ fn row(px: &[u8], stride: usize, y: usize) -> &[u8] {
     &px[y * stride..(y + 1) * stride]
 }
 
-/// Mean absolute difference per byte of two rows.
-fn row_diff_u8(a: &[u8], b: &[u8]) -> f64 {
+/// Mean absolute difference per byte of two byte runs (rows, frames) of one length, over
+/// `a`'s length (0 for an empty `a`).
+pub fn mean_abs_difference(a: &[u8], b: &[u8]) -> f64 {
     let sum: u64 = a
         .iter()
         .zip(b)
@@ -158,7 +159,7 @@ pub fn repair(img: &mut RgbImage) -> Option<Repair> {
 
     // A roll: the picture's bottom row continues its top row, the seam at the first jump.
     if let Some(&k) = spikes.first()
-        && row_diff_u8(row(px, stride, h - 1), row(px, stride, 0)) < close
+        && mean_abs_difference(row(px, stride, h - 1), row(px, stride, 0)) < close
     {
         px.rotate_left(k * stride);
         for b in &mut px[..bar * stride] {
@@ -183,7 +184,7 @@ pub fn repair(img: &mut RgbImage) -> Option<Repair> {
             .iter()
             .take_while(|&&b| b - a <= longest_band)
             .find(|&&b| {
-                !used[b] && row_diff_u8(row(px, stride, a - 1), row(px, stride, b)) < close
+                !used[b] && mean_abs_difference(row(px, stride, a - 1), row(px, stride, b)) < close
             });
         if let Some(&b) = end {
             bad[a..b].iter_mut().for_each(|r| *r = true);
@@ -339,12 +340,7 @@ mod tests {
     }
 
     fn mean_diff(a: &RgbImage, b: &RgbImage) -> f64 {
-        let (a, b): (&[u8], &[u8]) = (a, b);
-        a.iter()
-            .zip(b)
-            .map(|(p, q)| f64::from(p.abs_diff(*q)))
-            .sum::<f64>()
-            / a.len() as f64
+        super::mean_abs_difference(a, b)
     }
 
     #[test]
