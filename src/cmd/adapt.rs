@@ -572,6 +572,27 @@ fn average_if_better(
     }
 }
 
+/// Tries a setting of the model at `out` (`set` applies it; `with_it` names it in the line
+/// printed), whose validation loss without it is `plain`: the model file is written with it
+/// when it lowers that loss. Returns whether it was kept and the validation loss with it.
+fn keep_if_better(
+    out: &Path,
+    val: &InMemorySamples,
+    plain: f32,
+    with_it: &str,
+    set: impl FnOnce(&mut vision::LocNet) -> vision::Result<()>,
+) -> anyhow::Result<(bool, f32)> {
+    let mut net = runtime::cnn::load_model(out)?;
+    set(&mut net)?;
+    let with = vision::validation_loss(&net, val, 16)?;
+    eprintln!("validation loss: {plain:.4} as it is, {with:.4} {with_it}");
+    if with < plain {
+        net.save(out)
+            .with_context(|| format!("writing {}", out.display()))?;
+    }
+    Ok((with < plain, with))
+}
+
 /// Glitch repair ([`vision::glitch`]) for the model at `out`, whose validation loss without it
 /// is `plain`, when it lowers it: written into the model file. Says whether it kept it, and the
 /// validation loss of the model as it now is.
@@ -580,25 +601,23 @@ fn repair_if_better(
     val: &InMemorySamples,
     plain: f32,
 ) -> anyhow::Result<(String, f32)> {
-    let mut net = runtime::cnn::load_model(out)?;
-    net.set_repair_glitches(true);
-    let repaired = vision::validation_loss(&net, val, 16)?;
-    eprintln!("validation loss: {plain:.4} as it is, {repaired:.4} repairing glitched frames");
-    if repaired < plain {
-        net.save(out)
-            .with_context(|| format!("writing {}", out.display()))?;
-        Ok((
+    let (kept, repaired) = keep_if_better(out, val, plain, "repairing glitched frames", |net| {
+        net.set_repair_glitches(true);
+        Ok(())
+    })?;
+    Ok(if kept {
+        (
             format!(
                 "on: tears, rolls and colour bands undone before inference (validation loss {repaired:.4} against {plain:.4} without)"
             ),
             repaired,
-        ))
+        )
     } else {
-        Ok((
+        (
             format!("off (validation loss {plain:.4}, {repaired:.4} repairing)"),
             plain,
-        ))
-    }
+        )
+    })
 }
 
 /// Test-time turns ([`TEST_TIME_TURNS_DEG`] through `camera`) for the model at `out`, whose
@@ -610,25 +629,20 @@ fn turns_if_better(
     val: &InMemorySamples,
     plain: f32,
 ) -> anyhow::Result<String> {
-    let mut net = runtime::cnn::load_model(out)?;
-    net.set_turns(Some(vision::TestTimeTurns {
-        turns_deg: TEST_TIME_TURNS_DEG.to_vec(),
-        camera,
-    }))?;
-    let turned = vision::validation_loss(&net, val, 16)?;
-    eprintln!("validation loss: {plain:.4} as it is, {turned:.4} with test-time turns");
-    if turned < plain {
-        net.save(out)
-            .with_context(|| format!("writing {}", out.display()))?;
-        Ok(format!(
+    let (kept, turned) = keep_if_better(out, val, plain, "with test-time turns", |net| {
+        net.set_turns(Some(vision::TestTimeTurns {
+            turns_deg: TEST_TIME_TURNS_DEG.to_vec(),
+            camera,
+        }))
+    })?;
+    Ok(if kept {
+        format!(
             "{TEST_TIME_TURNS_DEG:?} deg, {} inferences an image (validation loss {turned:.4} against {plain:.4} without)",
             TEST_TIME_TURNS_DEG.len()
-        ))
+        )
     } else {
-        Ok(format!(
-            "none (validation loss {plain:.4}, {turned:.4} with {TEST_TIME_TURNS_DEG:?} deg)"
-        ))
-    }
+        format!("none (validation loss {plain:.4}, {turned:.4} with {TEST_TIME_TURNS_DEG:?} deg)")
+    })
 }
 
 /// A camera model file (`blimp dataset --camera`'s TOML) as the synthetic views' camera.

@@ -12,7 +12,8 @@
 //! and below continue each other) and a tear's seam are filled in from the rows around them.
 //!
 //! Heuristics: tuned on the simulator's glitches (`sim::render::apply_glitch`), measured on
-//! rendered frames (`runtime::camera`'s tests; BENCHMARKS.md, "Repairing glitched frames").
+//! rendered frames (`runtime::camera`'s tests; BENCHMARKS.md, "Session 21: glitched frames
+//! repaired before the network sees them").
 //! A frozen frame (the previous one repeated) is not in one frame and cannot be undone.
 
 use image::RgbImage;
