@@ -169,4 +169,25 @@ fn too_small_or_too_narrow_datasets_are_refused_with_the_reason() {
             "{bad}: {stderr}"
         );
     }
+
+    // A render count out of range is refused before anything is rendered.
+    let out_model = dir.path().join("zero-shot.safetensors");
+    for bad in ["10", "100001", "18446744073709551615"] {
+        let out = blimp()
+            .args(["adapt", "--minutes", "1", "--renders", bad, "--room"])
+            .arg(repainted_office())
+            .arg("--out")
+            .arg(&out_model)
+            .output()
+            .expect("run blimp adapt");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && stderr.contains("--renders must be in 500..=100000"),
+            "{bad}: {stderr}"
+        );
+        assert!(
+            !out_model.exists() && !out_model.with_extension("renders").exists(),
+            "{bad}: nothing written"
+        );
+    }
 }

@@ -21,6 +21,9 @@ use crate::cmd::train::{SplitSamples, glitch_augmentation, parse_device};
 
 /// Fewest training images `blimp adapt` accepts.
 pub const MIN_TRAIN_IMAGES: usize = 500;
+/// Most images `--room` renders (about 200 s of rendering on two cores; a bigger number is a
+/// typo, not a plan: the disk and the time budget would not hold it).
+pub const MAX_RENDERS: usize = 100_000;
 /// Fewest training images of `--data` beside `--room`'s renders (the renders cover the flight
 /// area; these are what the validation is held out from).
 pub const MIN_IMAGES_BESIDE_RENDERS: usize = 100;
@@ -58,7 +61,7 @@ pub struct AdaptArgs {
     /// models/compact.safetensors).
     #[arg(long)]
     pub init: Option<PathBuf>,
-    /// Images rendered of `--room` (training; a tenth more for its test split).
+    /// Images rendered of `--room` (training; a tenth more for its test split), 500 to 100,000.
     #[arg(long, default_value_t = 8_000)]
     pub renders: usize,
     /// Seed (rendering, shuffling, augmentation).
@@ -344,8 +347,9 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<()> {
     let mut note: Option<String> = None;
     if let Some(room) = &args.room {
         anyhow::ensure!(
-            args.renders >= MIN_TRAIN_IMAGES,
-            "--renders must be at least {MIN_TRAIN_IMAGES}"
+            (MIN_TRAIN_IMAGES..=MAX_RENDERS).contains(&args.renders),
+            "--renders must be in {MIN_TRAIN_IMAGES}..={MAX_RENDERS}, got {}",
+            args.renders
         );
         let dir = renders_dir(&args.out);
         let t0 = Instant::now();

@@ -261,19 +261,32 @@ impl Samples for NoSamples {
 }
 
 /// One output layer per training session: weights `[G, 4, F]` and biases `[G, 4]`, each
-/// session's initialised from the network's `head`, with their own optimiser: a head sees
-/// about one sample of a batch, so its rate is the batch size times the network's (each
-/// head's step is then the mean over its own samples, not diluted by the batch).
+/// session's initialised from the network's `head`, with their own optimiser of the run's
+/// kind. A head sees about one sample of a batch: under SGD its rate is the batch size times
+/// the network's (each head's step is then the mean over its own samples, not diluted by the
+/// batch); Adam's step does not scale with the gradient, so there it is
+/// [`ADAM_HEAD_RATE_FACTOR`] times the network's.
 struct SessionHeads {
     /// Head index of every training sample.
     of_sample: Vec<u32>,
     weight: candle_core::Var,
     bias: candle_core::Var,
-    opt: SgdMomentum,
+    opt: Optimiser,
 }
 
+/// The per-session heads' rate under Adam, as a multiple of the network's.
+const ADAM_HEAD_RATE_FACTOR: f64 = 4.0;
+
 impl SessionHeads {
-    fn new(net: &LocNet, train: &dyn Samples, sgd: SgdParams) -> Result<Self> {
+    /// The heads' learning rate when the network's is `lr`.
+    fn rate(&self, lr: f64, batch_size: usize) -> f64 {
+        match self.opt {
+            Optimiser::Sgd(_) => lr * batch_size as f64,
+            Optimiser::Adam(_) => lr * ADAM_HEAD_RATE_FACTOR,
+        }
+    }
+
+    fn new(net: &LocNet, train: &dyn Samples, config: &TrainConfig) -> Result<Self> {
         let mut names: Vec<String> = Vec::new();
         let mut of_sample = Vec::with_capacity(train.len());
         for i in 0..train.len() {
@@ -298,12 +311,12 @@ impl SessionHeads {
         let g = names.len();
         let weight = candle_core::Var::from_tensor(&w.unsqueeze(0)?.repeat((g, 1, 1))?)?;
         let bias = candle_core::Var::from_tensor(&b.unsqueeze(0)?.repeat((g, 1))?)?;
-        let opt = SgdMomentum::new(
+        let opt = Optimiser::new(
             vec![
                 ("session_heads.weight".into(), weight.clone()),
                 ("session_heads.bias".into(), bias.clone()),
             ],
-            sgd,
+            config,
         )?;
         Ok(Self {
             of_sample,
@@ -435,7 +448,7 @@ pub fn train(
                 "per-session heads are not checkpointed: start again rather than resume".into(),
             ));
         }
-        Some(SessionHeads::new(&net, train, config.sgd)?)
+        Some(SessionHeads::new(&net, train, &config)?)
     } else {
         None
     };
@@ -516,7 +529,8 @@ pub fn train(
                 let lr = if timed.is_some() { rate_at(epoch) } else { lr };
                 opt.set_learning_rate(lr);
                 if let Some(h) = heads.as_mut() {
-                    h.opt.set_learning_rate(lr * config.batch_size as f64);
+                    let head_lr = h.rate(lr, config.batch_size);
+                    h.opt.set_learning_rate(head_lr);
                 }
                 let n = ys.dim(0)?;
                 let pred = match &heads {

@@ -366,6 +366,20 @@ fn turned_round(mut set: InMemorySamples, session: &str) -> InMemorySamples {
 
 #[test]
 fn per_session_heads_fit_rooms_whose_frames_disagree_and_keep_the_shared_head() {
+    per_session_heads_against_one_head(None);
+}
+
+#[test]
+fn per_session_heads_fit_rooms_whose_frames_disagree_under_adam_too() {
+    per_session_heads_against_one_head(Some(vision::AdamParams {
+        lr: 2e-3,
+        ..Default::default()
+    }));
+}
+
+/// Trains one shared head and one head per session, with SGD (`adam` none) or Adam, and
+/// checks what per-session heads promise.
+fn per_session_heads_against_one_head(adam: Option<vision::AdamParams>) {
     // GIVEN two sessions showing the same images with opposite position labels (one room
     // and the same room turned round): one shared output can only learn their mean
     let dir = tempfile::tempdir().unwrap();
@@ -378,6 +392,7 @@ fn per_session_heads_fit_rooms_whose_frames_disagree_and_keep_the_shared_head() 
         let cfg = TrainConfig {
             per_session_heads,
             colour_jitter: None,
+            adam,
             ..config(6)
         };
         vision::train(cfg, &train, &val, path, TrainHooks::default()).unwrap()
